@@ -1,0 +1,309 @@
+//! The one on-disk format for demonstrations (and, later, any recorded episodes).
+//!
+//! A dataset is a single safetensors file (readable from Python with `safetensors.numpy` or by
+//! hand: 8-byte little-endian header length, JSON header, raw little-endian arrays). Its
+//! tensors, with T transitions over E episodes laid end to end:
+//!
+//! | tensor | dtype | shape | meaning |
+//! |---|---|---|---|
+//! | `observations` | f32 | (T, obs_dim) | state before each action |
+//! | `actions` | f32 | (T, act_dim) | action taken |
+//! | `rewards` | f32 | (T,) | reward of the step |
+//! | `next_observations` | f32 | (T, obs_dim) | state after the step |
+//! | `terminals` | u8 | (T,) | 1 on an episode's last step when it terminated |
+//! | `timeouts` | u8 | (T,) | 1 on an episode's last step when it was truncated |
+//! | `episode_lengths` | i64 | (E,) | transitions per episode |
+//! | `episode_modes` | i64 | (E,) | goal (mazes) or mode (locomotion) index per episode |
+//! | `episode_seeds` | u64 | (E,) | reset seed of each episode |
+//!
+//! String metadata: `format` = `dpail-dataset`, `format_version`, `env`, `obs_dim`, `act_dim`,
+//! `seed`, `generator`, `dpail_version`, `params` (JSON of the generator's settings) and
+//! `checksum` (CRC-32 over the tensors, checked on every read).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::env::EnvSpec;
+use crate::io::{TensorData, TensorFile, TensorFileError, write_tensor_file};
+
+pub const DATASET_FORMAT: &str = "dpail-dataset";
+pub const DATASET_VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error(transparent)]
+    File(#[from] TensorFileError),
+    #[error("{path}: {reason}")]
+    Invalid { path: String, reason: String },
+    #[error("{path}: dataset is for {found}, expected {expected}")]
+    Mismatch {
+        path: String,
+        expected: String,
+        found: String,
+    },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetMeta {
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub seed: u64,
+    pub generator: String,
+    pub dpail_version: String,
+    /// The generator's settings, so a file says how to make it again.
+    pub params: serde_json::Value,
+}
+
+/// One episode, arrays flattened row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    pub observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_observations: Vec<f32>,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub mode: usize,
+    pub seed: u64,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    pub meta: DatasetMeta,
+    pub episodes: Vec<Episode>,
+}
+
+impl Dataset {
+    pub fn num_transitions(&self) -> usize {
+        self.episodes.iter().map(Episode::len).sum()
+    }
+
+    /// Checks every array against the declared sizes and for non-finite values.
+    pub fn validate(&self, path: &str) -> Result<(), DatasetError> {
+        let bad = |reason: String| DatasetError::Invalid {
+            path: path.to_string(),
+            reason,
+        };
+        let (o, a) = (self.meta.obs_dim, self.meta.act_dim);
+        for (i, e) in self.episodes.iter().enumerate() {
+            let t = e.len();
+            if t == 0 {
+                return Err(bad(format!("episode {i} is empty")));
+            }
+            if e.observations.len() != t * o
+                || e.next_observations.len() != t * o
+                || e.actions.len() != t * a
+            {
+                return Err(bad(format!(
+                    "episode {i}: arrays do not match {t} steps of obs {o} / action {a}"
+                )));
+            }
+            let finite = e
+                .observations
+                .iter()
+                .chain(&e.actions)
+                .chain(&e.rewards)
+                .chain(&e.next_observations)
+                .all(|v| v.is_finite());
+            if !finite {
+                return Err(bad(format!("episode {i} holds a NaN or infinite value")));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
+        let p = path.display().to_string();
+        self.validate(&p)?;
+        let cat = |f: fn(&Episode) -> &Vec<f32>| -> Vec<f32> {
+            self.episodes
+                .iter()
+                .flat_map(|e| f(e).iter().copied())
+                .collect()
+        };
+        let obs = cat(|e| &e.observations);
+        let next_obs = cat(|e| &e.next_observations);
+        let actions = cat(|e| &e.actions);
+        let rewards = cat(|e| &e.rewards);
+        let last_flag = |f: fn(&Episode) -> bool| -> Vec<u8> {
+            self.episodes
+                .iter()
+                .flat_map(|e| (0..e.len()).map(move |t| u8::from(t + 1 == e.len() && f(e))))
+                .collect()
+        };
+        let terminals = last_flag(|e| e.terminated);
+        let timeouts = last_flag(|e| e.truncated);
+        let lengths: Vec<i64> = self.episodes.iter().map(|e| e.len() as i64).collect();
+        let modes: Vec<i64> = self.episodes.iter().map(|e| e.mode as i64).collect();
+        let seeds: Vec<u64> = self.episodes.iter().map(|e| e.seed).collect();
+        let (t, n, o, a) = (
+            rewards.len(),
+            self.episodes.len(),
+            self.meta.obs_dim,
+            self.meta.act_dim,
+        );
+        let m = &self.meta;
+        let metadata: HashMap<String, String> = [
+            ("format", DATASET_FORMAT.to_string()),
+            ("format_version", DATASET_VERSION.to_string()),
+            ("env", m.env.clone()),
+            ("obs_dim", o.to_string()),
+            ("act_dim", a.to_string()),
+            ("seed", m.seed.to_string()),
+            ("generator", m.generator.clone()),
+            ("dpail_version", m.dpail_version.clone()),
+            ("params", m.params.to_string()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        write_tensor_file(
+            path,
+            metadata,
+            &[
+                ("observations", vec![t, o], TensorData::F32(&obs)),
+                ("actions", vec![t, a], TensorData::F32(&actions)),
+                ("rewards", vec![t], TensorData::F32(&rewards)),
+                ("next_observations", vec![t, o], TensorData::F32(&next_obs)),
+                ("terminals", vec![t], TensorData::U8(&terminals)),
+                ("timeouts", vec![t], TensorData::U8(&timeouts)),
+                ("episode_lengths", vec![n], TensorData::I64(&lengths)),
+                ("episode_modes", vec![n], TensorData::I64(&modes)),
+                ("episode_seeds", vec![n], TensorData::U64(&seeds)),
+            ],
+        )?;
+        Ok(())
+    }
+
+    pub fn read(path: &Path) -> Result<Self, DatasetError> {
+        let f = TensorFile::read(path)?;
+        let p = f.path.clone();
+        let bad = |reason: String| DatasetError::Invalid {
+            path: p.clone(),
+            reason,
+        };
+        if f.meta("format")? != DATASET_FORMAT {
+            return Err(bad(format!(
+                "not a dpail dataset (format '{}')",
+                f.meta("format")?
+            )));
+        }
+        let version: u32 = f
+            .meta("format_version")?
+            .parse()
+            .map_err(|_| bad("bad format_version".into()))?;
+        if version != DATASET_VERSION {
+            return Err(bad(format!(
+                "dataset format version {version}, this build reads version {DATASET_VERSION}"
+            )));
+        }
+        let num = |k: &str| -> Result<usize, DatasetError> {
+            f.meta(k)?
+                .parse()
+                .map_err(|_| bad(format!("metadata '{k}' is not a number")))
+        };
+        let meta = DatasetMeta {
+            env: f.meta("env")?.to_string(),
+            obs_dim: num("obs_dim")?,
+            act_dim: num("act_dim")?,
+            seed: f
+                .meta("seed")?
+                .parse()
+                .map_err(|_| bad("bad seed".into()))?,
+            generator: f.meta("generator")?.to_string(),
+            dpail_version: f.meta("dpail_version")?.to_string(),
+            params: serde_json::from_str(f.meta("params")?)
+                .map_err(|e| bad(format!("params: {e}")))?,
+        };
+        let (o, a) = (meta.obs_dim, meta.act_dim);
+        let (s_obs, obs) = f.f32("observations")?;
+        let (s_act, actions) = f.f32("actions")?;
+        let (_, rewards) = f.f32("rewards")?;
+        let (s_next, next_obs) = f.f32("next_observations")?;
+        let (_, terminals) = f.u8("terminals")?;
+        let (_, timeouts) = f.u8("timeouts")?;
+        let (_, lengths) = f.i64("episode_lengths")?;
+        let (_, modes) = f.i64("episode_modes")?;
+        let (_, seeds) = f.u64("episode_seeds")?;
+        let t = rewards.len();
+        if s_obs != [t, o]
+            || s_next != [t, o]
+            || s_act != [t, a]
+            || terminals.len() != t
+            || timeouts.len() != t
+        {
+            return Err(bad(format!(
+                "tensor shapes do not agree with {t} transitions of obs {o} / action {a}"
+            )));
+        }
+        if lengths.len() != modes.len() || lengths.len() != seeds.len() {
+            return Err(bad("episode arrays differ in length".into()));
+        }
+        if lengths.iter().any(|&l| l <= 0) || lengths.iter().sum::<i64>() as usize != t {
+            return Err(bad(format!(
+                "episode lengths do not add up to {t} transitions"
+            )));
+        }
+        let mut episodes = Vec::with_capacity(lengths.len());
+        let mut start = 0usize;
+        for ((&len, &mode), &seed) in lengths.iter().zip(&modes).zip(&seeds) {
+            let (s, e) = (start, start + len as usize);
+            if terminals[s..e - 1]
+                .iter()
+                .chain(&timeouts[s..e - 1])
+                .any(|&f| f != 0)
+            {
+                return Err(bad(format!(
+                    "an episode boundary inside the episode at transition {s}"
+                )));
+            }
+            episodes.push(Episode {
+                observations: obs[s * o..e * o].to_vec(),
+                actions: actions[s * a..e * a].to_vec(),
+                rewards: rewards[s..e].to_vec(),
+                next_observations: next_obs[s * o..e * o].to_vec(),
+                terminated: terminals[e - 1] != 0,
+                truncated: timeouts[e - 1] != 0,
+                mode: usize::try_from(mode).map_err(|_| bad("negative mode".into()))?,
+                seed,
+            });
+            start = e;
+        }
+        let ds = Self { meta, episodes };
+        ds.validate(&p)?;
+        Ok(ds)
+    }
+
+    /// Reads a dataset and checks that it was made for `spec`'s environment.
+    pub fn read_for_env(path: &Path, spec: &EnvSpec) -> Result<Self, DatasetError> {
+        let ds = Self::read(path)?;
+        let found = format!(
+            "{} (obs {}, action {})",
+            ds.meta.env, ds.meta.obs_dim, ds.meta.act_dim
+        );
+        let expected = format!(
+            "{} (obs {}, action {})",
+            spec.name, spec.obs_dim, spec.act_dim
+        );
+        if found != expected {
+            return Err(DatasetError::Mismatch {
+                path: path.display().to_string(),
+                expected,
+                found,
+            });
+        }
+        Ok(ds)
+    }
+}

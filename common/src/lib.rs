@@ -1,0 +1,10 @@
+//! DPAIL core library: the environment suite, expert demonstrations, data formats and the
+//! pieces the learner and actor binaries stand on.
+
+pub mod dataset;
+pub mod demos;
+pub mod env;
+pub mod io;
+
+pub use dataset::{Dataset, DatasetError, DatasetMeta, Episode};
+pub use env::{Env, EnvError, EnvSpec, Info, SimState, Step, VecEnv};

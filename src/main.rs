@@ -1,0 +1,46 @@
+//! `dpail`: the one front-end command. Subcommands are thin: the work lives in `dpail-common`
+//! (and, for the service, in the learner and actor crates).
+
+mod bench;
+mod cmd_demos;
+mod cmd_env;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "dpail",
+    version,
+    about = "Diffusion policies by adversarial imitation learning (DPAIL)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Inspect and replay environments.
+    #[command(subcommand)]
+    Env(cmd_env::EnvCommand),
+    /// Make and inspect expert demonstrations.
+    #[command(subcommand)]
+    Demos(cmd_demos::DemosCommand),
+    /// Benchmarks that print JSON lines (same records as the PyTorch peer).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Env(c) => cmd_env::run(c),
+        Command::Demos(c) => cmd_demos::run(c),
+        Command::Bench(c) => bench::run(c),
+    }
+}
