@@ -9,16 +9,20 @@ use dpail_common::demos::{MazeDemoConfig, generate_maze_demos};
 pub enum DemosCommand {
     /// Generate expert demonstrations with D4RL's waypoint controller (mazes).
     Generate {
-        #[arg(long, default_value = "maze2d-medium-v1")]
-        env: String,
-        /// Episodes in all, balanced over the goals (paper: 15 medium, 30 large).
+        /// TOML file whose [demos] section gives the settings; flags override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// maze2d-medium-v1 (default) or maze2d-large-v1.
+        #[arg(long)]
+        env: Option<String>,
+        /// Episodes in all, balanced over the goals (default: paper's 15 medium, 30 large).
         #[arg(long)]
         episodes: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[arg(long)]
+        seed: Option<u64>,
         /// Gaussian action-noise std (D4RL --noisy: 0.5).
-        #[arg(long, default_value_t = 0.0)]
-        action_noise: f64,
+        #[arg(long)]
+        action_noise: Option<f64>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -29,20 +33,27 @@ pub enum DemosCommand {
 pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
     match cmd {
         DemosCommand::Generate {
+            config,
             env,
             episodes,
             seed,
             action_noise,
             out,
         } => {
-            let episodes = episodes.unwrap_or(if env == "maze2d-large-v1" { 30 } else { 15 });
-            let cfg = MazeDemoConfig {
-                env,
-                episodes,
-                seed,
-                action_noise,
-                ..MazeDemoConfig::default()
+            let mut cfg = match &config {
+                Some(path) => load_section::<MazeDemoConfig>(path, "demos")?,
+                None => MazeDemoConfig::default(),
             };
+            if let Some(env) = env {
+                if config.is_none() && episodes.is_none() && env == "maze2d-large-v1" {
+                    cfg.episodes = 30;
+                }
+                cfg.env = env;
+            }
+            cfg.episodes = episodes.unwrap_or(cfg.episodes);
+            cfg.seed = seed.unwrap_or(cfg.seed);
+            cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
+            let episodes = cfg.episodes;
             let bar = indicatif::ProgressBar::new(episodes as u64).with_style(
                 indicatif::ProgressStyle::with_template(
                     "{msg} [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})",
@@ -82,4 +93,22 @@ fn summary(ds: &Dataset, path: &std::path::Path) -> serde_json::Value {
         "episode_lengths": lengths,
         "params": ds.meta.params,
     })
+}
+
+/// One component's section of a TOML config file.
+pub fn load_section<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    section: &str,
+) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut table: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: not valid TOML", path.display()))?;
+    let value = table
+        .remove(section)
+        .ok_or_else(|| anyhow::anyhow!("{}: no [{section}] section", path.display()))?;
+    value
+        .try_into()
+        .with_context(|| format!("{}: bad [{section}] section", path.display()))
 }

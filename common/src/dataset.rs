@@ -16,17 +16,24 @@
 //! | `episode_modes` | i64 | (E,) | goal (mazes) or mode (locomotion) index per episode |
 //! | `episode_seeds` | u64 | (E,) | reset seed of each episode |
 //!
-//! String metadata: `format` = `dpail-dataset`, `format_version`, `env`, `obs_dim`, `act_dim`,
-//! `seed`, `generator`, `dpail_version`, `params` (JSON of the generator's settings) and
-//! `checksum` (CRC-32 over the tensors, checked on every read).
+//! The safetensors metadata holds one key, `dpail`, whose value is a JSON object (sorted keys,
+//! so equal content gives equal bytes): `format` = `dpail-dataset`, `format_version`, `env`,
+//! `obs_dim`, `act_dim`, `seed`, `generator`, `dpail_version`, `params` (the generator's
+//! settings) and `checksum` (CRC-32 over the tensors, checked on every read). In Python:
+//!
+//! ```python
+//! from safetensors import safe_open
+//! with safe_open("demos.safetensors", "numpy") as f:
+//!     header = json.loads(f.metadata()["dpail"])
+//!     obs = f.get_tensor("observations")
+//! ```
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use crate::env::EnvSpec;
-use crate::io::{TensorData, TensorFile, TensorFileError, write_tensor_file};
+use crate::io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
 
 pub const DATASET_FORMAT: &str = "dpail-dataset";
 pub const DATASET_VERSION: u32 = 1;
@@ -155,19 +162,19 @@ impl Dataset {
             self.meta.act_dim,
         );
         let m = &self.meta;
-        let metadata: HashMap<String, String> = [
-            ("format", DATASET_FORMAT.to_string()),
-            ("format_version", DATASET_VERSION.to_string()),
-            ("env", m.env.clone()),
-            ("obs_dim", o.to_string()),
-            ("act_dim", a.to_string()),
-            ("seed", m.seed.to_string()),
-            ("generator", m.generator.clone()),
-            ("dpail_version", m.dpail_version.clone()),
-            ("params", m.params.to_string()),
+        let metadata: Metadata = [
+            ("format", DATASET_FORMAT.into()),
+            ("format_version", DATASET_VERSION.into()),
+            ("env", m.env.clone().into()),
+            ("obs_dim", o.into()),
+            ("act_dim", a.into()),
+            ("seed", m.seed.into()),
+            ("generator", m.generator.clone().into()),
+            ("dpail_version", m.dpail_version.clone().into()),
+            ("params", m.params.clone()),
         ]
         .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
+        .map(|(k, v): (&str, serde_json::Value)| (k.to_string(), v))
         .collect();
         write_tensor_file(
             path,
@@ -194,38 +201,26 @@ impl Dataset {
             path: p.clone(),
             reason,
         };
-        if f.meta("format")? != DATASET_FORMAT {
+        if f.meta_str("format")? != DATASET_FORMAT {
             return Err(bad(format!(
                 "not a dpail dataset (format '{}')",
-                f.meta("format")?
+                f.meta_str("format")?
             )));
         }
-        let version: u32 = f
-            .meta("format_version")?
-            .parse()
-            .map_err(|_| bad("bad format_version".into()))?;
-        if version != DATASET_VERSION {
+        let version = f.meta_u64("format_version")?;
+        if version != u64::from(DATASET_VERSION) {
             return Err(bad(format!(
                 "dataset format version {version}, this build reads version {DATASET_VERSION}"
             )));
         }
-        let num = |k: &str| -> Result<usize, DatasetError> {
-            f.meta(k)?
-                .parse()
-                .map_err(|_| bad(format!("metadata '{k}' is not a number")))
-        };
         let meta = DatasetMeta {
-            env: f.meta("env")?.to_string(),
-            obs_dim: num("obs_dim")?,
-            act_dim: num("act_dim")?,
-            seed: f
-                .meta("seed")?
-                .parse()
-                .map_err(|_| bad("bad seed".into()))?,
-            generator: f.meta("generator")?.to_string(),
-            dpail_version: f.meta("dpail_version")?.to_string(),
-            params: serde_json::from_str(f.meta("params")?)
-                .map_err(|e| bad(format!("params: {e}")))?,
+            env: f.meta_str("env")?.to_string(),
+            obs_dim: f.meta_u64("obs_dim")? as usize,
+            act_dim: f.meta_u64("act_dim")? as usize,
+            seed: f.meta_u64("seed")?,
+            generator: f.meta_str("generator")?.to_string(),
+            dpail_version: f.meta_str("dpail_version")?.to_string(),
+            params: f.meta("params")?.clone(),
         };
         let (o, a) = (meta.obs_dim, meta.act_dim);
         let (s_obs, obs) = f.f32("observations")?;

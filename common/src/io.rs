@@ -90,11 +90,17 @@ pub enum TensorFileError {
     },
 }
 
-/// Writes tensors plus string metadata as one safetensors file, atomically. The metadata gains
-/// a `checksum` entry.
+/// The safetensors metadata key under which the project keeps its own header: one JSON object
+/// (sorted keys) so that the same content always gives the same bytes.
+pub const METADATA_KEY: &str = "dpail";
+
+pub type Metadata = serde_json::Map<String, serde_json::Value>;
+
+/// Writes tensors plus a JSON header as one safetensors file, atomically. The header gains a
+/// `checksum` entry.
 pub fn write_tensor_file(
     path: &Path,
-    mut metadata: std::collections::HashMap<String, String>,
+    mut metadata: Metadata,
     tensors: &[(&str, Vec<usize>, TensorData<'_>)],
 ) -> Result<(), TensorFileError> {
     use safetensors::tensor::{Dtype, TensorView};
@@ -122,7 +128,7 @@ pub fn write_tensor_file(
         .collect();
     let mut sorted: Vec<_> = raw.iter().map(|(n, _, _, b)| (*n, b.as_slice())).collect();
     sorted.sort_by_key(|(n, _)| *n);
-    metadata.insert("checksum".into(), tensors_crc(sorted.into_iter()));
+    metadata.insert("checksum".into(), tensors_crc(sorted.into_iter()).into());
     let views = raw
         .iter()
         .map(|(name, shape, dtype, bytes)| {
@@ -131,7 +137,11 @@ pub fn write_tensor_file(
                 .map_err(|e| err(format!("tensor {name}: {e}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| err(e.to_string()))?;
+    let header = std::collections::HashMap::from([(
+        METADATA_KEY.to_string(),
+        serde_json::Value::Object(metadata).to_string(),
+    )]);
+    let bytes = safetensors::serialize(views, Some(header)).map_err(|e| err(e.to_string()))?;
     atomic_write(path, &bytes).map_err(|source| TensorFileError::Io {
         path: path.display().to_string(),
         source,
@@ -141,7 +151,7 @@ pub fn write_tensor_file(
 /// A tensor file read back and checked against its checksum.
 pub struct TensorFile {
     pub path: String,
-    pub metadata: std::collections::HashMap<String, String>,
+    pub metadata: Metadata,
     bytes: Vec<u8>,
 }
 
@@ -164,16 +174,24 @@ impl TensorFile {
                 reason: e.to_string(),
             }
         })?;
-        let metadata = meta.metadata().clone().unwrap_or_default();
+        let metadata: Metadata = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(METADATA_KEY))
+            .and_then(|j| serde_json::from_str(j).ok())
+            .ok_or_else(|| TensorFileError::Malformed {
+                path: p.clone(),
+                reason: format!("no '{METADATA_KEY}' JSON header in the metadata"),
+            })?;
         let mut items: Vec<_> = st.iter().map(|(n, v)| (n, v.data())).collect();
         items.sort_by_key(|(n, _)| *n);
         let actual = tensors_crc(items.into_iter());
-        match metadata.get("checksum") {
-            Some(stored) if *stored == actual => {}
+        match metadata.get("checksum").and_then(|c| c.as_str()) {
+            Some(stored) if stored == actual => {}
             Some(stored) => {
                 return Err(TensorFileError::Checksum {
                     path: p,
-                    stored: stored.clone(),
+                    stored: stored.to_string(),
                     actual,
                 });
             }
@@ -239,10 +257,19 @@ impl TensorFile {
     pub fn u8(&self, name: &str) -> Result<(Vec<usize>, Vec<u8>), TensorFileError> {
         self.typed(name, safetensors::tensor::Dtype::U8, |b: [u8; 1]| b[0])
     }
-    pub fn meta(&self, key: &str) -> Result<&str, TensorFileError> {
+    pub fn meta(&self, key: &str) -> Result<&serde_json::Value, TensorFileError> {
         self.metadata
             .get(key)
-            .map(String::as_str)
             .ok_or_else(|| self.malformed(format!("metadata has no '{key}'")))
+    }
+    pub fn meta_str(&self, key: &str) -> Result<&str, TensorFileError> {
+        self.meta(key)?
+            .as_str()
+            .ok_or_else(|| self.malformed(format!("metadata '{key}' is not a string")))
+    }
+    pub fn meta_u64(&self, key: &str) -> Result<u64, TensorFileError> {
+        self.meta(key)?
+            .as_u64()
+            .ok_or_else(|| self.malformed(format!("metadata '{key}' is not an unsigned integer")))
     }
 }

@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod demos;
 pub mod env;
 pub mod io;
+pub mod model;
 
 pub use dataset::{Dataset, DatasetError, DatasetMeta, Episode};
 pub use env::{Env, EnvError, EnvSpec, Info, SimState, Step, VecEnv};

@@ -9,7 +9,7 @@ pub mod maze;
 mod sim;
 mod vec;
 
-pub use locomotion::{Locomotion, LocomotionKind};
+pub use locomotion::{Locomotion, LocomotionKind, antgoal_goals};
 pub use maze::{Maze2d, MazeLayout};
 pub use sim::{RawSim, SimState};
 pub use vec::{VecEnv, VecStep};

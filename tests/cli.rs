@@ -1,0 +1,177 @@
+//! The `dpail` command as a user runs it: real processes, real files.
+
+use std::process::Command;
+
+fn dpail() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dpail"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("dpail runs");
+    assert!(
+        out.status.success(),
+        "dpail failed: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[derive(serde::Deserialize)]
+struct Reference {
+    env: String,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    actions: Vec<Vec<f64>>,
+    obs: Vec<Vec<f64>>,
+    reward: Vec<f64>,
+    terminated: Vec<bool>,
+}
+
+fn join(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{x:?}"))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+#[test]
+fn env_rollout_replays_gymnasiums_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let refs: Vec<Reference> =
+        serde_json::from_str(include_str!("fixtures/gym_reference.json")).unwrap();
+    for r in refs {
+        let actions = dir.path().join("actions.json");
+        std::fs::write(&actions, serde_json::to_string(&r.actions).unwrap()).unwrap();
+        let out = run_ok(dpail().args(["env", "rollout", "--env", &r.env]).args([
+            format!("--qpos={}", join(&r.qpos)),
+            format!("--qvel={}", join(&r.qvel)),
+            format!("--actions={}", actions.display()),
+        ]));
+        let got: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let steps = got["obs"].as_array().unwrap().len();
+        assert_eq!(
+            steps,
+            r.obs.len(),
+            "{}: stops where gym's episode ends",
+            r.env
+        );
+        for t in 0..steps {
+            let rew = got["reward"][t].as_f64().unwrap();
+            assert!(
+                (rew - r.reward[t]).abs() < 1e-6 * (1.0 + rew.abs()),
+                "{} t={t}",
+                r.env
+            );
+            assert_eq!(got["terminated"][t].as_bool().unwrap(), r.terminated[t]);
+            assert!(!got["truncated"][t].as_bool().unwrap());
+            for (k, y) in r.obs[t].iter().enumerate() {
+                let x = got["obs"][t][k].as_f64().unwrap();
+                assert!(
+                    (x - y).abs() < 1e-6 * (1.0 + y.abs()),
+                    "{} t={t} obs[{k}] {x} vs {y}",
+                    r.env
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn env_rollout_from_a_seed_is_deterministic_and_checks_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let actions = dir.path().join("a.json");
+    std::fs::write(&actions, "[[0.1, 0.2], [0.3, -1.0], [1.0, 1.0]]").unwrap();
+    let a = dir.path().display().to_string() + "/a.json";
+    let once = run_ok(dpail().args([
+        "env",
+        "rollout",
+        "--env",
+        "maze2d-medium-v1",
+        "--seed",
+        "4",
+        "--actions",
+        &a,
+    ]));
+    let again = run_ok(dpail().args([
+        "env",
+        "rollout",
+        "--env",
+        "maze2d-medium-v1",
+        "--seed",
+        "4",
+        "--actions",
+        &a,
+    ]));
+    assert_eq!(once, again);
+    let v: serde_json::Value = serde_json::from_str(&once).unwrap();
+    assert_eq!(v["obs"].as_array().unwrap().len(), 3);
+
+    // An action of the wrong size is an error that says what was wrong.
+    let out = dpail()
+        .args(["env", "rollout", "--env", "ant-v3", "--actions", &a])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected 8 values, got 2"));
+}
+
+#[test]
+fn demos_generate_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("medium.safetensors");
+    let f = file.display().to_string();
+    let out = run_ok(dpail().args([
+        "demos",
+        "generate",
+        "--env",
+        "maze2d-medium-v1",
+        "--episodes",
+        "15",
+        "--seed",
+        "9",
+        "--out",
+        &f,
+    ]));
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["episodes"], 15);
+    assert_eq!(
+        s["episodes_per_mode"],
+        serde_json::json!({"0": 5, "1": 5, "2": 5})
+    );
+    let info: serde_json::Value =
+        serde_json::from_str(&run_ok(dpail().args(["demos", "info", &f]))).unwrap();
+    assert_eq!(info["seed"], 9);
+    assert_eq!(info["transitions"], s["transitions"]);
+
+    // The same seed gives the same file, byte for byte.
+    let file2 = dir.path().join("again.safetensors");
+    run_ok(
+        dpail()
+            .args([
+                "demos",
+                "generate",
+                "--episodes",
+                "15",
+                "--seed",
+                "9",
+                "--out",
+            ])
+            .arg(&file2),
+    );
+    let same = std::fs::read(&file).unwrap() == std::fs::read(&file2).unwrap();
+    assert!(same, "two runs with seed 9 wrote different files");
+
+    // A corrupt file is refused with a clear message.
+    let mut bytes = std::fs::read(&file).unwrap();
+    let n = bytes.len();
+    bytes[n - 1] ^= 0xff;
+    std::fs::write(&file2, &bytes).unwrap();
+    let out = dpail()
+        .args(["demos", "info"])
+        .arg(&file2)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("corrupt"));
+}
