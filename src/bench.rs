@@ -19,11 +19,47 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         runs: usize,
     },
+    /// The diffusion policy: forward latency, full N-step sampling (actions/s) and DPAIL update
+    /// steps/s for the Maze2d and HalfCheetah shapes.
+    Model {
+        /// burn backend: flex (default CPU), ndarray or wgpu where built in.
+        #[arg(long, default_value = "flex")]
+        backend: String,
+        /// Timed runs per figure (median reported); each run lasts at least 0.4 s.
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// Which shapes: maze2d, halfcheetah.
+        #[arg(long, value_delimiter = ',', default_value = "maze2d,halfcheetah")]
+        envs: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "1,64")]
+        sample_batches: Vec<usize>,
+        #[arg(long, value_delimiter = ',', default_value = "256,512")]
+        train_batches: Vec<usize>,
+        /// Model configurations: `peer` (dim 32, dim_mults 1,4,8, no attention) and/or
+        /// `default` (the project's default policy config).
+        #[arg(long, value_delimiter = ',', default_value = "peer")]
+        models: Vec<String>,
+    },
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Env { seconds, runs } => bench_env(seconds, runs),
+        BenchCommand::Model {
+            backend,
+            runs,
+            envs,
+            sample_batches,
+            train_batches,
+            models,
+        } => bench_model(
+            &backend,
+            runs,
+            &envs,
+            &sample_batches,
+            &train_batches,
+            &models,
+        ),
     }
 }
 
@@ -136,4 +172,140 @@ fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {
 
 fn raw_sim(name: &str) -> anyhow::Result<RawSim> {
     Ok(env::raw_sim_of(name)?)
+}
+
+/// Median seconds per call of `f` over `runs` timed runs, each repeating `f` for ≥ `min_s`.
+fn timed(runs: usize, min_s: f64, mut f: impl FnMut()) -> (f64, serde_json::Value) {
+    let t0 = Instant::now();
+    f();
+    let one = t0.elapsed().as_secs_f64();
+    let inner = ((min_s / one.max(1e-6)).ceil() as usize).max(1);
+    let mut per: Vec<f64> = (0..runs.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..inner {
+                f();
+            }
+            t.elapsed().as_secs_f64() / inner as f64
+        })
+        .collect();
+    per.sort_by(f64::total_cmp);
+    let stats =
+        serde_json::json!({"runs": runs, "inner": inner, "min": per[0], "max": per[per.len() - 1]});
+    (per[per.len() / 2], stats)
+}
+
+fn bench_model(
+    backend: &str,
+    runs: usize,
+    envs: &[String],
+    sample_batches: &[usize],
+    train_batches: &[usize],
+    models: &[String],
+) -> anyhow::Result<()> {
+    use dpail_common::model::objective::Windows;
+    use dpail_common::model::{
+        DiffusionPolicy, DpailConfig, ModelConfig, Normalizer, Trainer, backend as be,
+    };
+    let device = be::device(backend)?;
+    device.seed(0);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    for model in models {
+        for env in envs {
+            let (obs, act, horizon) = match env.as_str() {
+                "maze2d" => (4, 2, 16),
+                "halfcheetah" => (18, 6, 4),
+                other => anyhow::bail!("unknown bench shape '{other}' (maze2d, halfcheetah)"),
+            };
+            let base = ModelConfig {
+                obs_dim: obs,
+                act_dim: act,
+                horizon,
+                ..ModelConfig::default()
+            };
+            let cfg = match model.as_str() {
+                "peer" => ModelConfig {
+                    dim: 32,
+                    dim_mults: vec![1, 4, 8],
+                    attention: false,
+                    ..base
+                },
+                "default" => base,
+                other => anyhow::bail!("unknown model '{other}' (peer, default)"),
+            };
+            let d = cfg.transition_dim();
+            let policy = DiffusionPolicy::new(cfg.clone(), Normalizer::identity(d), &device);
+            let meta = serde_json::json!({
+                "impl": "dpail-rust", "backend": backend, "model": model, "threads": threads,
+                "transition_dim": d, "dim": cfg.dim, "dim_mults": cfg.dim_mults,
+                "attention": cfg.attention, "params": policy.num_params(),
+                "n_diffusion_steps": cfg.steps,
+            });
+            let emit_rec =
+                |bench: &str, batch: usize, value: f64, unit: &str, stats: serde_json::Value| {
+                    let mut rec = serde_json::json!({"bench": bench, "env": env, "batch": batch,
+                    "horizon": horizon, "value": value, "unit": unit});
+                    for extra in [&meta, &stats] {
+                        if let (Some(r), Some(e)) = (rec.as_object_mut(), extra.as_object()) {
+                            r.extend(e.clone());
+                        }
+                    }
+                    println!("{rec}");
+                };
+            let net = burn::module::Module::valid(&policy.net);
+            for b in [1usize, 64, 256] {
+                use burn::prelude::*;
+                let x = Tensor::<3>::zeros([b, horizon, d], &device);
+                let t = Tensor::<1>::full([b], 7.0, &device);
+                let (sec, st) = timed(runs, 0.25, || {
+                    let _ = net.forward(x.clone(), t.clone()).into_data();
+                });
+                emit_rec("forward", b, sec * 1e3, "ms/forward", st);
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            for &b in sample_batches {
+                let states = vec![0.1f32; b * obs];
+                let (sec, st) = timed(runs, 0.4, || {
+                    policy.sample_actions(&states, 1.0, &mut rng);
+                });
+                emit_rec("sample_loop", b, sec, "s/loop", st.clone());
+                emit_rec(
+                    "sample_actions",
+                    b,
+                    (b * horizon) as f64 / sec,
+                    "actions/s",
+                    st,
+                );
+            }
+            for &b in train_batches {
+                // As the peer: no gradient clipping, one noise for θ and θ_old.
+                let dcfg = DpailConfig {
+                    grad_clip: 0.0,
+                    ..DpailConfig::default()
+                };
+                let mut trainer = Trainer::new(&policy, dcfg, &device);
+                let half = b / 2;
+                let data: Vec<f32> = (0..b * horizon * d)
+                    .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+                    .collect();
+                let (ex, gen_) = data.split_at(half * horizon * d);
+                let (sec, st) = timed(runs, 0.4, || {
+                    trainer.dpail_step(
+                        Windows {
+                            data: ex,
+                            count: half,
+                        },
+                        Windows {
+                            data: gen_,
+                            count: b - half,
+                        },
+                    );
+                });
+                emit_rec("dpail_update", b, 1.0 / sec, "updates/s", st);
+            }
+        }
+    }
+    Ok(())
 }

@@ -108,22 +108,22 @@ fn success_and_time_limit() {
     );
 }
 
-fn reach_rate(layout: MazeLayout) -> (usize, Vec<usize>) {
+/// Out of 100 seeds, how often the controller reaches each goal from the start.
+fn reach_rate(layout: MazeLayout) -> Vec<usize> {
     let n_goals = layout.goals.len();
     let mut env = Maze2d::new(layout).unwrap();
-    let mut reached = vec![0; n_goals];
-    for goal in 0..n_goals {
-        for seed in 0..100 {
-            let (_, ok) = controller_episode(&mut env, goal, seed, 0.0).unwrap();
-            reached[goal] += usize::from(ok);
-        }
-    }
-    (n_goals, reached)
+    (0..n_goals)
+        .map(|goal| {
+            (0..100)
+                .filter(|&seed| controller_episode(&mut env, goal, seed, 0.0).unwrap().1)
+                .count()
+        })
+        .collect()
 }
 
 #[test]
 fn controller_reaches_every_goal_medium() {
-    let (_, reached) = reach_rate(MazeLayout::medium());
+    let reached = reach_rate(MazeLayout::medium());
     assert!(
         reached.iter().all(|&r| r >= 99),
         "reached per goal out of 100: {reached:?}"
@@ -132,7 +132,7 @@ fn controller_reaches_every_goal_medium() {
 
 #[test]
 fn controller_reaches_every_goal_large() {
-    let (_, reached) = reach_rate(MazeLayout::large());
+    let reached = reach_rate(MazeLayout::large());
     assert!(
         reached.iter().all(|&r| r >= 99),
         "reached per goal out of 100: {reached:?}"

@@ -25,7 +25,9 @@ pub fn available() -> Vec<&'static str> {
 pub fn device(name: &str) -> Result<Device, BackendError> {
     match name {
         "flex" | "cpu" => Ok(Device::flex()),
+        // Deprecated upstream; built only to be measured against flex.
         #[cfg(feature = "ndarray")]
+        #[allow(deprecated)]
         "ndarray" => Ok(Device::ndarray()),
         #[cfg(feature = "wgpu")]
         "wgpu" => Ok(Device::wgpu(Default::default())),

@@ -80,27 +80,27 @@ impl ModelConfig {
             return e("dim_mults is empty".into());
         }
         let need = 1usize << (self.dim_mults.len() - 1);
-        if self.horizon == 0 || self.horizon % need != 0 {
+        if self.horizon == 0 || !self.horizon.is_multiple_of(need) {
             return e(format!(
                 "horizon {} must be a positive multiple of {need} for {} U-Net levels",
                 self.horizon,
                 self.dim_mults.len()
             ));
         }
-        if self.dim < 4 || self.dim % 2 != 0 {
+        if self.dim < 4 || !self.dim.is_multiple_of(2) {
             return e(format!("dim {} must be even and at least 4", self.dim));
         }
         if let Some(m) = self
             .dim_mults
             .iter()
-            .find(|&&m| m == 0 || (self.dim * m) % self.groups != 0)
+            .find(|&&m| m == 0 || !(self.dim * m).is_multiple_of(self.groups))
         {
             return e(format!(
                 "dim × {m} is not divisible into {} groups",
                 self.groups
             ));
         }
-        if self.kernel % 2 == 0 {
+        if self.kernel.is_multiple_of(2) {
             return e(format!("kernel {} must be odd", self.kernel));
         }
         if self.steps == 0 {

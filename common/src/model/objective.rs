@@ -168,10 +168,10 @@ impl Trainer {
         );
         let eps = normal_vec(rng, b * h * d, 1.0);
         let mut xt = vec![0f32; b * h * d];
-        for w in 0..b {
+        for (w, &step) in steps.iter().enumerate().take(b) {
             let (a, s) = (
-                self.schedule.sqrt_acp[steps[w]] as f32,
-                self.schedule.sqrt_1m_acp[steps[w]] as f32,
+                self.schedule.sqrt_acp[step] as f32,
+                self.schedule.sqrt_1m_acp[step] as f32,
             );
             let r = w * h * d..(w + 1) * h * d;
             for k in r.clone() {
