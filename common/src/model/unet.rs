@@ -1,29 +1,164 @@
 //! Diffuser's temporal U-Net ε_θ(τ^i, i) over a window of H transitions [state, action]
 //! (Janner et al. 2022, diffuser/models/temporal.py; reference.md C.1).
 
-use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
-use burn::nn::{
-    GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d,
-};
+use burn::module::{Initializer, Param};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{mish, softmax};
+use burn::tensor::activation::softmax;
 
 use super::ModelConfig;
 
-/// Conv1d (same padding) → GroupNorm → Mish.
+/// Mish, x·tanh(softplus(x)), in the closed form x·n/(n+2) with n = eˣ(eˣ+2): exact, and
+/// 10× faster on flex than burn's tanh-of-softplus (whose tanh is scalar there). Inputs above
+/// 20 give n/(n+2) = 1 in f32, so clamping there only avoids eˣ overflowing.
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let e = x.clone().clamp_max(20.0).exp();
+    let n = e.clone() * (e + 2.0);
+    x * n.clone() / (n + 2.0)
+}
+
+fn kaiming<const D: usize>(shape: [usize; D], fan_in: usize, device: &Device) -> Param<Tensor<D>> {
+    // PyTorch's default for convolutions and linear layers: U(±1/√fan_in).
+    Initializer::KaimingUniform {
+        gain: 1.0 / 3f64.sqrt(),
+        fan_out_only: false,
+    }
+    .init_with(shape, Some(fan_in), None, device)
+}
+
+/// A 1-D convolution over the horizon on channels-last data (B, H, C), as one matrix product:
+/// the K shifted copies of the padded input side by side (B·H', K·C) times a (K·C, O) weight.
+/// This is the same operator as Conv1d (same padding, or stride 2 with padding 1), laid out so
+/// that the whole U-Net needs no transposes and every FLOP lands in one large GEMM, several
+/// times faster on flex than its direct convolution (forward and backward).
+#[derive(Module, Debug)]
+pub struct TemporalConv {
+    weight: Param<Tensor<2>>,
+    bias: Param<Tensor<1>>,
+    kernel: usize,
+    stride: usize,
+}
+
+impl TemporalConv {
+    fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+        let fan_in = c_in * kernel;
+        Self {
+            weight: kaiming([kernel * c_in, c_out], fan_in, device),
+            bias: kaiming([c_out], fan_in, device),
+            kernel,
+            stride,
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, h, c] = x.dims();
+        let k = self.kernel;
+        let (cols, h_out) = if k == 1 {
+            (x, h)
+        } else {
+            let pad = k / 2;
+            let xp = x.pad((0, 0, pad, pad), 0.0);
+            if self.stride == 1 {
+                let shifted = (0..k).map(|j| xp.clone().narrow(1, j, h)).collect();
+                (Tensor::cat(shifted, 2), h)
+            } else {
+                // Stride 2: every other position of each shifted copy.
+                let ho = h / 2;
+                let shifted = (0..k)
+                    .map(|j| {
+                        xp.clone()
+                            .narrow(1, j, h)
+                            .reshape([b, ho, 2, c])
+                            .narrow(2, 0, 1)
+                            .reshape([b, ho, c])
+                    })
+                    .collect();
+                (Tensor::cat(shifted, 2), ho)
+            }
+        };
+        let o = self.bias.dims()[0];
+        let y = cols.reshape([b * h_out, k * c]).matmul(self.weight.val())
+            + self.bias.val().unsqueeze_dim::<2>(0);
+        y.reshape([b, h_out, o])
+    }
+}
+
+/// ConvTranspose1d(kernel 4, stride 2, padding 1) on channels-last data, doubling H: even
+/// outputs are x[j]·W₁ + x[j−1]·W₃, odd ones x[j+1]·W₀ + x[j]·W₂, each one matrix product.
+#[derive(Module, Debug)]
+pub struct Upsample {
+    w_even: Param<Tensor<2>>,
+    w_odd: Param<Tensor<2>>,
+    bias: Param<Tensor<1>>,
+}
+
+impl Upsample {
+    fn new(c: usize, device: &Device) -> Self {
+        let fan_in = c * 4;
+        Self {
+            w_even: kaiming([2 * c, c], fan_in, device),
+            w_odd: kaiming([2 * c, c], fan_in, device),
+            bias: kaiming([c], fan_in, device),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, h, c] = x.dims();
+        let xp = x.pad((0, 0, 1, 1), 0.0);
+        let at = |j: usize| xp.clone().narrow(1, j, h);
+        let mm = |parts: Vec<Tensor<3>>, w: &Param<Tensor<2>>| {
+            Tensor::cat(parts, 2)
+                .reshape([b * h, 2 * c])
+                .matmul(w.val())
+                .reshape([b, h, 1, c])
+        };
+        let even = mm(vec![at(1), at(0)], &self.w_even);
+        let odd = mm(vec![at(2), at(1)], &self.w_odd);
+        Tensor::cat(vec![even, odd], 2).reshape([b, 2 * h, c]) + self.bias.val().reshape([1, 1, c])
+    }
+}
+
+/// GroupNorm over channels-last data: statistics over the horizon and each group's channels.
+#[derive(Module, Debug)]
+pub struct GroupNormCl {
+    gamma: Param<Tensor<1>>,
+    beta: Param<Tensor<1>>,
+    groups: usize,
+}
+
+impl GroupNormCl {
+    fn new(groups: usize, c: usize, device: &Device) -> Self {
+        Self {
+            gamma: Initializer::Ones.init([c], device),
+            beta: Initializer::Zeros.init([c], device),
+            groups,
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, h, c] = x.dims();
+        let g = self.groups;
+        let xg = x.reshape([b, h, g, c / g]);
+        let mean = xg.clone().mean_dim(3).mean_dim(1);
+        let centred = xg - mean;
+        let var = centred.clone().square().mean_dim(3).mean_dim(1);
+        let xn = (centred / (var + 1e-5).sqrt()).reshape([b, h, c]);
+        xn * self.gamma.val().reshape([1, 1, c]) + self.beta.val().reshape([1, 1, c])
+    }
+}
+
+/// Conv (same padding) → GroupNorm → Mish.
 #[derive(Module, Debug)]
 pub struct Conv1dBlock {
-    conv: Conv1d,
-    norm: GroupNorm,
+    conv: TemporalConv,
+    norm: GroupNormCl,
 }
 
 impl Conv1dBlock {
     fn new(c_in: usize, c_out: usize, kernel: usize, groups: usize, device: &Device) -> Self {
         Self {
-            conv: Conv1dConfig::new(c_in, c_out, kernel)
-                .with_padding(PaddingConfig1d::Explicit(kernel / 2, kernel / 2))
-                .init(device),
-            norm: GroupNormConfig::new(groups, c_out).init(device),
+            conv: TemporalConv::new(c_in, c_out, kernel, 1, device),
+            norm: GroupNormCl::new(groups, c_out, device),
         }
     }
 
@@ -38,7 +173,7 @@ pub struct ResidualTemporalBlock {
     block1: Conv1dBlock,
     block2: Conv1dBlock,
     time: Linear,
-    residual: Option<Conv1d>,
+    residual: Option<TemporalConv>,
 }
 
 impl ResidualTemporalBlock {
@@ -47,12 +182,13 @@ impl ResidualTemporalBlock {
             block1: Conv1dBlock::new(c_in, c_out, cfg.kernel, cfg.groups, device),
             block2: Conv1dBlock::new(c_out, c_out, cfg.kernel, cfg.groups, device),
             time: LinearConfig::new(cfg.dim, c_out).init(device),
-            residual: (c_in != c_out).then(|| Conv1dConfig::new(c_in, c_out, 1).init(device)),
+            residual: (c_in != c_out).then(|| TemporalConv::new(c_in, c_out, 1, 1, device)),
         }
     }
 
+    /// x: (B, H, C), t: (B, dim).
     fn forward(&self, x: Tensor<3>, t: Tensor<2>) -> Tensor<3> {
-        let h = self.block1.forward(x.clone()) + self.time.forward(mish(t)).unsqueeze_dim::<3>(2);
+        let h = self.block1.forward(x.clone()) + self.time.forward(mish(t)).unsqueeze_dim::<3>(1);
         let h = self.block2.forward(h);
         match &self.residual {
             Some(r) => h + r.forward(x),
@@ -61,13 +197,13 @@ impl ResidualTemporalBlock {
     }
 }
 
-/// Diffuser's `Residual(PreNorm(LinearAttention))` over the horizon: softmax over keys along
-/// time, softmax over the head dimension for queries, linear in H.
+/// Diffuser's `Residual(PreNorm(LinearAttention))` over the horizon (helpers.py): keys
+/// softmaxed along time, queries scaled by dim_head^−½, linear in H.
 #[derive(Module, Debug)]
 pub struct LinearAttention {
     norm: LayerNorm,
-    to_qkv: Conv1d,
-    to_out: Conv1d,
+    to_qkv: Param<Tensor<2>>,
+    to_out: TemporalConv,
     heads: usize,
     dim_head: usize,
 }
@@ -78,33 +214,38 @@ impl LinearAttention {
         let hidden = heads * dim_head;
         Self {
             norm: LayerNormConfig::new(dim).init(device),
-            to_qkv: Conv1dConfig::new(dim, hidden * 3, 1)
-                .with_bias(false)
-                .init(device),
-            to_out: Conv1dConfig::new(hidden, dim, 1).init(device),
+            to_qkv: kaiming([dim, hidden * 3], dim, device),
+            to_out: TemporalConv::new(hidden, dim, 1, 1, device),
             heads,
             dim_head,
         }
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, c, h] = x.dims();
-        // LayerNorm over channels: move channels last and back.
-        let xn = self.norm.forward(x.clone().swap_dims(1, 2)).swap_dims(1, 2);
-        let qkv = self.to_qkv.forward(xn);
+        let [b, h, c] = x.dims();
         let hidden = self.heads * self.dim_head;
+        let qkv = self
+            .norm
+            .forward(x.clone())
+            .reshape([b * h, c])
+            .matmul(self.to_qkv.val());
+        // (B·H, 3·hidden) → (B, heads, dim_head, H) for each of q, k, v.
         let split = |k: usize| {
             qkv.clone()
                 .narrow(1, k * hidden, hidden)
-                .reshape([b, self.heads, self.dim_head, h])
+                .reshape([b, h, self.heads, self.dim_head])
+                .permute([0, 2, 3, 1])
         };
-        let q = softmax(split(0), 2) * (self.dim_head as f64).powf(-0.5);
+        let q = split(0) * (self.dim_head as f64).powf(-0.5);
         let k = softmax(split(1), 3);
         let v = split(2);
         // context[d, e] = Σ_t k[d, t] v[e, t]; out[e, t] = Σ_d context[d, e] q[d, t]
         let context = k.matmul(v.swap_dims(2, 3));
-        let out = context.swap_dims(2, 3).matmul(q).reshape([b, hidden, h]);
-        let _ = c;
+        let out = context
+            .swap_dims(2, 3)
+            .matmul(q)
+            .permute([0, 3, 1, 2])
+            .reshape([b, h, hidden]);
         self.to_out.forward(out) + x
     }
 }
@@ -114,7 +255,7 @@ pub struct DownLevel {
     res1: ResidualTemporalBlock,
     res2: ResidualTemporalBlock,
     attn: Option<LinearAttention>,
-    down: Option<Conv1d>,
+    down: Option<TemporalConv>,
 }
 
 #[derive(Module, Debug)]
@@ -122,7 +263,7 @@ pub struct UpLevel {
     res1: ResidualTemporalBlock,
     res2: ResidualTemporalBlock,
     attn: Option<LinearAttention>,
-    up: ConvTranspose1d,
+    up: Upsample,
 }
 
 #[derive(Module, Debug)]
@@ -135,7 +276,7 @@ pub struct TemporalUnet {
     mid2: ResidualTemporalBlock,
     ups: Vec<UpLevel>,
     final_block: Conv1dBlock,
-    final_conv: Conv1d,
+    final_conv: TemporalConv,
     dim: usize,
 }
 
@@ -154,12 +295,7 @@ impl TemporalUnet {
                 res1: ResidualTemporalBlock::new(ci, co, cfg, device),
                 res2: ResidualTemporalBlock::new(co, co, cfg, device),
                 attn: attn(co),
-                down: (i + 1 < n).then(|| {
-                    Conv1dConfig::new(co, co, 3)
-                        .with_stride(2)
-                        .with_padding(PaddingConfig1d::Explicit(1, 1))
-                        .init(device)
-                }),
+                down: (i + 1 < n).then(|| TemporalConv::new(co, co, 3, 2, device)),
             })
             .collect();
         let mid = *chans.last().expect("at least one level");
@@ -170,10 +306,7 @@ impl TemporalUnet {
                 res1: ResidualTemporalBlock::new(2 * co, ci, cfg, device),
                 res2: ResidualTemporalBlock::new(ci, ci, cfg, device),
                 attn: attn(ci),
-                up: ConvTranspose1dConfig::new([ci, ci], 4)
-                    .with_stride(2)
-                    .with_padding(1)
-                    .init(device),
+                up: Upsample::new(ci, device),
             })
             .collect();
         Self {
@@ -185,7 +318,7 @@ impl TemporalUnet {
             mid2: ResidualTemporalBlock::new(mid, mid, cfg, device),
             ups,
             final_block: Conv1dBlock::new(cfg.dim, cfg.dim, cfg.kernel, cfg.groups, device),
-            final_conv: Conv1dConfig::new(cfg.dim, transition, 1).init(device),
+            final_conv: TemporalConv::new(cfg.dim, transition, 1, 1, device),
             dim: cfg.dim,
         }
     }
@@ -210,7 +343,8 @@ impl TemporalUnet {
         let temb = self
             .time2
             .forward(mish(self.time1.forward(self.step_embedding(t))));
-        let mut x = x.swap_dims(1, 2);
+        // Channels-last throughout: (B, H, D) is already (batch, time, channels).
+        let mut x = x;
         let mut skips = Vec::with_capacity(self.downs.len());
         for level in &self.downs {
             x = level
@@ -231,7 +365,7 @@ impl TemporalUnet {
         x = self.mid2.forward(x, temb.clone());
         for level in &self.ups {
             let skip = skips.pop().expect("one skip per level");
-            x = Tensor::cat(vec![x, skip], 1);
+            x = Tensor::cat(vec![x, skip], 2);
             x = level
                 .res2
                 .forward(level.res1.forward(x, temb.clone()), temb.clone());
@@ -240,8 +374,110 @@ impl TemporalUnet {
             }
             x = level.up.forward(x);
         }
-        self.final_conv
-            .forward(self.final_block.forward(x))
-            .swap_dims(1, 2)
+        self.final_conv.forward(self.final_block.forward(x))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
+    use burn::nn::{GroupNormConfig, PaddingConfig1d};
+
+    fn close(a: Tensor<3>, b: Tensor<3>, what: &str) {
+        assert_eq!(a.dims(), b.dims(), "{what}: shapes");
+        let a: Vec<f32> = a.into_data().try_to_vec().unwrap();
+        let b: Vec<f32> = b.into_data().try_to_vec().unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "{what}: differs from burn's module by {worst}"
+        );
+    }
+
+    fn input(b: usize, c: usize, h: usize, device: &Device) -> Tensor<3> {
+        let v: Vec<f32> = (0..b * c * h)
+            .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+            .collect();
+        Tensor::from_data(TensorData::new(v, [b, c, h]), device)
+    }
+
+    /// Our channels-last layers against burn's Conv1d, ConvTranspose1d and GroupNorm (which
+    /// take (B, C, H)) with the same weights rearranged.
+    #[test]
+    fn channels_last_layers_equal_burns_modules() {
+        let d = Device::flex();
+        let (b, c, o, h) = (3, 8, 16, 8);
+        let x = input(b, c, h, &d); // (B, C, H)
+        let xl = x.clone().swap_dims(1, 2);
+        for (k, stride) in [(5, 1), (3, 2), (1, 1)] {
+            let reference = Conv1dConfig::new(c, o, k)
+                .with_stride(stride)
+                .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
+                .init(&d);
+            // burn: weight [O, C, K]; ours: row j·C + c of a (K·C, O) matrix.
+            let w = reference
+                .weight
+                .val()
+                .permute([2, 1, 0])
+                .reshape([k * c, o]);
+            let ours = TemporalConv {
+                weight: Param::from_tensor(w),
+                bias: Param::from_tensor(reference.bias.as_ref().unwrap().val()),
+                kernel: k,
+                stride,
+            };
+            close(
+                ours.forward(xl.clone()),
+                reference.forward(x.clone()).swap_dims(1, 2),
+                &format!("conv k{k} s{stride}"),
+            );
+        }
+        let reference = ConvTranspose1dConfig::new([c, c], 4)
+            .with_stride(2)
+            .with_padding(1)
+            .init(&d);
+        // burn: weight [C_in, C_out, K].
+        let wt = reference.weight.val();
+        let tap = |k: usize| wt.clone().narrow(2, k, 1).reshape([c, c]);
+        let up = Upsample {
+            w_even: Param::from_tensor(Tensor::cat(vec![tap(1), tap(3)], 0)),
+            w_odd: Param::from_tensor(Tensor::cat(vec![tap(0), tap(2)], 0)),
+            bias: Param::from_tensor(reference.bias.as_ref().unwrap().val()),
+        };
+        close(
+            up.forward(xl.clone()),
+            reference.forward(x.clone()).swap_dims(1, 2),
+            "upsample",
+        );
+        let gn = GroupNormConfig::new(4, c).init(&d);
+        let ours = GroupNormCl::new(4, c, &d);
+        close(
+            ours.forward(xl),
+            gn.forward(x).swap_dims(1, 2),
+            "group norm",
+        );
+    }
+
+    #[test]
+    fn closed_form_mish_equals_burns() {
+        let device = Device::flex();
+        let xs: Vec<f32> = (-600..=600).map(|i| i as f32 * 0.05).collect();
+        let x = Tensor::<1>::from_data(TensorData::new(xs.clone(), [xs.len()]), &device);
+        let ours: Vec<f32> = mish(x.clone()).into_data().try_to_vec().unwrap();
+        let burns: Vec<f32> = burn::tensor::activation::mish(x)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        for ((a, b), x) in ours.iter().zip(&burns).zip(&xs) {
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                "mish({x}): {a} vs {b}"
+            );
+        }
     }
 }
