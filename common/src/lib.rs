@@ -6,6 +6,7 @@ pub mod demos;
 pub mod env;
 pub mod io;
 pub mod model;
+pub mod transport;
 
 pub use dataset::{Dataset, DatasetError, DatasetMeta, Episode};
 pub use env::{Env, EnvError, EnvSpec, Info, SimState, Step, VecEnv};

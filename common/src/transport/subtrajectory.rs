@@ -1,0 +1,242 @@
+use serde::{Deserialize, Serialize};
+
+/// Consecutive transitions an actor executed with one snapshot version, possibly spanning
+/// episode boundaries. `states[t]` is the state the action `actions[t]` was taken in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Subtrajectory {
+    pub actor_id: u32,
+    /// The snapshot version that produced the actions.
+    pub version: u64,
+    /// The seed of the actor's environments, for reproducing the run.
+    pub seed: u64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// T × obs_dim, row-major.
+    pub states: Vec<f32>,
+    /// T × act_dim, row-major.
+    pub actions: Vec<f32>,
+    /// Indices t (ascending, 0 < t < T) where a new episode starts: transitions t−1 and t
+    /// belong to different episodes.
+    pub episode_starts: Vec<u32>,
+}
+
+/// Why a subtrajectory was refused: one stable name per reason, for counters and status.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reject {
+    /// obs/act sizes differ from the run's environment.
+    WrongDimensions,
+    /// Array lengths disagree with each other or with T.
+    Malformed,
+    /// A NaN or infinite value.
+    NonFinite,
+    /// No transitions.
+    Empty,
+    /// More transitions than one message may carry.
+    TooLong,
+    /// Episode boundaries out of range or out of order.
+    BadBoundaries,
+    /// From a snapshot version the learner does not accept now.
+    StaleVersion,
+    /// From an actor that did not register.
+    UnknownActor,
+}
+
+impl Reject {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::WrongDimensions => "wrong_dimensions",
+            Self::Malformed => "malformed",
+            Self::NonFinite => "non_finite",
+            Self::Empty => "empty",
+            Self::TooLong => "too_long",
+            Self::BadBoundaries => "bad_boundaries",
+            Self::StaleVersion => "stale_version",
+            Self::UnknownActor => "unknown_actor",
+        }
+    }
+}
+
+impl std::fmt::Display for Reject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Marks the start of an encoded subtrajectory ("DPAS" as a little-endian u32, stored in f32
+/// bits) so a misrouted slice is refused rather than misread.
+const MAGIC: u32 = 0x5341_5044;
+const HEADER: usize = 10;
+
+impl Subtrajectory {
+    pub fn len(&self) -> usize {
+        self.states.len().checked_div(self.obs_dim).unwrap_or(0)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The checks every received subtrajectory passes before it may reach a batch: sizes
+    /// against the run's environment and against each other, finite values, boundaries in
+    /// order, at most `max_len` transitions. Version and actor are the learner's to check.
+    pub fn validate(&self, obs_dim: usize, act_dim: usize, max_len: usize) -> Result<(), Reject> {
+        if self.obs_dim != obs_dim || self.act_dim != act_dim {
+            return Err(Reject::WrongDimensions);
+        }
+        let t = self.len();
+        if self.states.len() != t * obs_dim || self.actions.len() != t * act_dim {
+            return Err(Reject::Malformed);
+        }
+        if t == 0 {
+            return Err(Reject::Empty);
+        }
+        if t > max_len {
+            return Err(Reject::TooLong);
+        }
+        if self
+            .states
+            .iter()
+            .chain(&self.actions)
+            .any(|v| !v.is_finite())
+        {
+            return Err(Reject::NonFinite);
+        }
+        let in_order = self.episode_starts.windows(2).all(|w| w[0] < w[1]);
+        let in_range = self
+            .episode_starts
+            .iter()
+            .all(|&s| s > 0 && (s as usize) < t);
+        if !in_order || !in_range {
+            return Err(Reject::BadBoundaries);
+        }
+        Ok(())
+    }
+
+    /// The episode pieces as (start, end) transition ranges.
+    pub fn segments(&self) -> Vec<(usize, usize)> {
+        let mut out = Vec::with_capacity(self.episode_starts.len() + 1);
+        let mut start = 0;
+        for &s in &self.episode_starts {
+            out.push((start, s as usize));
+            start = s as usize;
+        }
+        out.push((start, self.len()));
+        out
+    }
+
+    /// Flat f32 encoding for a shared-memory slice: a header (magic, ids and sizes as exact
+    /// f32-bit-cast u32 words), then states, actions and boundaries.
+    pub fn encode(&self) -> Vec<f32> {
+        let word = |v: u32| f32::from_bits(v);
+        let mut out = Vec::with_capacity(
+            HEADER + self.states.len() + self.actions.len() + self.episode_starts.len(),
+        );
+        out.extend([
+            word(MAGIC),
+            word(self.actor_id),
+            word(self.version as u32),
+            word((self.version >> 32) as u32),
+            word(self.seed as u32),
+            word((self.seed >> 32) as u32),
+            word(self.obs_dim as u32),
+            word(self.act_dim as u32),
+            word(self.episode_starts.len() as u32),
+            word(self.len() as u32),
+        ]);
+        out.extend_from_slice(&self.states);
+        out.extend_from_slice(&self.actions);
+        out.extend(self.episode_starts.iter().map(|&s| word(s)));
+        out
+    }
+
+    /// The inverse of [`encode`](Self::encode); anything that does not add up is `Malformed`.
+    pub fn decode(data: &[f32]) -> Result<Self, Reject> {
+        if data.len() < HEADER || data[0].to_bits() != MAGIC {
+            return Err(Reject::Malformed);
+        }
+        let w = |i: usize| data[i].to_bits();
+        let (obs_dim, act_dim, nb, t) =
+            (w(6) as usize, w(7) as usize, w(8) as usize, w(9) as usize);
+        let need = (obs_dim + act_dim)
+            .checked_mul(t)
+            .and_then(|n| n.checked_add(nb + HEADER));
+        if need != Some(data.len()) {
+            return Err(Reject::Malformed);
+        }
+        let (s, a) = (HEADER, HEADER + t * obs_dim);
+        let b = a + t * act_dim;
+        Ok(Self {
+            actor_id: w(1),
+            version: u64::from(w(2)) | (u64::from(w(3)) << 32),
+            seed: u64::from(w(4)) | (u64::from(w(5)) << 32),
+            obs_dim,
+            act_dim,
+            states: data[s..a].to_vec(),
+            actions: data[a..b].to_vec(),
+            episode_starts: data[b..].iter().map(|v| v.to_bits()).collect(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Subtrajectory {
+        Subtrajectory {
+            actor_id: 3,
+            version: (7u64 << 32) | 5,
+            seed: u64::MAX - 1,
+            obs_dim: 2,
+            act_dim: 1,
+            states: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0],
+            actions: vec![0.5, -0.5, 0.25, f32::MIN_POSITIVE],
+            episode_starts: vec![2],
+        }
+    }
+
+    #[test]
+    fn validation_refuses_each_kind_of_bad_input() {
+        let ok = sample();
+        assert_eq!(ok.validate(2, 1, 100), Ok(()));
+        assert_eq!(ok.segments(), vec![(0, 2), (2, 4)]);
+        assert_eq!(ok.validate(3, 1, 100), Err(Reject::WrongDimensions));
+        assert_eq!(ok.validate(2, 1, 3), Err(Reject::TooLong));
+        let mut bad = ok.clone();
+        bad.actions.pop();
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::Malformed));
+        let mut bad = ok.clone();
+        bad.states[3] = f32::NAN;
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::NonFinite));
+        let mut bad = ok.clone();
+        bad.actions[0] = f32::INFINITY;
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::NonFinite));
+        let mut bad = ok.clone();
+        bad.episode_starts = vec![4];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        bad.episode_starts = vec![3, 2];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        let empty = Subtrajectory {
+            states: vec![],
+            actions: vec![],
+            episode_starts: vec![],
+            ..ok
+        };
+        assert_eq!(empty.validate(2, 1, 100), Err(Reject::Empty));
+    }
+
+    #[test]
+    fn flat_encoding_round_trips_and_refuses_garbage() {
+        let s = sample();
+        let enc = s.encode();
+        assert_eq!(Subtrajectory::decode(&enc), Ok(s.clone()));
+        assert_eq!(
+            Subtrajectory::decode(&enc[..enc.len() - 1]),
+            Err(Reject::Malformed)
+        );
+        let mut wrong = enc.clone();
+        wrong[0] = 1.0;
+        assert_eq!(Subtrajectory::decode(&wrong), Err(Reject::Malformed));
+        assert_eq!(Subtrajectory::decode(&[]), Err(Reject::Malformed));
+    }
+}
