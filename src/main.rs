@@ -38,6 +38,7 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+    dpail_common::env::route_mujoco_logs();
     dpail_common::model::backend::init_cpu_threads();
     match Cli::parse().command {
         Command::Env(c) => cmd_env::run(c),

@@ -195,3 +195,28 @@ pub fn raw_sim_of(name: &str) -> Result<RawSim, EnvError> {
     };
     RawSim::from_xml(kind.xml())
 }
+
+/// Sends MuJoCo's own messages to `tracing` (target `mujoco`) instead of straight to stderr.
+/// Deprecation notices (gym's half_cheetah.xml triggers one on every load) go to debug; other
+/// warnings (unstable simulation, …) stay warnings.
+///
+/// Call once at start-up, before any thread loads a model or steps a simulation; `dpail`'s
+/// `main` does.
+pub fn route_mujoco_logs() {
+    use mujoco_rs::prelude::{MjLogMessage, MjtLogLevel, set_log_handler};
+    fn handler(m: &MjLogMessage) {
+        let text = m.subject().trim().to_string();
+        match m.level() {
+            MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{text}"),
+            MjtLogLevel::mjLOG_WARNING if text.contains("deprecated") => {
+                tracing::debug!(target: "mujoco", "{text}")
+            }
+            MjtLogLevel::mjLOG_WARNING => tracing::warn!(target: "mujoco", "{text}"),
+            _ => tracing::debug!(target: "mujoco", "{text}"),
+        }
+    }
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    // SAFETY: called at start-up, before any other thread uses MuJoCo (the documented
+    // contract above); the handler only formats and logs, and never calls MuJoCo's error path.
+    ONCE.call_once(|| unsafe { set_log_handler(handler) });
+}
