@@ -82,28 +82,21 @@ fn env_rollout_from_a_seed_is_deterministic_and_checks_input() {
     let dir = tempfile::tempdir().unwrap();
     let actions = dir.path().join("a.json");
     std::fs::write(&actions, "[[0.1, 0.2], [0.3, -1.0], [1.0, 1.0]]").unwrap();
-    let a = dir.path().display().to_string() + "/a.json";
-    let once = run_ok(dpail().args([
-        "env",
-        "rollout",
-        "--env",
-        "maze2d-medium-v1",
-        "--seed",
-        "4",
-        "--actions",
-        &a,
-    ]));
-    let again = run_ok(dpail().args([
-        "env",
-        "rollout",
-        "--env",
-        "maze2d-medium-v1",
-        "--seed",
-        "4",
-        "--actions",
-        &a,
-    ]));
-    assert_eq!(once, again);
+    let a = actions.display().to_string();
+    let rollout = || {
+        run_ok(dpail().args([
+            "env",
+            "rollout",
+            "--env",
+            "maze2d-medium-v1",
+            "--seed",
+            "4",
+            "--actions",
+            &a,
+        ]))
+    };
+    let once = rollout();
+    assert_eq!(once, rollout());
     let v: serde_json::Value = serde_json::from_str(&once).unwrap();
     assert_eq!(v["obs"].as_array().unwrap().len(), 3);
 
