@@ -62,7 +62,7 @@ with zipfile.ZipFile(wheel) as z:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o755 if m.endswith(".so." + m.rsplit(".so.", 1)[-1]) else 0o644)
+        os.chmod(tmp, 0o755 if ".so" in m else 0o644)
         os.replace(tmp, out)
 PY
 }
