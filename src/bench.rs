@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use clap::Subcommand;
-use dpail_common::env::{self, ENV_NAMES, RawSim};
+use dpail_common::env::{self, ENV_NAMES};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -144,7 +144,7 @@ fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {
         "walker2d-v3",
         "ant-v3",
     ] {
-        let mut sim = raw_sim(name)?;
+        let mut sim = env::raw_sim_of(name)?;
         let nu = sim.nu();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let ctrls: Vec<Vec<f64>> = (0..4096)
@@ -168,10 +168,6 @@ fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-fn raw_sim(name: &str) -> anyhow::Result<RawSim> {
-    Ok(env::raw_sim_of(name)?)
 }
 
 /// Median seconds per call of `f` over `runs` timed runs, each repeating `f` for ≥ `min_s`.
