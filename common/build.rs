@@ -1,8 +1,26 @@
-// Embeds gym's MJCF files (installed by scripts/setup.sh) and gives this crate's own test
-// binaries an rpath to libmujoco.
+// Embeds gym's MJCF files (installed by scripts/setup.sh), compiles proto/ with protox (no
+// protoc on a fresh machine) and gives this crate's own test binaries an rpath to libmujoco.
 use std::path::PathBuf;
 
+fn compile_protos() {
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap()).join("../proto");
+    let file = root.join("dpail/v1/learner.proto");
+    println!("cargo::rerun-if-changed={}", file.display());
+    let fds = protox::compile([&file], [&root]).unwrap_or_else(|e| panic!("{e}"));
+    // Server reflection serves this descriptor set, so stock clients need no .proto file.
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap());
+    std::fs::write(
+        out.join("dpail_descriptor.bin"),
+        prost::Message::encode_to_vec(&fds),
+    )
+    .unwrap();
+    tonic_prost_build::configure()
+        .compile_fds(fds)
+        .unwrap_or_else(|e| panic!("generating gRPC code: {e}"));
+}
+
 fn main() {
+    compile_protos();
     println!("cargo::rerun-if-env-changed=DPAIL_ASSETS_DIR");
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     let assets = std::env::var("DPAIL_ASSETS_DIR")

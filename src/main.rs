@@ -4,6 +4,7 @@
 mod bench;
 mod cmd_demos;
 mod cmd_env;
+mod cmd_train;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +27,14 @@ enum Command {
     /// Make and inspect expert demonstrations.
     #[command(subcommand)]
     Demos(cmd_demos::DemosCommand),
+    /// Train: the learner plus N actor processes on this host.
+    Train(cmd_train::TrainArgs),
+    /// The learner's state over gRPC.
+    Status(cmd_train::StatusArgs),
+    /// The learner process alone (what `train` starts; use it to deploy by hand).
+    Learner(dpail_learner::cli::LearnerFlags),
+    /// One actor process (what `train` starts; point it at any learner).
+    Actor(dpail_actor::cli::ActorFlags),
     /// Benchmarks that print JSON lines (same records as the PyTorch peer).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -44,5 +53,9 @@ fn main() -> anyhow::Result<()> {
         Command::Env(c) => cmd_env::run(c),
         Command::Demos(c) => cmd_demos::run(c),
         Command::Bench(c) => bench::run(c),
+        Command::Train(a) => cmd_train::train(a),
+        Command::Status(a) => cmd_train::status(a),
+        Command::Learner(f) => dpail_learner::cli::run_flags(f),
+        Command::Actor(f) => dpail_actor::cli::run_flags(f),
     }
 }

@@ -1,11 +1,13 @@
 //! DPAIL core library: the environment suite, expert demonstrations, data formats and the
 //! pieces the learner and actor binaries stand on.
 
+pub mod config;
 pub mod dataset;
 pub mod demos;
 pub mod env;
 pub mod io;
 pub mod model;
+pub mod proto;
 pub mod transport;
 
 pub use dataset::{Dataset, DatasetError, DatasetMeta, Episode};

@@ -1,1 +1,438 @@
+//! The DPAIL learner: Algorithm 1 ([`train`]) behind a gRPC service ([`service`]) with
+//! health and reflection, plus the shared-memory ingest for actors on this host.
+//!
+//! [`run`] takes a bound listener and a shutdown future, so tests bind `127.0.0.1:0` and stop
+//! it when they like; the `dpail-learner` binary (and `dpail learner`) is a thin front-end.
 
+pub mod checkpoint;
+pub mod cli;
+pub mod hub;
+pub mod service;
+pub mod train;
+pub mod windows;
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use dpail_common::Dataset;
+use dpail_common::config::RunConfig;
+use dpail_common::demos::generate_maze_demos;
+use dpail_common::model::{self, DiffusionPolicy, Normalizer, Trainer};
+use dpail_common::proto::{self, learner_server::LearnerServer};
+use dpail_common::transport::shm::{ShmLearnerEnd, ShmLimits, prefix_for_run};
+use dpail_common::transport::{LearnerState, Phase, Reject, Subtrajectory};
+use rand::SeedableRng;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+
+pub use checkpoint::Checkpoint;
+pub use hub::{Hub, RunFacts};
+pub use train::Summary;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Config(#[from] dpail_common::config::ConfigError),
+    #[error(transparent)]
+    Dataset(#[from] dpail_common::DatasetError),
+    #[error("generating demonstrations: {0}")]
+    Demos(String),
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    #[error(transparent)]
+    Policy(#[from] dpail_common::model::CheckpointError),
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("resume: {0}")]
+    Resume(String),
+    #[error("backend: {0}")]
+    Backend(String),
+    #[error("shared memory: {0}")]
+    Shm(#[from] dpail_common::transport::shm::ShmError),
+    #[error("gRPC server: {0}")]
+    Server(#[from] tonic::transport::Error),
+    #[error("the training thread panicked")]
+    Panicked,
+}
+
+/// What the learner is told to do.
+#[derive(Clone, Debug)]
+pub struct LearnerOptions {
+    pub config: RunConfig,
+    pub run_dir: PathBuf,
+    /// Continue from the newest checkpoint in `run_dir/checkpoints`.
+    pub resume: bool,
+    /// burn backend name (`flex`, or `wgpu` with that feature).
+    pub backend: String,
+}
+
+/// The expert data: the configured file, or demonstrations generated into the run folder
+/// (kept there, so a resumed run reads the same ones).
+fn expert_dataset(cfg: &RunConfig, run_dir: &Path) -> Result<Dataset, LearnerError> {
+    let spec =
+        dpail_common::env::spec_of(cfg.env()).map_err(|e| LearnerError::Demos(e.to_string()))?;
+    if !cfg.learner.dataset.is_empty() {
+        return Ok(Dataset::read_for_env(
+            Path::new(&cfg.learner.dataset),
+            &spec,
+        )?);
+    }
+    let path = run_dir.join("expert.safetensors");
+    if path.is_file() {
+        return Ok(Dataset::read_for_env(&path, &spec)?);
+    }
+    tracing::info!(
+        env = cfg.env(),
+        episodes = cfg.demos.episodes,
+        "generating demonstrations"
+    );
+    let ds = generate_maze_demos(&cfg.demos, |_, _| {})
+        .map_err(|e| LearnerError::Demos(e.to_string()))?;
+    ds.write(&path)?;
+    Ok(ds)
+}
+
+fn new_run_id(seed: u64) -> String {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    format!(
+        "{:x}{:05x}s{seed}",
+        t.as_secs(),
+        std::process::id() & 0xfffff
+    )
+}
+
+/// Keeps metrics lines only up to `iteration` (a crash may have left lines of iterations the
+/// checkpoint does not hold).
+fn truncate_metrics(run_dir: &Path, iteration: u64) -> Result<(), LearnerError> {
+    let path = run_dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get("iteration").and_then(|i| i.as_u64()))
+                .is_some_and(|i| i <= iteration)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    dpail_common::io::atomic_write(&path, kept.as_bytes())?;
+    Ok(())
+}
+
+/// Builds the training state: a fresh run, or the newest checkpoint's.
+pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    std::fs::create_dir_all(&opts.run_dir)?;
+    let device =
+        model::backend::device(&opts.backend).map_err(|e| LearnerError::Backend(e.to_string()))?;
+    let dataset = expert_dataset(cfg, &opts.run_dir)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    let d = o + a;
+    let mut rows = Vec::with_capacity(dataset.num_transitions() * d);
+    for e in &dataset.episodes {
+        for t in 0..e.len() {
+            rows.extend_from_slice(&e.observations[t * o..(t + 1) * o]);
+            rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
+        }
+    }
+    let normalizer = Normalizer::fit(&rows, d, o, false);
+    device.seed(cfg.learner.seed);
+    let policy = DiffusionPolicy::new(cfg.model.clone(), normalizer.clone(), &device);
+    let mut dcfg = cfg.dpail.clone();
+    dcfg.seed = cfg
+        .learner
+        .seed
+        .wrapping_mul(0x9E37_79B9)
+        .wrapping_add(dcfg.seed);
+    let mut trainer = Trainer::new(&policy, dcfg, &device);
+    let mut expert = windows::WindowBank::new(cfg.model.horizon, o, a);
+    for e in &dataset.episodes {
+        expert.add_piece(&e.observations, &e.actions, &normalizer);
+    }
+    if expert.num_windows() == 0 {
+        return Err(LearnerError::Demos(format!(
+            "no expert episode is as long as the horizon {}",
+            cfg.model.horizon
+        )));
+    }
+    let mut batch_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    let (mut iteration, mut version, mut elapsed, mut run_id) =
+        (0, 0, 0.0, new_run_id(cfg.learner.seed));
+    let mut transitions_total = 0;
+    if opts.resume {
+        let dir = opts.run_dir.join("checkpoints");
+        let (path, ck) = Checkpoint::newest(&dir)?
+            .ok_or_else(|| checkpoint::CheckpointError::None(dir.display().to_string()))?;
+        let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+        if saved.model != cfg.model {
+            return Err(LearnerError::Resume(format!(
+                "{} was written with another [model] than the config given now",
+                path.display()
+            )));
+        }
+        trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
+        batch_rng = ck.batch_rng.rng();
+        (iteration, version, elapsed, run_id) = (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
+        transitions_total = ck.transitions_total;
+        truncate_metrics(&opts.run_dir, iteration)?;
+        tracing::info!(path = %path.display(), iteration, version, "resuming");
+    } else if cfg.learner.bc_warmup_steps > 0 {
+        let width = cfg.model.horizon * d;
+        let mut buf = Vec::new();
+        for _ in 0..cfg.learner.bc_warmup_steps {
+            expert.sample(cfg.learner.batch_size, &mut batch_rng, &mut buf);
+            trainer.bc_step(model::objective::Windows {
+                data: &buf,
+                count: buf.len() / width,
+            });
+        }
+        // θ_old starts from the warm-started weights.
+        let keep = trainer.config.snapshot_update;
+        trainer.config.snapshot_update = model::SnapshotUpdate::Copy;
+        trainer.update_snapshot();
+        trainer.config.snapshot_update = keep;
+    }
+    let facts = RunFacts {
+        shm_prefix: if cfg.learner.shm {
+            prefix_for_run(&run_id)
+        } else {
+            String::new()
+        },
+        run_id,
+        env: cfg.env().to_string(),
+        obs_dim: o,
+        act_dim: a,
+        seed: cfg.learner.seed,
+        model_json: serde_json::to_string(&cfg.model).expect("serialises"),
+        normalizer_json: serde_json::to_string(&normalizer).expect("serialises"),
+        max_subtrajectory_len: cfg.learner.max_subtrajectory_len,
+        transitions_per_iteration: cfg.learner.transitions_per_iteration,
+        updates_per_iteration: cfg.learner.updates_per_iteration,
+        max_version_lag: cfg.learner.max_version_lag,
+    };
+    let state = LearnerState {
+        phase: Phase::Updating,
+        version,
+        iteration,
+        iterations: cfg.learner.iterations,
+    };
+    let hub = Hub::new(facts.clone(), state);
+    hub.lock().transitions_total = transitions_total;
+    Ok((
+        train::Training {
+            hub,
+            trainer,
+            policy,
+            expert,
+            config: cfg.clone(),
+            run_dir: opts.run_dir.clone(),
+            iteration,
+            version,
+            batch_rng,
+            elapsed_before_s: elapsed,
+        },
+        facts,
+    ))
+}
+
+/// Moves subtrajectories from shared memory into the hub and snapshots the other way, until
+/// the hub stops. iceoryx2 ports are polled: a 1 ms nap when idle costs nothing measurable.
+fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::AtomicBool>) {
+    let snaps = hub.subscribe_snapshots();
+    let mut published: Option<u64> = None;
+    let mut idle = 0u32;
+    while !done.load(std::sync::atomic::Ordering::SeqCst) {
+        let mut got = false;
+        let newest = snaps.borrow().clone();
+        if let Some(s) = newest
+            && published != Some(s.version)
+        {
+            published = Some(s.version);
+            if let Err(e) = end.publish_snapshot(&s) {
+                tracing::error!("publishing snapshot to shared memory: {e}");
+            }
+        }
+        if let Err(e) = end.serve_late_subscribers() {
+            tracing::warn!("{e}");
+        }
+        loop {
+            match end.receive() {
+                Ok(Some(data)) => {
+                    got = true;
+                    match Subtrajectory::decode(&data) {
+                        Ok(sub) => {
+                            if let Err(r) = hub.offer(sub) {
+                                if r != Reject::StaleVersion {
+                                    tracing::warn!(
+                                        reason = r.name(),
+                                        "shared-memory subtrajectory dropped"
+                                    );
+                                }
+                            }
+                        }
+                        Err(r) => {
+                            hub.count_reject(r);
+                            tracing::warn!(
+                                reason = r.name(),
+                                "undecodable shared-memory sample dropped"
+                            );
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::error!("shared-memory receive: {e}");
+                    break;
+                }
+            }
+        }
+        idle = if got { 0 } else { idle.saturating_add(1) };
+        if idle > 0 {
+            std::thread::sleep(Duration::from_micros(if idle > 1000 { 2000 } else { 500 }));
+        }
+    }
+}
+
+/// Runs the learner until the configured iterations are done or `shutdown` resolves.
+pub async fn run(
+    listener: TcpListener,
+    opts: LearnerOptions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<Summary, LearnerError> {
+    let o2 = opts.clone();
+    let (training, facts) = tokio::task::spawn_blocking(move || prepare(&o2))
+        .await
+        .map_err(|_| LearnerError::Panicked)??;
+    let hub = training.hub.clone();
+    let record = serde_json::json!({
+        "run_id": facts.run_id,
+        "env": facts.env,
+        "seed": facts.seed,
+        "resumed": opts.resume,
+        "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        "shm_prefix": facts.shm_prefix,
+        "backend": opts.backend,
+        "dpail_version": env!("CARGO_PKG_VERSION"),
+    });
+    dpail_common::io::atomic_write(
+        &opts.run_dir.join("learner.json"),
+        serde_json::to_string_pretty(&record).unwrap().as_bytes(),
+    )?;
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(
+            proto::LEARNER_SERVICE,
+            tonic_health::ServingStatus::NotServing,
+        )
+        .await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    {
+        // SERVING once a snapshot exists, NOT_SERVING again when the run ends or stops.
+        let hub = hub.clone();
+        let mut snaps = hub.subscribe_snapshots();
+        let mut states = hub.subscribe_state();
+        tokio::spawn(async move {
+            loop {
+                let serving = snaps.borrow_and_update().is_some()
+                    && states.borrow_and_update().phase != Phase::Finished
+                    && !hub.stopping();
+                let st = if serving {
+                    tonic_health::ServingStatus::Serving
+                } else {
+                    tonic_health::ServingStatus::NotServing
+                };
+                health.set_service_status(proto::LEARNER_SERVICE, st).await;
+                health.set_service_status("", st).await;
+                tokio::select! {
+                    r = snaps.changed() => if r.is_err() { return },
+                    r = states.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
+
+    let pump_done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let pump = if opts.config.learner.shm {
+        let end = ShmLearnerEnd::open(&facts.shm_prefix, &ShmLimits::for_run(&opts.config))?;
+        let (h, d) = (hub.clone(), pump_done.clone());
+        Some(std::thread::spawn(move || shm_pump(h, end, d)))
+    } else {
+        None
+    };
+
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+    let trainer_thread = std::thread::Builder::new()
+        .name("dpail-train".into())
+        .spawn(move || {
+            model::backend::init_cpu_threads();
+            let r = training.run();
+            let _ = done_tx.send(());
+            r
+        })?;
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("descriptor set is valid");
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("descriptor set is valid");
+    // The decoder limit: the longest allowed subtrajectory plus room for the framing.
+    let d = facts.obs_dim + facts.act_dim;
+    let max_msg = 64 * 1024 + facts.max_subtrajectory_len * (d + 1) * 5;
+    let learner = LearnerServer::new(service::LearnerService {
+        hub: hub.clone(),
+        chunk_bytes: opts.config.learner.snapshot_chunk_bytes,
+    })
+    .max_decoding_message_size(max_msg)
+    .max_encoding_message_size(opts.config.learner.snapshot_chunk_bytes + 64 * 1024);
+
+    let stop_hub = hub.clone();
+    let stop = async move {
+        tokio::select! {
+            _ = shutdown => {
+                tracing::info!("shutting down");
+                stop_hub.request_stop();
+            }
+            _ = done_rx => {}
+        }
+        stop_hub.finish();
+        // Let watchers see the final state before connections close.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(learner)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
+        .await?;
+    let result = tokio::task::spawn_blocking(move || trainer_thread.join())
+        .await
+        .map_err(|_| LearnerError::Panicked)?
+        .map_err(|_| LearnerError::Panicked)?;
+    pump_done.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(p) = pump {
+        let _ = p.join();
+    }
+    let summary = result?;
+    dpail_common::io::atomic_write(
+        &opts.run_dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
+    )?;
+    Ok(summary)
+}

@@ -14,7 +14,9 @@ pub mod unet;
 pub use checkpoint::{CheckpointError, load_policy, save_policy};
 pub use diffusion::{BetaSchedule, Schedule};
 pub use normalizer::Normalizer;
-pub use objective::{DpailConfig, GeneratedOldError, SnapshotUpdate, StepStats, Trainer};
+pub use objective::{
+    DpailConfig, GeneratedOldError, SnapshotUpdate, StepStats, Trainer, TrainerState,
+};
 pub use policy::DiffusionPolicy;
 pub use unet::TemporalUnet;
 

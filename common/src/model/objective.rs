@@ -98,6 +98,18 @@ pub struct Windows<'a> {
     pub count: usize,
 }
 
+/// A trainer's full state as bytes and words, for checkpoints.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainerState {
+    pub theta: Vec<u8>,
+    pub snapshot: Vec<u8>,
+    pub optimizer: Vec<u8>,
+    pub rng_seed: [u8; 32],
+    pub rng_stream: u64,
+    pub rng_word_pos: u128,
+    pub steps_done: u64,
+}
+
 /// θ under training, θ_old (the snapshot), Adam, and the noise stream.
 pub struct Trainer {
     pub config: DpailConfig,
@@ -346,6 +358,42 @@ impl Trainer {
         let theta = std::mem::replace(&mut self.theta, self.snapshot.clone());
         self.theta = self.optim.step(self.config.lr, theta, grads);
         total
+    }
+
+    /// Everything a resumed run needs to continue exactly: θ, θ_old, Adam's moments and the
+    /// noise stream's position.
+    pub fn state(&self) -> TrainerState {
+        TrainerState {
+            theta: super::checkpoint::weights_to_bytes(&self.theta.valid()),
+            snapshot: super::checkpoint::weights_to_bytes(&self.snapshot),
+            optimizer: self
+                .optim
+                .into_bytes()
+                .expect("optimiser state serialises")
+                .to_vec(),
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos(),
+            steps_done: self.steps_done,
+        }
+    }
+
+    /// Restores what [`Trainer::state`] saved (the model shape must match).
+    pub fn restore(&mut self, state: &TrainerState) -> Result<(), String> {
+        use super::checkpoint::net_from_bytes;
+        let theta = net_from_bytes(&self.model, &state.theta, &self.device)?;
+        self.snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)?.valid();
+        self.theta = theta.to_device(&self.device.clone().autodiff()).train();
+        let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
+        self.optim = optim
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone()))
+            .map_err(|e| format!("optimiser state: {e}"))?;
+        let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
+        rng.set_stream(state.rng_stream);
+        rng.set_word_pos(state.rng_word_pos);
+        self.rng = rng;
+        self.steps_done = state.steps_done;
+        Ok(())
     }
 
     /// Ends an iteration: θ_old follows θ as configured.

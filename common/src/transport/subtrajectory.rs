@@ -38,6 +38,10 @@ pub enum Reject {
     BadBoundaries,
     /// From a snapshot version the learner does not accept now.
     StaleVersion,
+    /// From a snapshot version the learner never published.
+    UnknownVersion,
+    /// Bigger than the learner's message limit.
+    Oversized,
     /// From an actor that did not register.
     UnknownActor,
 }
@@ -52,6 +56,8 @@ impl Reject {
             Self::TooLong => "too_long",
             Self::BadBoundaries => "bad_boundaries",
             Self::StaleVersion => "stale_version",
+            Self::UnknownVersion => "unknown_version",
+            Self::Oversized => "oversized",
             Self::UnknownActor => "unknown_actor",
         }
     }

@@ -1,0 +1,352 @@
+//! What the learner's parts share: the iteration being collected, the accepted
+//! subtrajectories, counters for status, and the channels snapshots and state go out on.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use dpail_common::model::StepStats;
+use dpail_common::proto;
+use dpail_common::transport::{LearnerState, Phase, Reject, Snapshot, Subtrajectory};
+use tokio::sync::watch;
+
+/// Fixed facts of the run, told to every actor that registers.
+#[derive(Clone, Debug)]
+pub struct RunFacts {
+    pub run_id: String,
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub seed: u64,
+    pub model_json: String,
+    pub normalizer_json: String,
+    pub max_subtrajectory_len: usize,
+    pub shm_prefix: String,
+    pub transitions_per_iteration: u64,
+    pub updates_per_iteration: u64,
+    pub max_version_lag: u64,
+}
+
+#[derive(Clone, Debug)]
+pub struct ActorEntry {
+    pub slot: u32,
+    pub transport: String,
+    pub host: String,
+    pub pid: u32,
+    pub num_envs: u32,
+    pub transitions: u64,
+    pub subtrajectories: u64,
+    pub transitions_this_iteration: u64,
+    pub last_seen: Instant,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    pub version: u64,
+    pub score: f64,
+    pub entropy: f64,
+    pub mmd: f64,
+    pub episodes: u32,
+}
+
+/// Mutable state behind one lock; every path into a training batch goes through [`Hub::offer`].
+pub struct HubState {
+    pub state: LearnerState,
+    pub snapshot_version: Option<u64>,
+    /// Accepted this iteration (drained by the training loop).
+    pub accepted: Vec<Subtrajectory>,
+    pub transitions_this_iteration: u64,
+    pub transitions_total: u64,
+    pub surplus_transitions: u64,
+    pub lagged_transitions: u64,
+    pub actors: BTreeMap<u32, ActorEntry>,
+    pub rejected: BTreeMap<Reject, u64>,
+    pub last_update: StepStats,
+    pub transitions_per_s: f64,
+    pub updates_per_s: f64,
+    pub last_collect_s: f64,
+    pub last_update_s: f64,
+    pub last_evaluation: Option<Evaluation>,
+    collect_started: Instant,
+    next_actor_id: u32,
+}
+
+/// How a subtrajectory fared.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Offer {
+    /// In this iteration's data.
+    Accepted,
+    /// Valid, but the iteration already had its transitions (or the run is over).
+    Surplus,
+}
+
+pub struct Hub {
+    pub facts: RunFacts,
+    inner: Mutex<HubState>,
+    full: Condvar,
+    stop: AtomicBool,
+    state_tx: watch::Sender<LearnerState>,
+    snapshot_tx: watch::Sender<Option<Arc<Snapshot>>>,
+    pub started: Instant,
+}
+
+impl Hub {
+    pub fn new(facts: RunFacts, state: LearnerState) -> Arc<Self> {
+        let now = Instant::now();
+        Arc::new(Self {
+            facts,
+            inner: Mutex::new(HubState {
+                state,
+                snapshot_version: None,
+                accepted: Vec::new(),
+                transitions_this_iteration: 0,
+                transitions_total: 0,
+                surplus_transitions: 0,
+                lagged_transitions: 0,
+                actors: BTreeMap::new(),
+                rejected: BTreeMap::new(),
+                last_update: StepStats::default(),
+                transitions_per_s: 0.0,
+                updates_per_s: 0.0,
+                last_collect_s: 0.0,
+                last_update_s: 0.0,
+                last_evaluation: None,
+                collect_started: now,
+                next_actor_id: 1,
+            }),
+            full: Condvar::new(),
+            stop: AtomicBool::new(false),
+            state_tx: watch::channel(state).0,
+            snapshot_tx: watch::channel(None).0,
+            started: now,
+        })
+    }
+
+    pub fn lock(&self) -> std::sync::MutexGuard<'_, HubState> {
+        self.inner.lock().unwrap()
+    }
+
+    pub fn subscribe_state(&self) -> watch::Receiver<LearnerState> {
+        self.state_tx.subscribe()
+    }
+
+    pub fn subscribe_snapshots(&self) -> watch::Receiver<Option<Arc<Snapshot>>> {
+        self.snapshot_tx.subscribe()
+    }
+
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+        self.full.notify_all();
+    }
+
+    pub fn stopping(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+    }
+
+    /// A new actor; refused when its environment is not the run's.
+    pub fn register(&self, req: &proto::RegisterRequest) -> Result<u32, String> {
+        let f = &self.facts;
+        if req.env != f.env
+            || req.obs_dim as usize != f.obs_dim
+            || req.act_dim as usize != f.act_dim
+        {
+            return Err(format!(
+                "this run trains {} (obs {}, act {}); the actor has {} (obs {}, act {})",
+                f.env, f.obs_dim, f.act_dim, req.env, req.obs_dim, req.act_dim
+            ));
+        }
+        if req.transport != "grpc" && req.transport != "shm" {
+            return Err(format!("unknown transport '{}'", req.transport));
+        }
+        let mut s = self.lock();
+        let id = s.next_actor_id;
+        s.next_actor_id += 1;
+        s.actors.insert(
+            id,
+            ActorEntry {
+                slot: req.slot,
+                transport: req.transport.clone(),
+                host: req.host.clone(),
+                pid: req.pid,
+                num_envs: req.num_envs,
+                transitions: 0,
+                subtrajectories: 0,
+                transitions_this_iteration: 0,
+                last_seen: Instant::now(),
+            },
+        );
+        Ok(id)
+    }
+
+    pub fn count_reject(&self, reason: Reject) {
+        *self.lock().rejected.entry(reason).or_default() += 1;
+    }
+
+    /// Checks a subtrajectory and, if it belongs to this iteration, keeps it.
+    pub fn offer(&self, sub: Subtrajectory) -> Result<Offer, Reject> {
+        let f = &self.facts;
+        let checked = sub.validate(f.obs_dim, f.act_dim, f.max_subtrajectory_len);
+        let mut s = self.lock();
+        let verdict = checked.and_then(|()| {
+            if !s.actors.contains_key(&sub.actor_id) {
+                return Err(Reject::UnknownActor);
+            }
+            match s.snapshot_version {
+                Some(v) if sub.version <= v => {}
+                _ => return Err(Reject::UnknownVersion),
+            }
+            if sub.version + f.max_version_lag < s.state.version {
+                return Err(Reject::StaleVersion);
+            }
+            Ok(())
+        });
+        if let Err(r) = verdict {
+            *s.rejected.entry(r).or_default() += 1;
+            return Err(r);
+        }
+        let n = sub.len() as u64;
+        let phase = s.state.phase;
+        let lagged = sub.version < s.state.version;
+        let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
+        a.last_seen = Instant::now();
+        if phase != Phase::Collecting {
+            s.surplus_transitions += n;
+            return Ok(Offer::Surplus);
+        }
+        a.transitions += n;
+        a.subtrajectories += 1;
+        a.transitions_this_iteration += n;
+        if lagged {
+            s.lagged_transitions += n;
+        }
+        s.transitions_this_iteration += n;
+        s.transitions_total += n;
+        s.accepted.push(sub);
+        if s.transitions_this_iteration >= f.transitions_per_iteration {
+            s.state.phase = Phase::Updating;
+            let el = s.collect_started.elapsed().as_secs_f64();
+            s.last_collect_s = el;
+            s.transitions_per_s = s.transitions_this_iteration as f64 / el.max(1e-9);
+            let st = s.state;
+            drop(s);
+            self.state_tx.send_replace(st);
+            self.full.notify_all();
+        }
+        Ok(Offer::Accepted)
+    }
+
+    /// Opens collection for `state.version` (the newest published snapshot).
+    pub fn begin_collection(&self, iteration: u64, iterations: u64) {
+        let mut s = self.lock();
+        s.state = LearnerState {
+            phase: Phase::Collecting,
+            version: s.snapshot_version.unwrap_or(0),
+            iteration,
+            iterations,
+        };
+        s.accepted.clear();
+        s.transitions_this_iteration = 0;
+        for a in s.actors.values_mut() {
+            a.transitions_this_iteration = 0;
+        }
+        s.collect_started = Instant::now();
+        let st = s.state;
+        drop(s);
+        self.state_tx.send_replace(st);
+    }
+
+    /// Waits until the iteration has its transitions; `None` when asked to stop first.
+    pub fn wait_full(&self) -> Option<Vec<Subtrajectory>> {
+        let mut s = self.lock();
+        loop {
+            if self.stopping() {
+                return None;
+            }
+            if s.state.phase == Phase::Updating {
+                return Some(std::mem::take(&mut s.accepted));
+            }
+            s = self
+                .full
+                .wait_timeout(s, Duration::from_millis(200))
+                .unwrap()
+                .0;
+        }
+    }
+
+    pub fn publish(&self, snapshot: Snapshot) {
+        let mut s = self.lock();
+        s.snapshot_version = Some(snapshot.version);
+        drop(s);
+        self.snapshot_tx.send_replace(Some(Arc::new(snapshot)));
+    }
+
+    pub fn finish(&self) {
+        let mut s = self.lock();
+        s.state.phase = Phase::Finished;
+        let st = s.state;
+        drop(s);
+        self.state_tx.send_replace(st);
+    }
+
+    pub fn status(&self) -> proto::StatusReply {
+        let s = self.lock();
+        let f = &self.facts;
+        let mut rejected: Vec<proto::RejectCount> = s
+            .rejected
+            .iter()
+            .map(|(r, &count)| proto::RejectCount {
+                reason: r.name().into(),
+                count,
+            })
+            .collect();
+        if s.lagged_transitions > 0 {
+            rejected.push(proto::RejectCount {
+                reason: "lagged_transitions_accepted".into(),
+                count: s.lagged_transitions,
+            });
+        }
+        proto::StatusReply {
+            run_id: f.run_id.clone(),
+            env: f.env.clone(),
+            state: Some(s.state.into()),
+            snapshot_version: s.snapshot_version,
+            transitions_this_iteration: s.transitions_this_iteration,
+            transitions_per_iteration: f.transitions_per_iteration,
+            transitions_total: s.transitions_total,
+            surplus_transitions: s.surplus_transitions,
+            actors: s
+                .actors
+                .iter()
+                .map(|(&id, a)| proto::ActorStatus {
+                    actor_id: id,
+                    slot: a.slot,
+                    transport: a.transport.clone(),
+                    host: a.host.clone(),
+                    pid: a.pid,
+                    num_envs: a.num_envs,
+                    transitions: a.transitions,
+                    subtrajectories: a.subtrajectories,
+                    transitions_this_iteration: a.transitions_this_iteration,
+                    last_seen_s: a.last_seen.elapsed().as_secs_f64(),
+                })
+                .collect(),
+            rejected,
+            last_update: Some((&s.last_update).into()),
+            transitions_per_s: s.transitions_per_s,
+            updates_per_s: s.updates_per_s,
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            seed: f.seed,
+            last_collect_s: s.last_collect_s,
+            last_update_s: s.last_update_s,
+            last_evaluation: s.last_evaluation.as_ref().map(|e| proto::Evaluation {
+                version: e.version,
+                score: e.score,
+                entropy: e.entropy,
+                mmd: e.mmd,
+                episodes: e.episodes,
+            }),
+            updates_per_iteration: f.updates_per_iteration,
+        }
+    }
+}

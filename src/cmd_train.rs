@@ -1,0 +1,485 @@
+//! `dpail train`: the learner plus N actor processes on this host, with progress, restarts of
+//! actors that die, and a clean stop on Ctrl-C or at the end; `dpail status`: the learner's
+//! state over gRPC.
+
+use std::fs::File;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use dpail_common::config::RunConfig;
+use dpail_common::proto::{self, learner_client::LearnerClient};
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// The task's TOML config (default with --resume: the run folder's config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a config field: `--set section.key=value` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Actor processes to start.
+    #[arg(long, default_value_t = 2)]
+    actors: u32,
+    /// Where the learner serves gRPC (port 0: any free port).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: SocketAddr,
+    /// Allow a non-loopback --listen address.
+    #[arg(long)]
+    allow_remote: bool,
+    /// The run folder (default: runs/<env>-<time>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Continue the run in --run-dir from its newest checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value = "flex")]
+    backend: String,
+    /// Times one actor slot is restarted before the run gives up on it.
+    #[arg(long, default_value_t = 20)]
+    max_restarts: u32,
+    /// No progress bar (periodic log lines instead).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct StatusArgs {
+    /// The learner's gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// Print the reply as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn endpoint(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.into()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+pub async fn fetch_status(addr: &str) -> anyhow::Result<proto::StatusReply> {
+    let mut c = LearnerClient::connect(endpoint(addr))
+        .await
+        .with_context(|| format!("connecting to the learner at {addr}"))?;
+    Ok(c.status(proto::StatusRequest {}).await?.into_inner())
+}
+
+fn phase_name(p: i32) -> &'static str {
+    match proto::Phase::try_from(p).unwrap_or(proto::Phase::Unspecified) {
+        proto::Phase::Collecting => "collecting",
+        proto::Phase::Updating => "updating",
+        proto::Phase::Finished => "finished",
+        proto::Phase::Unspecified => "starting",
+    }
+}
+
+pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
+    let st = s.state.unwrap_or_default();
+    let u = s.last_update.unwrap_or_default();
+    serde_json::json!({
+        "run_id": s.run_id,
+        "env": s.env,
+        "seed": s.seed,
+        "phase": phase_name(st.phase),
+        "iteration": st.iteration,
+        "iterations": st.iterations,
+        "snapshot_version": s.snapshot_version,
+        "transitions_this_iteration": s.transitions_this_iteration,
+        "transitions_per_iteration": s.transitions_per_iteration,
+        "transitions_total": s.transitions_total,
+        "surplus_transitions": s.surplus_transitions,
+        "actors": s.actors.iter().map(|a| serde_json::json!({
+            "actor_id": a.actor_id, "slot": a.slot, "transport": a.transport, "host": a.host,
+            "pid": a.pid, "num_envs": a.num_envs, "transitions": a.transitions,
+            "subtrajectories": a.subtrajectories,
+            "transitions_this_iteration": a.transitions_this_iteration,
+            "last_seen_s": a.last_seen_s,
+        })).collect::<Vec<_>>(),
+        "rejected": s.rejected.iter().map(|r| (r.reason.clone(), r.count)).collect::<std::collections::BTreeMap<_, _>>(),
+        "last_update": {
+            "loss": u.loss, "l_expert": u.l_expert, "l_generated": u.l_generated,
+            "gap_expert": u.gap_expert, "gap_generated": u.gap_generated, "grad_norm": u.grad_norm,
+        },
+        "transitions_per_s": s.transitions_per_s,
+        "updates_per_s": s.updates_per_s,
+        "updates_per_iteration": s.updates_per_iteration,
+        "last_collect_s": s.last_collect_s,
+        "last_update_s": s.last_update_s,
+        "uptime_s": s.uptime_s,
+        "last_evaluation": s.last_evaluation.map(|e| serde_json::json!({
+            "version": e.version, "score": e.score, "entropy": e.entropy, "mmd": e.mmd, "episodes": e.episodes,
+        })),
+    })
+}
+
+pub fn status(args: StatusArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let s = rt.block_on(fetch_status(&args.addr))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
+        return Ok(());
+    }
+    let st = s.state.unwrap_or_default();
+    let u = s.last_update.unwrap_or_default();
+    println!(
+        "run {} ({}, seed {}), up {:.0} s",
+        s.run_id, s.env, s.seed, s.uptime_s
+    );
+    println!(
+        "iteration {}/{} {}, snapshot version {}",
+        st.iteration,
+        st.iterations,
+        phase_name(st.phase),
+        s.snapshot_version.map_or("none".into(), |v| v.to_string())
+    );
+    println!(
+        "transitions: {}/{} this iteration, {} in total ({} surplus), {:.0}/s while collecting",
+        s.transitions_this_iteration,
+        s.transitions_per_iteration,
+        s.transitions_total,
+        s.surplus_transitions,
+        s.transitions_per_s
+    );
+    println!(
+        "last iteration: collect {:.2} s, update {:.2} s ({} steps, {:.2}/s); loss {:.4} (expert {:.4}, generated {:.4}, gap {:.4})",
+        s.last_collect_s,
+        s.last_update_s,
+        s.updates_per_iteration,
+        s.updates_per_s,
+        u.loss,
+        u.l_expert,
+        u.l_generated,
+        u.gap_expert
+    );
+    if let Some(e) = s.last_evaluation {
+        println!(
+            "last evaluation (version {}): score {:.3}, entropy {:.3}, mmd {:.4} over {} episodes",
+            e.version, e.score, e.entropy, e.mmd, e.episodes
+        );
+    }
+    println!("actors:");
+    for a in &s.actors {
+        println!(
+            "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({} this iteration), {} subtrajectories, seen {:.1} s ago",
+            a.actor_id,
+            a.slot,
+            a.transport,
+            a.host,
+            a.pid,
+            a.num_envs,
+            a.transitions,
+            a.transitions_this_iteration,
+            a.subtrajectories,
+            a.last_seen_s
+        );
+    }
+    if s.rejected.is_empty() {
+        println!("rejected: none");
+    } else {
+        let r: Vec<String> = s
+            .rejected
+            .iter()
+            .map(|r| format!("{} {}", r.reason, r.count))
+            .collect();
+        println!("rejected: {}", r.join(", "));
+    }
+    Ok(())
+}
+
+fn term(child: &Child) {
+    // SAFETY: sends SIGTERM to a child process this launcher started and has not reaped.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+}
+
+fn wait_or_kill(child: &mut Child, grace: Duration) {
+    let end = Instant::now() + grace;
+    while Instant::now() < end {
+        if let Ok(Some(_)) = child.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+fn log_file(dir: &Path, name: &str) -> anyhow::Result<(File, File)> {
+    let p = dir.join(name);
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&p)
+        .with_context(|| format!("opening {}", p.display()))?;
+    Ok((f.try_clone()?, f))
+}
+
+fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let v: Vec<&str> = text.lines().collect();
+    v[v.len().saturating_sub(lines)..].join("\n")
+}
+
+struct Slot {
+    child: Option<Child>,
+    restarts: u32,
+}
+
+pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let run_dir = match (&args.run_dir, args.resume) {
+        (Some(d), _) => d.clone(),
+        (None, true) => bail!("--resume needs --run-dir"),
+        (None, false) => {
+            let t = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)?
+                .as_secs();
+            PathBuf::from("runs").join(format!("train-{t}"))
+        }
+    };
+    std::fs::create_dir_all(run_dir.join("logs"))?;
+    let saved = run_dir.join("config.toml");
+    let config = match (&args.config, args.resume) {
+        (None, true) => RunConfig::load(&saved, &args.overrides)?,
+        (Some(c), _) => RunConfig::load(c, &args.overrides)?,
+        (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
+    };
+    if args.resume && !run_dir.join("checkpoints").is_dir() {
+        bail!("{}: no checkpoints to resume from", run_dir.display());
+    }
+    dpail_common::io::atomic_write(&saved, config.to_toml().as_bytes())?;
+    let exe = std::env::current_exe()?;
+    let _ = std::fs::remove_file(run_dir.join("learner.json"));
+    let _ = std::fs::remove_file(run_dir.join("summary.json"));
+    let record = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>(),
+        "env": config.env(),
+        "seed": config.learner.seed,
+        "actors": args.actors,
+        "transport": config.actor.transport.name(),
+        "resume": args.resume,
+    });
+    dpail_common::io::atomic_write(
+        &run_dir.join("launch.json"),
+        serde_json::to_string_pretty(&record)?.as_bytes(),
+    )?;
+
+    let (out, err) = log_file(&run_dir.join("logs"), "learner.log")?;
+    let mut learner_cmd = Command::new(&exe);
+    learner_cmd
+        .arg("learner")
+        .arg("--config")
+        .arg(&saved)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .arg("--listen")
+        .arg(args.listen.to_string())
+        .arg("--backend")
+        .arg(&args.backend)
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err);
+    if args.resume {
+        learner_cmd.arg("--resume");
+    }
+    if args.allow_remote {
+        learner_cmd.arg("--allow-remote");
+    }
+    let mut learner = learner_cmd.spawn().context("starting the learner")?;
+    tracing::info!(run_dir = %run_dir.display(), pid = learner.id(), "learner started");
+
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    // The learner writes learner.json once its listener is bound (it holds the real port).
+    let started = Instant::now();
+    let addr = loop {
+        if let Some(status) = learner.try_wait()? {
+            bail!(
+                "the learner exited ({status}) before serving; {}:\n{}",
+                run_dir.join("logs/learner.log").display(),
+                tail(&run_dir.join("logs/learner.log"), 20)
+            );
+        }
+        if let Ok(text) = std::fs::read_to_string(run_dir.join("learner.json"))
+            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
+            && let Some(a) = v.get("listen").and_then(|a| a.as_str())
+        {
+            let a = a.to_string();
+            if rt.block_on(fetch_status(&a)).is_ok() {
+                break a;
+            }
+        }
+        if started.elapsed() > Duration::from_secs(600) {
+            term(&learner);
+            bail!("the learner did not start serving within 10 minutes");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    tracing::info!(%addr, "learner serving");
+
+    let spawn_actor = |slot: u32| -> anyhow::Result<Child> {
+        let (out, err) = log_file(&run_dir.join("logs"), &format!("actor-{slot}.log"))?;
+        Command::new(&exe)
+            .arg("actor")
+            .arg("--config")
+            .arg(&saved)
+            .arg("--learner")
+            .arg(&addr)
+            .arg("--slot")
+            .arg(slot.to_string())
+            .arg("--backend")
+            .arg(&args.backend)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .context("starting an actor")
+    };
+    let mut slots: Vec<Slot> = (0..args.actors)
+        .map(|i| {
+            spawn_actor(i).map(|c| Slot {
+                child: Some(c),
+                restarts: 0,
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        std::thread::spawn(move || {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            else {
+                return;
+            };
+            rt.block_on(async {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .expect("signal handler");
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            });
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
+
+    let bar = if args.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(config.learner.iterations).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:25}] {pos}/{len} it ({elapsed}, eta {eta}) {msg}",
+            )
+            .expect("valid template"),
+        )
+    };
+    bar.set_prefix("train");
+    let mut last_log = Instant::now();
+    let mut sent_term = false;
+    let learner_status = loop {
+        if let Some(st) = learner.try_wait()? {
+            break st;
+        }
+        if interrupted.load(std::sync::atomic::Ordering::SeqCst) && !sent_term {
+            bar.println("stopping: the learner checkpoints and exits");
+            term(&learner);
+            sent_term = true;
+        }
+        for (i, slot) in slots.iter_mut().enumerate() {
+            let Some(child) = slot.child.as_mut() else {
+                continue;
+            };
+            if let Some(st) = child.try_wait()? {
+                slot.child = None;
+                // A clean exit means the actor saw the run finish.
+                if sent_term || st.success() {
+                    continue;
+                }
+                if slot.restarts >= args.max_restarts {
+                    bar.println(format!("actor {i} exited ({st}); restart limit reached"));
+                    continue;
+                }
+                slot.restarts += 1;
+                bar.println(format!(
+                    "actor {i} exited ({st}); restarting ({} so far)",
+                    slot.restarts
+                ));
+                slot.child = Some(spawn_actor(i as u32)?);
+            }
+        }
+        if let Ok(s) = rt.block_on(async {
+            tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr)).await
+        }) && let Ok(s) = s
+        {
+            let st = s.state.unwrap_or_default();
+            let u = s.last_update.unwrap_or_default();
+            bar.set_position(st.iteration);
+            let eval = s
+                .last_evaluation
+                .map(|e| {
+                    format!(
+                        ", eval v{} score {:.2} H {:.2}",
+                        e.version, e.score, e.entropy
+                    )
+                })
+                .unwrap_or_default();
+            let msg = format!(
+                "{} v{} {}/{} trans ({:.0}/s), loss {:.4}{eval}",
+                phase_name(st.phase),
+                s.snapshot_version.unwrap_or(0),
+                s.transitions_this_iteration,
+                s.transitions_per_iteration,
+                s.transitions_per_s,
+                u.loss
+            );
+            if args.quiet && last_log.elapsed() > Duration::from_secs(10) {
+                last_log = Instant::now();
+                tracing::info!("iteration {}/{}: {msg}", st.iteration, st.iterations);
+            }
+            bar.set_message(msg);
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    };
+    bar.finish_and_clear();
+    // Actors leave by themselves once they see the run finished; stragglers are stopped.
+    for slot in &mut slots {
+        if let Some(c) = slot.child.as_mut() {
+            wait_or_kill(c, Duration::from_secs(5));
+            if matches!(c.try_wait(), Ok(None)) {
+                term(c);
+            }
+        }
+    }
+    for slot in &mut slots {
+        if let Some(c) = slot.child.as_mut() {
+            wait_or_kill(c, Duration::from_secs(5));
+        }
+    }
+    if !learner_status.success() {
+        bail!(
+            "the learner failed ({learner_status}); {}:\n{}",
+            run_dir.join("logs/learner.log").display(),
+            tail(&run_dir.join("logs/learner.log"), 20)
+        );
+    }
+    let summary = std::fs::read_to_string(run_dir.join("summary.json"))
+        .context("the learner left no summary.json")?;
+    let mut v: serde_json::Value = serde_json::from_str(&summary)?;
+    v["run_dir"] = run_dir.display().to_string().into();
+    v["actor_restarts"] = slots.iter().map(|s| s.restarts).sum::<u32>().into();
+    println!("{}", serde_json::to_string(&v)?);
+    Ok(())
+}
