@@ -100,6 +100,7 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
             "subtrajectories": a.subtrajectories,
             "transitions_this_iteration": a.transitions_this_iteration,
             "last_seen_s": a.last_seen_s,
+            "surplus_transitions": a.surplus_transitions, "stale_transitions": a.stale_transitions,
         })).collect::<Vec<_>>(),
         "rejected": s.rejected.iter().map(|r| (r.reason.clone(), r.count)).collect::<std::collections::BTreeMap<_, _>>(),
         "last_update": {

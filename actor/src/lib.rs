@@ -111,7 +111,10 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
             "connected to the learner"
         );
         match rollouts(opts, link.as_mut(), &stop, &mut summary) {
-            Ok(()) => return Ok(summary),
+            Ok(()) => {
+                link.close();
+                return Ok(summary);
+            }
             Err(ActorError::Link(e)) if e.is_retryable() => {
                 tracing::warn!("{e}; reconnecting");
                 nap(&stop, backoff);

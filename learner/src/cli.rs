@@ -29,6 +29,9 @@ pub struct LearnerFlags {
     /// burn backend: flex (CPU), or wgpu when built with that feature.
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// Seconds to keep serving after the run ends (final status, actors flushing).
+    #[arg(long, default_value_t = 1.0)]
+    pub linger_s: f64,
 }
 
 #[derive(clap::Parser, Debug)]
@@ -86,6 +89,7 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
         run_dir: flags.run_dir.clone(),
         resume: flags.resume,
         backend: flags.backend.clone(),
+        linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

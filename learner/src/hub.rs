@@ -38,6 +38,8 @@ pub struct ActorEntry {
     pub transitions: u64,
     pub subtrajectories: u64,
     pub transitions_this_iteration: u64,
+    pub surplus_transitions: u64,
+    pub stale_transitions: u64,
     pub last_seen: Instant,
 }
 
@@ -68,6 +70,8 @@ pub struct HubState {
     pub last_collect_s: f64,
     pub last_update_s: f64,
     pub last_evaluation: Option<Evaluation>,
+    /// Iterations finished (what `state.iteration` reads once the run is over).
+    pub completed: u64,
     collect_started: Instant,
     next_actor_id: u32,
 }
@@ -112,6 +116,7 @@ impl Hub {
                 last_collect_s: 0.0,
                 last_update_s: 0.0,
                 last_evaluation: None,
+                completed: state.iteration,
                 collect_started: now,
                 next_actor_id: 1,
             }),
@@ -173,6 +178,8 @@ impl Hub {
                 transitions: 0,
                 subtrajectories: 0,
                 transitions_this_iteration: 0,
+                surplus_transitions: 0,
+                stale_transitions: 0,
                 last_seen: Instant::now(),
             },
         );
@@ -203,6 +210,12 @@ impl Hub {
         });
         if let Err(r) = verdict {
             *s.rejected.entry(r).or_default() += 1;
+            if r == Reject::StaleVersion
+                && let Some(a) = s.actors.get_mut(&sub.actor_id)
+            {
+                a.stale_transitions += sub.len() as u64;
+                a.last_seen = Instant::now();
+            }
             return Err(r);
         }
         let n = sub.len() as u64;
@@ -211,6 +224,7 @@ impl Hub {
         let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
         a.last_seen = Instant::now();
         if phase != Phase::Collecting {
+            a.surplus_transitions += n;
             s.surplus_transitions += n;
             return Ok(Offer::Surplus);
         }
@@ -284,6 +298,10 @@ impl Hub {
     pub fn finish(&self) {
         let mut s = self.lock();
         s.state.phase = Phase::Finished;
+        s.state.iteration = s.completed;
+        if let Some(v) = s.snapshot_version {
+            s.state.version = v;
+        }
         let st = s.state;
         drop(s);
         self.state_tx.send_replace(st);
@@ -329,6 +347,8 @@ impl Hub {
                     subtrajectories: a.subtrajectories,
                     transitions_this_iteration: a.transitions_this_iteration,
                     last_seen_s: a.last_seen.elapsed().as_secs_f64(),
+                    surplus_transitions: a.surplus_transitions,
+                    stale_transitions: a.stale_transitions,
                 })
                 .collect(),
             rejected,

@@ -66,6 +66,9 @@ pub struct LearnerOptions {
     pub resume: bool,
     /// burn backend name (`flex`, or `wgpu` with that feature).
     pub backend: String,
+    /// Keep serving (status, late subtrajectories counted as surplus) this long after the
+    /// run ends, so actors can flush and tools can read the final state.
+    pub linger: Duration,
 }
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
@@ -402,6 +405,7 @@ pub async fn run(
     .max_encoding_message_size(opts.config.learner.snapshot_chunk_bytes + 64 * 1024);
 
     let stop_hub = hub.clone();
+    let linger = opts.linger;
     let stop = async move {
         tokio::select! {
             _ = shutdown => {
@@ -411,8 +415,8 @@ pub async fn run(
             _ = done_rx => {}
         }
         stop_hub.finish();
-        // Let watchers see the final state before connections close.
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        // Let watchers see the final state (and actors flush) before connections close.
+        tokio::time::sleep(linger).await;
     };
     tonic::transport::Server::builder()
         .add_service(health_service)

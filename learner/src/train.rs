@@ -188,6 +188,7 @@ impl Training {
             let mean = mean_stats(&stats);
             let line = {
                 let mut s = self.hub.lock();
+                s.completed = self.iteration;
                 s.last_update = mean.clone();
                 s.last_update_s = update_s;
                 s.updates_per_s = stats.len() as f64 / update_s.max(1e-9);

@@ -71,6 +71,8 @@ pub trait ActorLink: Send {
     fn newest_snapshot(&mut self) -> Result<Option<Snapshot>, LinkError>;
     /// Subtrajectories the learner acknowledged as not taken (stale version), so far.
     fn not_taken(&self) -> u64;
+    /// Waits (briefly) until what was sent has reached the learner, before the actor leaves.
+    fn close(&mut self);
 }
 
 /// What the background tasks of a gRPC link learn.
@@ -108,7 +110,8 @@ pub fn connect(addr: &str, info: &ActorInfo) -> Result<Box<dyn ActorLink>, LinkE
 pub struct GrpcLink {
     rt: Runtime,
     reg: Registration,
-    tx: mpsc::Sender<proto::SubtrajectoryMessage>,
+    tx: Option<mpsc::Sender<proto::SubtrajectoryMessage>>,
+    acks: Option<tokio::task::JoinHandle<()>>,
     shared: Arc<Mutex<Shared>>,
     have: Option<u64>,
 }
@@ -187,7 +190,7 @@ impl GrpcLink {
         let (tx, rx) = mpsc::channel::<proto::SubtrajectoryMessage>(4);
         let mut push_client = client.clone();
         let sh = shared.clone();
-        rt.spawn(async move {
+        let acks = rt.spawn(async move {
             let acks = push_client
                 .push_subtrajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
                 .await;
@@ -262,7 +265,8 @@ impl GrpcLink {
         Ok(Self {
             rt,
             reg,
-            tx,
+            tx: Some(tx),
+            acks: Some(acks),
             shared,
             have: None,
         })
@@ -289,7 +293,10 @@ impl ActorLink for GrpcLink {
     fn send(&mut self, sub: &Subtrajectory) -> Result<(), LinkError> {
         self.check()?;
         let msg = proto::SubtrajectoryMessage::from(sub);
-        let tx = self.tx.clone();
+        let tx = self
+            .tx
+            .clone()
+            .ok_or_else(|| LinkError::Disconnected("link closed".into()))?;
         self.rt
             .block_on(tx.send(msg))
             .map_err(|_| LinkError::Disconnected("push stream closed".into()))?;
@@ -315,6 +322,16 @@ impl ActorLink for GrpcLink {
 
     fn not_taken(&self) -> u64 {
         self.shared.lock().unwrap().not_taken
+    }
+
+    fn close(&mut self) {
+        // Ending the push stream lets the learner answer the rest; the ack task ends with it.
+        self.tx = None;
+        if let Some(acks) = self.acks.take() {
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(3), acks).await });
+        }
     }
 }
 
@@ -350,6 +367,13 @@ impl ActorLink for ShmLink {
 
     fn not_taken(&self) -> u64 {
         0
+    }
+
+    fn close(&mut self) {
+        // iceoryx2 drops samples still queued when their publisher goes: give the learner's
+        // pump (which polls every few ms) time to drain them.
+        std::thread::sleep(Duration::from_millis(300));
+        self.grpc.close();
     }
 }
 

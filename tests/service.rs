@@ -1,0 +1,525 @@
+//! The actor–learner service as users run it: real learner and actor processes, real gRPC on
+//! loopback, real iceoryx2 shared memory.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dpail_common::proto::{self, learner_client::LearnerClient};
+use serde_json::Value;
+
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/maze2d-medium.toml");
+
+/// A model and budget small enough for a test to train in seconds.
+fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
+    [
+        "model.dim=8",
+        "model.dim_mults=[1,2]",
+        "model.horizon=8",
+        "model.steps=10",
+        "learner.updates_per_iteration=5",
+        "learner.batch_size=16",
+        "learner.checkpoint_every=1",
+        "actor.num_envs=4",
+        "actor.execute=8",
+        "actor.subtrajectory_len=32",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([
+        format!("actor.transport={transport}"),
+        format!("learner.iterations={iterations}"),
+        format!("learner.transitions_per_iteration={per_iteration}"),
+    ])
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect()
+}
+
+fn dpail() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dpail"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+/// The learner's address, once it is serving (it writes learner.json after binding).
+fn wait_for_learner(run_dir: &Path, child: &mut Child) -> String {
+    let start = Instant::now();
+    loop {
+        if let Ok(Some(st)) = child.try_wait() {
+            panic!("process exited early: {st}");
+        }
+        if let Ok(text) = std::fs::read_to_string(run_dir.join("learner.json")) {
+            let v: Value = serde_json::from_str(&text).unwrap();
+            return v["listen"].as_str().unwrap().to_string();
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "learner never served"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn status(addr: &str) -> Value {
+    let out = dpail()
+        .args(["status", "--json", "--addr", addr])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn last_json_line(out: &[u8]) -> Value {
+    let text = String::from_utf8_lossy(out);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or_else(|| {
+            panic!("no JSON summary in:\n{text}");
+        });
+    serde_json::from_str(line).unwrap()
+}
+
+fn metrics_versions(run_dir: &Path) -> Vec<u64> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<Value>(l).unwrap()["version"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect()
+}
+
+fn learner(run_dir: &Path, args: &[String]) -> Child {
+    dpail()
+        .args([
+            "learner",
+            "--config",
+            CONFIG,
+            "--listen",
+            "127.0.0.1:0",
+            "--linger-s",
+            "10",
+        ])
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn actor(addr: &str, slot: u32, args: &[String]) -> Child {
+    dpail()
+        .args(["actor", "--config", CONFIG, "--learner", addr])
+        .args(["--slot", &slot.to_string()])
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn two_actors_three_iterations_over_grpc_and_shared_memory() {
+    for transport in ["grpc", "shm"] {
+        let dir = tempfile::tempdir().unwrap();
+        let run_dir = dir.path().join("run");
+        let args = tiny(transport, 3, 1500);
+        let mut l = learner(&run_dir, &args);
+        let addr = wait_for_learner(&run_dir, &mut l);
+        let actors: Vec<Child> = (0..2).map(|i| actor(&addr, i, &args)).collect();
+        let sent: Vec<(u32, Value)> = actors
+            .into_iter()
+            .map(|a| {
+                let pid = a.id();
+                let out = a.wait_with_output().unwrap();
+                assert!(out.status.success(), "{transport}: actor failed");
+                (pid, last_json_line(&out.stdout))
+            })
+            .collect();
+        // The learner lingers after the run: its final status is what the actors sent.
+        let s = status(&addr);
+        assert_eq!(s["phase"], "finished", "{transport}: {s}");
+        assert_eq!(s["iteration"], 3);
+        assert_eq!(s["snapshot_version"], 3);
+        let actors = s["actors"].as_array().unwrap();
+        assert_eq!(actors.len(), 2, "{transport}: {s}");
+        let mut total = 0;
+        for (pid, summary) in &sent {
+            assert_eq!(summary["finished"], true);
+            let a = actors
+                .iter()
+                .find(|a| a["pid"].as_u64() == Some(*pid as u64))
+                .unwrap_or_else(|| panic!("{transport}: actor {pid} not in status {s}"));
+            assert_eq!(a["transport"], transport);
+            let took = a["transitions"].as_u64().unwrap();
+            assert!(
+                took > 0,
+                "{transport}: actor {pid} contributed nothing: {s}"
+            );
+            total += took;
+            let accounted = took
+                + a["surplus_transitions"].as_u64().unwrap()
+                + a["stale_transitions"].as_u64().unwrap();
+            assert_eq!(
+                accounted,
+                summary["transitions_sent"].as_u64().unwrap(),
+                "{transport}: learner's count for actor {pid} differs from what it sent: {s} vs {summary}"
+            );
+        }
+        assert_eq!(s["transitions_total"].as_u64().unwrap(), total);
+        assert!(total >= 3 * 1500);
+        assert!(
+            s["rejected"]
+                .as_object()
+                .unwrap()
+                .get("non_finite")
+                .is_none()
+        );
+        let out = l.wait_with_output().unwrap();
+        assert!(out.status.success());
+        let summary = last_json_line(&out.stdout);
+        assert_eq!(
+            (
+                summary["iteration"].as_u64(),
+                summary["completed"].as_bool()
+            ),
+            (Some(3), Some(true))
+        );
+        assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3], "{transport}");
+        assert!(run_dir.join("policy.safetensors").is_file());
+    }
+}
+
+fn train(run_dir: &Path, args: &[String]) -> Child {
+    dpail()
+        .args([
+            "train",
+            "--config",
+            CONFIG,
+            "--listen",
+            "127.0.0.1:0",
+            "--actors",
+            "2",
+            "--quiet",
+        ])
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn wait_until(addr: &str, what: &str, mut ok: impl FnMut(&Value) -> bool) -> Value {
+    let start = Instant::now();
+    loop {
+        if let Ok(out) = dpail().args(["status", "--json", "--addr", addr]).output()
+            && out.status.success()
+        {
+            let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+            if ok(&s) {
+                return s;
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(30));
+    }
+}
+
+#[test]
+fn killed_actor_is_restarted_and_the_run_completes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut t = train(&run_dir, &tiny("shm", 4, 4000));
+    let addr = wait_for_learner(&run_dir, &mut t);
+    let s = wait_until(&addr, "both actors mid-iteration", |s| {
+        s["phase"] == "collecting"
+            && s["actors"].as_array().is_some_and(|a| a.len() == 2)
+            && s["transitions_this_iteration"].as_u64() > Some(0)
+    });
+    let pid = s["actors"][0]["pid"].as_u64().unwrap();
+    assert!(
+        Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out = t.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = last_json_line(&out.stdout);
+    assert_eq!(summary["completed"], true, "{summary}");
+    assert_eq!(summary["iteration"], 4);
+    assert!(
+        summary["actor_restarts"].as_u64().unwrap() >= 1,
+        "{summary}"
+    );
+    assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3, 4]);
+}
+
+#[test]
+fn resumed_run_ends_where_an_uninterrupted_one_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = tiny("shm", 4, 2000);
+    let whole = dir.path().join("whole");
+    let out = train(&whole, &args).wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let a = last_json_line(&out.stdout);
+
+    let stopped = dir.path().join("stopped");
+    let mut t = train(&stopped, &args);
+    let addr = wait_for_learner(&stopped, &mut t);
+    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &t.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out = t.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let b = last_json_line(&out.stdout);
+    assert_eq!(
+        b["completed"], false,
+        "the stop came too late to test resuming: {b}"
+    );
+    let reached = b["iteration"].as_u64().unwrap();
+    assert!((2..4).contains(&reached));
+
+    let out = dpail()
+        .args([
+            "train",
+            "--resume",
+            "--listen",
+            "127.0.0.1:0",
+            "--actors",
+            "2",
+            "--quiet",
+        ])
+        .arg("--run-dir")
+        .arg(&stopped)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let c = last_json_line(&out.stdout);
+    assert_eq!(c["completed"], true);
+    assert_eq!(
+        (c["iteration"].clone(), c["version"].clone()),
+        (a["iteration"].clone(), a["version"].clone())
+    );
+    assert_eq!(c["run_id"], b["run_id"], "a resumed run keeps its id");
+    assert_eq!(metrics_versions(&stopped), vec![1, 2, 3, 4]);
+}
+
+fn sub(actor_id: u32, version: u64, t: usize) -> proto::SubtrajectoryMessage {
+    proto::SubtrajectoryMessage {
+        actor_id,
+        version,
+        seed: 0,
+        obs_dim: 4,
+        act_dim: 2,
+        states: vec![0.1; 4 * t],
+        actions: vec![0.0; 2 * t],
+        episode_starts: vec![],
+    }
+}
+
+/// Pushes one subtrajectory on a fresh stream; returns the refusal status, if any.
+async fn push_one(
+    client: &mut LearnerClient<tonic::transport::Channel>,
+    msg: proto::SubtrajectoryMessage,
+) -> Option<tonic::Status> {
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(msg).await.unwrap();
+    drop(tx);
+    let mut acks = match client
+        .push_subtrajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+    {
+        Ok(r) => r.into_inner(),
+        Err(s) => return Some(s),
+    };
+    loop {
+        match acks.message().await {
+            Ok(Some(_)) => continue,
+            Ok(None) => return None,
+            Err(s) => return Some(s),
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_refused_counted_and_the_run_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let args = tiny("shm", 2, 1000);
+    let mut l = learner(&run_dir, &args);
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let url = format!("http://{addr}");
+        let channel = tonic::transport::Endpoint::from_shared(url)
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+
+        // Health and reflection answer stock clients.
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        let start = Instant::now();
+        loop {
+            let r = health
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: "dpail.v1.Learner".into(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            if r.status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 {
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(30), "never SERVING");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        use tonic_reflection::pb::v1::{
+            ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+        };
+        let mut refl = ServerReflectionClient::new(channel.clone());
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut resp = refl
+            .server_reflection_info(tokio_stream::iter([req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(MessageResponse::ListServicesResponse(list)) =
+            resp.message().await.unwrap().unwrap().message_response
+        else {
+            panic!("no service list");
+        };
+        let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+        assert!(names.contains(&"dpail.v1.Learner".to_string()), "{names:?}");
+        assert!(
+            names.contains(&"grpc.health.v1.Health".to_string()),
+            "{names:?}"
+        );
+
+        let mut client = LearnerClient::new(channel);
+        let wrong_env = client
+            .register(proto::RegisterRequest {
+                env: "halfcheetah-v3".into(),
+                obs_dim: 17,
+                act_dim: 6,
+                transport: "grpc".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(wrong_env.code(), tonic::Code::FailedPrecondition);
+        let reg = client
+            .register(proto::RegisterRequest {
+                env: "maze2d-medium-v1".into(),
+                obs_dim: 4,
+                act_dim: 2,
+                transport: "grpc".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let id = reg.actor_id;
+        let mut nan = sub(id, 0, 16);
+        nan.states[5] = f32::NAN;
+        let mut dims = sub(id, 0, 16);
+        dims.obs_dim = 3;
+        let cases = [
+            (nan, tonic::Code::InvalidArgument, "non_finite"),
+            (dims, tonic::Code::InvalidArgument, "wrong_dimensions"),
+            (
+                sub(id, 99, 16),
+                tonic::Code::InvalidArgument,
+                "unknown_version",
+            ),
+            (
+                sub(999, 0, 16),
+                tonic::Code::FailedPrecondition,
+                "unknown_actor",
+            ),
+            (sub(id, 0, 1_000_000), tonic::Code::OutOfRange, "oversized"),
+        ];
+        for (msg, code, reason) in cases {
+            let st = push_one(&mut client, msg).await.expect("refused");
+            assert_eq!(st.code(), code, "{reason}: {st:?}");
+            assert!(st.message().contains(reason), "{reason}: {}", st.message());
+        }
+        // A good one on a fresh stream is still taken.
+        assert!(push_one(&mut client, sub(id, 0, 16)).await.is_none());
+
+        // Over shared memory a bad sample is dropped and counted.
+        let cfg =
+            dpail_common::config::RunConfig::load(Path::new(CONFIG), &args_without_flags(&args))
+                .unwrap();
+        let end = dpail_common::transport::shm::ShmActorEnd::open(
+            &reg.shm_prefix,
+            &dpail_common::transport::shm::ShmLimits::for_run(&cfg),
+        )
+        .unwrap();
+        let mut bad: dpail_common::transport::Subtrajectory = sub(id, 0, 16).into();
+        bad.actions[3] = f32::INFINITY;
+        end.send(&bad).unwrap();
+        // Keep the publisher alive until the learner has read it.
+        let s = wait_until(&addr, "the shared-memory refusal", |s| {
+            s["rejected"]["non_finite"] == 2
+        });
+        drop(end);
+        assert_eq!(s["rejected"]["wrong_dimensions"], 1, "{s}");
+        assert_eq!(s["rejected"]["unknown_version"], 1);
+        assert_eq!(s["rejected"]["unknown_actor"], 1);
+        assert_eq!(s["rejected"]["oversized"], 1);
+        assert_eq!(s["transitions_total"], 16, "only the good one counts: {s}");
+    });
+    // The learner kept serving: a real actor finishes the run.
+    let a = actor(&addr, 0, &args).wait_with_output().unwrap();
+    assert!(a.status.success());
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["iteration"], 2);
+}
+
+fn args_without_flags(args: &[String]) -> Vec<String> {
+    args.iter().filter(|a| *a != "--set").cloned().collect()
+}
