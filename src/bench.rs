@@ -40,11 +40,19 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "peer")]
         models: Vec<String>,
     },
+    /// Actor → learner transport: subtrajectories/s and MB/s from 1, 2, 4 actor processes over
+    /// shared memory and gRPC, and snapshot publish → every actor holding it.
+    Transport(crate::bench_transport::TransportArgs),
+    /// One actor process of `bench transport` (started by it).
+    #[command(hide = true)]
+    TransportPeer(crate::bench_transport::PeerArgs),
 }
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Env { seconds, runs } => bench_env(seconds, runs),
+        BenchCommand::Transport(a) => crate::bench_transport::run(a),
+        BenchCommand::TransportPeer(a) => crate::bench_transport::peer(a),
         BenchCommand::Model {
             backend,
             runs,

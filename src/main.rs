@@ -2,6 +2,7 @@
 //! (and, for the service, in the learner and actor crates).
 
 mod bench;
+mod bench_transport;
 mod cmd_demos;
 mod cmd_env;
 mod cmd_train;

@@ -381,3 +381,65 @@ fn dpail_iterations_move_samples_toward_two_expert_modes() {
         "both modes kept: {counts:?}"
     );
 }
+
+#[test]
+fn restored_trainer_continues_exactly_like_the_original() {
+    // What `--resume` relies on: θ, θ_old, Adam's moments and the noise stream all come back.
+    let cfg = small(3, 2, 8);
+    let d = cfg.transition_dim() * cfg.horizon;
+    let device = Device::flex();
+    let mut a = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device);
+    let (x, g) = (random_windows(8, d, 2), random_windows(8, d, 3));
+    fn batch(v: &[f32]) -> Windows<'_> {
+        Windows {
+            data: v,
+            count: v.len() / (5 * 8),
+        }
+    }
+    assert_eq!(d, 5 * 8);
+    for _ in 0..3 {
+        a.dpail_step(batch(&x), batch(&g));
+    }
+    a.update_snapshot();
+    a.dpail_step(batch(&x), batch(&g));
+    let saved = a.state();
+    // Another init, another seed: everything must come from the saved state.
+    let mut b = Trainer::new(
+        &policy(&cfg, 7),
+        DpailConfig {
+            seed: 99,
+            ..DpailConfig::default()
+        },
+        &device,
+    );
+    b.restore(&saved).unwrap();
+    // Adam's record lists parameters in hash order, so compare what it does, not its bytes.
+    let again = b.state();
+    assert!(again.theta == saved.theta && again.snapshot == saved.snapshot);
+    assert_eq!(
+        (again.rng_word_pos, again.steps_done),
+        (saved.rng_word_pos, saved.steps_done)
+    );
+    for _ in 0..2 {
+        let (sa, sb) = (
+            a.dpail_step(batch(&x), batch(&g)),
+            b.dpail_step(batch(&x), batch(&g)),
+        );
+        assert_eq!(sa, sb);
+    }
+    let (sa, sb) = (a.state(), b.state());
+    assert!(
+        sa.theta == sb.theta && sa.snapshot == sb.snapshot,
+        "weights diverged"
+    );
+    // A fresh optimiser instead of the saved one gives a different step (the test can fail).
+    let mut c = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device);
+    let mut no_adam = saved.clone();
+    no_adam.optimizer = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device)
+        .state()
+        .optimizer;
+    c.restore(&no_adam).unwrap();
+    c.dpail_step(batch(&x), batch(&g));
+    c.dpail_step(batch(&x), batch(&g));
+    assert!(c.state().theta != a.state().theta);
+}

@@ -298,38 +298,23 @@ fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::Atom
             }
         }
         idle = if got { 0 } else { idle.saturating_add(1) };
+        // Short naps while data flows, longer ones once actors have gone quiet (updates).
         if idle > 0 {
-            std::thread::sleep(Duration::from_micros(if idle > 1000 { 2000 } else { 500 }));
+            std::thread::sleep(Duration::from_micros(if idle > 2000 { 2000 } else { 50 }));
         }
     }
 }
 
-/// Runs the learner until the configured iterations are done or `shutdown` resolves.
-pub async fn run(
+/// Serves a hub until `stop` resolves: the learner service, grpc.health.v1 (NOT_SERVING until
+/// the first snapshot and again once the run ends), reflection v1 and v1alpha, and, with
+/// `shm`, the shared-memory ingest.
+pub async fn serve(
     listener: TcpListener,
-    opts: LearnerOptions,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<Summary, LearnerError> {
-    let o2 = opts.clone();
-    let (training, facts) = tokio::task::spawn_blocking(move || prepare(&o2))
-        .await
-        .map_err(|_| LearnerError::Panicked)??;
-    let hub = training.hub.clone();
-    let record = serde_json::json!({
-        "run_id": facts.run_id,
-        "env": facts.env,
-        "seed": facts.seed,
-        "resumed": opts.resume,
-        "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
-        "shm_prefix": facts.shm_prefix,
-        "backend": opts.backend,
-        "dpail_version": env!("CARGO_PKG_VERSION"),
-    });
-    dpail_common::io::atomic_write(
-        &opts.run_dir.join("learner.json"),
-        serde_json::to_string_pretty(&record).unwrap().as_bytes(),
-    )?;
-
+    hub: Arc<Hub>,
+    shm: Option<ShmLimits>,
+    chunk_bytes: usize,
+    stop: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), LearnerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_service_status(
@@ -365,25 +350,16 @@ pub async fn run(
         });
     }
 
+    let facts = hub.facts.clone();
     let pump_done = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let pump = if opts.config.learner.shm {
-        let end = ShmLearnerEnd::open(&facts.shm_prefix, &ShmLimits::for_run(&opts.config))?;
-        let (h, d) = (hub.clone(), pump_done.clone());
-        Some(std::thread::spawn(move || shm_pump(h, end, d)))
-    } else {
-        None
+    let pump = match shm {
+        Some(limits) => {
+            let end = ShmLearnerEnd::open(&facts.shm_prefix, &limits)?;
+            let (h, d) = (hub.clone(), pump_done.clone());
+            Some(std::thread::spawn(move || shm_pump(h, end, d)))
+        }
+        None => None,
     };
-
-    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
-    let trainer_thread = std::thread::Builder::new()
-        .name("dpail-train".into())
-        .spawn(move || {
-            model::backend::init_cpu_threads();
-            let r = training.run();
-            let _ = done_tx.send(());
-            r
-        })?;
-
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -399,11 +375,60 @@ pub async fn run(
     let max_msg = 64 * 1024 + facts.max_subtrajectory_len * (d + 1) * 5;
     let learner = LearnerServer::new(service::LearnerService {
         hub: hub.clone(),
-        chunk_bytes: opts.config.learner.snapshot_chunk_bytes,
+        chunk_bytes,
     })
     .max_decoding_message_size(max_msg)
-    .max_encoding_message_size(opts.config.learner.snapshot_chunk_bytes + 64 * 1024);
+    .max_encoding_message_size(chunk_bytes + 64 * 1024);
 
+    let served = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(learner)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
+        .await;
+    pump_done.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(p) = pump {
+        let _ = p.join();
+    }
+    Ok(served?)
+}
+
+/// Runs the learner until the configured iterations are done or `shutdown` resolves.
+pub async fn run(
+    listener: TcpListener,
+    opts: LearnerOptions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<Summary, LearnerError> {
+    let o2 = opts.clone();
+    let (training, facts) = tokio::task::spawn_blocking(move || prepare(&o2))
+        .await
+        .map_err(|_| LearnerError::Panicked)??;
+    let hub = training.hub.clone();
+    let record = serde_json::json!({
+        "run_id": facts.run_id,
+        "env": facts.env,
+        "seed": facts.seed,
+        "resumed": opts.resume,
+        "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        "shm_prefix": facts.shm_prefix,
+        "backend": opts.backend,
+        "dpail_version": env!("CARGO_PKG_VERSION"),
+    });
+    dpail_common::io::atomic_write(
+        &opts.run_dir.join("learner.json"),
+        serde_json::to_string_pretty(&record).unwrap().as_bytes(),
+    )?;
+
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+    let trainer_thread = std::thread::Builder::new()
+        .name("dpail-train".into())
+        .spawn(move || {
+            model::backend::init_cpu_threads();
+            let r = training.run();
+            let _ = done_tx.send(());
+            r
+        })?;
     let stop_hub = hub.clone();
     let linger = opts.linger;
     let stop = async move {
@@ -418,21 +443,23 @@ pub async fn run(
         // Let watchers see the final state (and actors flush) before connections close.
         tokio::time::sleep(linger).await;
     };
-    tonic::transport::Server::builder()
-        .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(learner)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
-        .await?;
+    let shm = opts
+        .config
+        .learner
+        .shm
+        .then(|| ShmLimits::for_run(&opts.config));
+    serve(
+        listener,
+        hub.clone(),
+        shm,
+        opts.config.learner.snapshot_chunk_bytes,
+        stop,
+    )
+    .await?;
     let result = tokio::task::spawn_blocking(move || trainer_thread.join())
         .await
         .map_err(|_| LearnerError::Panicked)?
         .map_err(|_| LearnerError::Panicked)?;
-    pump_done.store(true, std::sync::atomic::Ordering::SeqCst);
-    if let Some(p) = pump {
-        let _ = p.join();
-    }
     let summary = result?;
     dpail_common::io::atomic_write(
         &opts.run_dir.join("summary.json"),

@@ -58,7 +58,7 @@ impl ShmLimits {
         let d = cfg.model.obs_dim + cfg.model.act_dim;
         Self {
             max_actors: 32,
-            buffer: 16,
+            buffer: 64,
             subtrajectory_floats: 16 + cfg.actor.subtrajectory_len * (d + 1),
             snapshot_bytes: 4 << 20,
         }
@@ -239,7 +239,7 @@ impl ShmActorEnd {
     pub fn send(&self, sub: &Subtrajectory) -> Result<(), ShmError> {
         let data = sub.encode();
         let start = Instant::now();
-        let mut wait = Duration::from_micros(200);
+        let mut tries = 0u32;
         loop {
             let sample = self
                 .subtrajectories
@@ -254,8 +254,13 @@ impl ShmActorEnd {
                 let _ = self.services.node.try_cleanup_dead_nodes();
                 return Err(ShmError::NotDelivered(self.send_timeout));
             }
-            std::thread::sleep(wait);
-            wait = (wait * 2).min(Duration::from_millis(20));
+            // A full buffer usually drains within microseconds: yield first, then nap.
+            tries += 1;
+            if tries < 64 {
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(Duration::from_micros(if tries < 1000 { 50 } else { 1000 }));
+            }
         }
     }
 
