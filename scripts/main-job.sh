@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
-# The main job, from a fresh clone: set-up, release build, then the Maze2d-medium expert
-# demonstrations (15 episodes over the 3 goals). Later stages (train learner + actors, evaluate,
-# plot) join here as they land. Pass SEED=… to change the seed; outputs go under runs/.
+# The main job, from a fresh clone: set-up, release build, then DPAIL on Maze2d-medium with the
+# learner plus 2 actor processes on this host (shared-memory transport), using the quick config
+# (about 10 minutes of training on 2 cores). SEED=… changes the seed; CONFIG=… the config
+# (configs/maze2d-medium.toml is the full-quality one); the run goes to runs/main-seed$SEED.
+# Evaluation and plots join here with the evaluation issue.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 cargo build --release --locked --bin dpail
 seed=${SEED:-0}
-out=runs/demos/maze2d-medium-v1-seed$seed.safetensors
-if [ -s "$out" ] && target/release/dpail demos info "$out" >/dev/null 2>&1; then
-  echo "[main] reusing $out"
+config=${CONFIG:-configs/maze2d-medium-quick.toml}
+run=runs/main-seed$seed
+if [ -d "$run/checkpoints" ] && [ -z "${FRESH:-}" ]; then
+  echo "[main] resuming $run (FRESH=1 starts over)"
+  target/release/dpail train --resume --run-dir "$run" --actors 2 --listen 127.0.0.1:0
 else
-  target/release/dpail demos generate --config configs/maze2d-medium.toml --seed "$seed" --out "$out"
+  rm -rf "$run"
+  target/release/dpail train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 \
+    --set learner.seed="$seed" --set demos.seed="$seed"
 fi
-target/release/dpail demos info "$out"
-echo "[main] Maze2d-medium expert demonstrations: $out"
+echo "[main] run folder: $run (config.toml, metrics.jsonl, checkpoints/, policy.safetensors, logs/)"

@@ -377,7 +377,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         });
     }
 
-    let bar = if args.quiet {
+    // Without a terminal (a log file, CI) progress goes out as periodic log lines instead.
+    let quiet = args.quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(config.learner.iterations).with_style(
@@ -446,7 +448,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 s.transitions_per_s,
                 u.loss
             );
-            if args.quiet && last_log.elapsed() > Duration::from_secs(10) {
+            if quiet && last_log.elapsed() > Duration::from_secs(10) {
                 last_log = Instant::now();
                 tracing::info!("iteration {}/{}: {msg}", st.iteration, st.iterations);
             }

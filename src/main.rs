@@ -5,6 +5,7 @@ mod bench;
 mod bench_transport;
 mod cmd_demos;
 mod cmd_env;
+mod cmd_eval;
 mod cmd_train;
 
 use clap::{Parser, Subcommand};
@@ -30,6 +31,8 @@ enum Command {
     Demos(cmd_demos::DemosCommand),
     /// Train: the learner plus N actor processes on this host.
     Train(cmd_train::TrainArgs),
+    /// Evaluate a run's policy as the paper does (score, mode entropy, MMD) into RUN/eval.json.
+    Eval(cmd_eval::EvalArgs),
     /// The learner's state over gRPC.
     Status(cmd_train::StatusArgs),
     /// The learner process alone (what `train` starts; use it to deploy by hand).
@@ -56,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(c) => bench::run(c),
         Command::Train(a) => cmd_train::train(a),
         Command::Status(a) => cmd_train::status(a),
+        Command::Eval(a) => cmd_eval::eval(a),
         Command::Learner(f) => dpail_learner::cli::run_flags(f),
         Command::Actor(f) => dpail_actor::cli::run_flags(f),
     }

@@ -22,6 +22,8 @@ fn shipped_configs_parse() {
         let demos: MazeDemoConfig = section("demos").try_into().unwrap();
         let model: ModelConfig = section("model").try_into().unwrap();
         let _: DpailConfig = section("dpail").try_into().unwrap();
+        // The whole file as the launcher reads it, every section and field known.
+        dpail_common::config::RunConfig::load(&path, &[]).unwrap();
         model.validate().unwrap();
         let spec = dpail_common::env::spec_of(&demos.env).unwrap();
         assert_eq!(

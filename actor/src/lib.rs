@@ -54,6 +54,12 @@ pub struct ActorSummary {
     pub last_version: Option<u64>,
     /// The learner said the run is over (rather than this actor being stopped).
     pub finished: bool,
+    /// Where the time went: sampling windows, stepping environments, sending (transfer
+    /// including back-pressure), waiting for the learner (updates, snapshots).
+    pub sample_s: f64,
+    pub env_s: f64,
+    pub send_s: f64,
+    pub wait_s: f64,
 }
 
 /// splitmix64: independent seeds from (run seed, slot, version).
@@ -204,7 +210,9 @@ fn rollouts(
             return Ok(());
         }
         if state.phase != Phase::Collecting || version != Some(state.version) {
+            let t = Instant::now();
             nap(stop, Duration::from_millis(5));
+            summary.wait_s += t.elapsed().as_secs_f64();
             continue;
         }
         let v = state.version;
@@ -218,7 +226,9 @@ fn rollouts(
                 .iter()
                 .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
                 .collect();
+            let t = Instant::now();
             let acts = policy.sample_actions(&states, cfg.temperature, &mut rng);
+            summary.sample_s += t.elapsed().as_secs_f64();
             for (k, &i) in need.iter().enumerate() {
                 let w = &acts[k * h * a..(k + 1) * h * a];
                 tracks[i].plan = w
@@ -240,7 +250,9 @@ fn rollouts(
             t.states.extend(obs[i].iter().map(|&x| x as f32));
             t.actions.extend(actions[i].iter().map(|&x| x as f32));
         }
+        let t = Instant::now();
         let step = venv.step(&actions)?;
+        summary.env_s += t.elapsed().as_secs_f64();
         obs = step.obs;
         for (i, t) in tracks.iter_mut().enumerate() {
             if step.steps[i].done() {
@@ -258,7 +270,9 @@ fn rollouts(
                     actions: std::mem::take(&mut t.actions),
                     episode_starts: std::mem::take(&mut t.episode_starts),
                 };
+                let t = Instant::now();
                 link.send(&sub)?;
+                summary.send_s += t.elapsed().as_secs_f64();
                 summary.transitions_sent += sub.len() as u64;
                 summary.subtrajectories_sent += 1;
             }

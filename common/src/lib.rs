@@ -5,6 +5,7 @@ pub mod config;
 pub mod dataset;
 pub mod demos;
 pub mod env;
+pub mod eval;
 pub mod io;
 pub mod model;
 pub mod proto;

@@ -190,12 +190,23 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     } else if cfg.learner.bc_warmup_steps > 0 {
         let width = cfg.model.horizon * d;
         let mut buf = Vec::new();
-        for _ in 0..cfg.learner.bc_warmup_steps {
+        let (start, mut last_log) = (std::time::Instant::now(), std::time::Instant::now());
+        let steps = cfg.learner.bc_warmup_steps;
+        for k in 0..steps {
             expert.sample(cfg.learner.batch_size, &mut batch_rng, &mut buf);
-            trainer.bc_step(model::objective::Windows {
+            let (loss, _) = trainer.bc_step(model::objective::Windows {
                 data: &buf,
                 count: buf.len() / width,
             });
+            if last_log.elapsed() > Duration::from_secs(10) || k + 1 == steps {
+                last_log = std::time::Instant::now();
+                let rate = (k + 1) as f64 / start.elapsed().as_secs_f64();
+                tracing::info!(
+                    "Diffusion-BC warm start {}/{steps}: loss {loss:.4} ({rate:.1} steps/s, eta {:.0} s)",
+                    k + 1,
+                    (steps - k - 1) as f64 / rate
+                );
+            }
         }
         // θ_old starts from the warm-started weights.
         let keep = trainer.config.snapshot_update;
@@ -272,13 +283,13 @@ fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::Atom
                     got = true;
                     match Subtrajectory::decode(&data) {
                         Ok(sub) => {
-                            if let Err(r) = hub.offer(sub) {
-                                if r != Reject::StaleVersion {
-                                    tracing::warn!(
-                                        reason = r.name(),
-                                        "shared-memory subtrajectory dropped"
-                                    );
-                                }
+                            if let Err(r) = hub.offer(sub)
+                                && r != Reject::StaleVersion
+                            {
+                                tracing::warn!(
+                                    reason = r.name(),
+                                    "shared-memory subtrajectory dropped"
+                                );
                             }
                         }
                         Err(r) => {

@@ -223,7 +223,9 @@ impl Training {
                 "iteration done"
             );
             self.append_metrics(line)?;
-            if self.iteration % cfg.checkpoint_every == 0 || self.iteration == cfg.iterations {
+            if self.iteration.is_multiple_of(cfg.checkpoint_every)
+                || self.iteration == cfg.iterations
+            {
                 self.save(started)?;
                 saved_at = self.iteration;
             }

@@ -335,6 +335,7 @@ mod tests {
 
         // An actor that arrives after both snapshots gets the newest one only.
         let mut actor = ShmActorEnd::open(&prefix, &limits()).unwrap();
+        learner.serve_late_subscribers().unwrap();
         let snap = actor.newest_snapshot(None).unwrap().unwrap();
         assert_eq!((snap.version, snap.bytes.len()), (2, 3000));
         assert!(actor.newest_snapshot(Some(2)).unwrap().is_none());

@@ -1,0 +1,201 @@
+//! `dpail eval`: the paper's evaluation (section 5.2) of a run's policy: per seed, episodes
+//! from fresh resets with the actors' sampler; score, mode entropy and state–action MMD to the
+//! expert demonstrations; `eval.json` in the run folder.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use dpail_common::Dataset;
+use dpail_common::config::RunConfig;
+use dpail_common::eval::{self, EpisodeRecord, RolloutSpec};
+use dpail_common::model::{self, load_policy};
+use rand::SeedableRng;
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// The run folder (its config.toml, policy.safetensors and expert data are used).
+    #[arg(long)]
+    run: PathBuf,
+    /// A policy file other than RUN/policy.safetensors.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Episodes per seed (paper: 50).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Seeds (paper: 5).
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+    /// First seed; seed k resets its episodes from 1_000_000·(k+1).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Points per set for the MMD (subsampled without replacement).
+    #[arg(long, default_value_t = 1000)]
+    mmd_points: usize,
+    #[arg(long, default_value = "flex")]
+    backend: String,
+    /// Where to write the result (default RUN/eval.json).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn expert_rows(ds: &Dataset, o: usize, a: usize) -> Vec<f32> {
+    let mut rows = Vec::new();
+    for e in &ds.episodes {
+        for t in 0..e.len() {
+            rows.extend_from_slice(&e.observations[t * o..(t + 1) * o]);
+            rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
+        }
+    }
+    rows
+}
+
+fn rows_of(eps: &[EpisodeRecord], o: usize, a: usize) -> Vec<f32> {
+    let mut rows = Vec::new();
+    for e in eps {
+        for t in 0..e.length {
+            rows.extend_from_slice(&e.states[t * o..(t + 1) * o]);
+            rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
+        }
+    }
+    rows
+}
+
+pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
+    let spec = dpail_common::env::spec_of(cfg.env())?;
+    let path = if cfg.learner.dataset.is_empty() {
+        run.join("expert.safetensors")
+    } else {
+        PathBuf::from(&cfg.learner.dataset)
+    };
+    Dataset::read_for_env(&path, &spec).with_context(|| format!("expert data {}", path.display()))
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let cfg = RunConfig::load(&args.run.join("config.toml"), &[])?;
+    let device = model::backend::device(&args.backend)?;
+    let policy_path = args
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| args.run.join("policy.safetensors"));
+    let (policy, meta) = load_policy(&policy_path, Some(&cfg.model), &device)?;
+    let expert = expert_for(&args.run, &cfg)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    let d = o + a;
+    let maze = cfg.env().starts_with("maze2d");
+    // Locomotion score: the best mode's return over that mode's mean expert return.
+    let spec = dpail_common::env::spec_of(cfg.env())?;
+    let mut expert_return = vec![0.0; spec.num_modes.max(1)];
+    let mut expert_count = vec![0usize; spec.num_modes.max(1)];
+    for e in &expert.episodes {
+        if e.mode < expert_return.len() {
+            expert_return[e.mode] += e.rewards.iter().map(|&r| r as f64).sum::<f64>();
+            expert_count[e.mode] += 1;
+        }
+    }
+    for (r, c) in expert_return.iter_mut().zip(&expert_count) {
+        *r /= (*c).max(1) as f64;
+    }
+    let mut expert_pts = expert_rows(&expert, o, a);
+    policy.normalizer.normalize(&mut expert_pts, d);
+    let rollout = RolloutSpec {
+        env: cfg.env().to_string(),
+        execute: cfg.actor.execute,
+        temperature: cfg.actor.temperature,
+        batch: args.episodes.min(64),
+    };
+    let bandwidths = eval::mmd_bandwidths();
+    let bar = indicatif::ProgressBar::new(args.episodes as u64 * args.seeds).with_style(
+        indicatif::ProgressStyle::with_template(
+            "eval [{bar:25}] {pos}/{len} episodes ({elapsed}, eta {eta})",
+        )
+        .expect("valid template"),
+    );
+    let mut per_seed = Vec::new();
+    let mut trajectories = Vec::new();
+    let (mut scores, mut entropies, mut mmds) = (Vec::new(), Vec::new(), Vec::new());
+    for k in 0..args.seeds {
+        let seed = args.seed + k;
+        let eps = eval::run_episodes(
+            &policy,
+            &rollout,
+            args.episodes,
+            1_000_000 * (seed + 1),
+            |n| bar.inc(n as u64),
+        )?;
+        let labels: Vec<usize> = eps.iter().map(|e| e.mode).collect();
+        let score = if maze {
+            eps.iter().filter(|e| e.success).count() as f64 / eps.len().max(1) as f64
+        } else {
+            eps.iter()
+                .map(|e| e.mode_returns[e.mode] / expert_return[e.mode].max(1e-9))
+                .sum::<f64>()
+                / eps.len().max(1) as f64
+        };
+        let entropy = eval::mode_entropy(&labels);
+        let mut pts = rows_of(&eps, o, a);
+        policy.normalizer.normalize(&mut pts, d);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let xs = eval::subsample(&expert_pts, d, args.mmd_points, &mut rng);
+        let ys = eval::subsample(&pts, d, args.mmd_points, &mut rng);
+        let mmd = eval::mmd2(&xs, &ys, d, &bandwidths);
+        let mut mode_counts = vec![0usize; spec.num_modes.max(1)];
+        let last = mode_counts.len() - 1;
+        for &l in &labels {
+            mode_counts[l.min(last)] += 1;
+        }
+        per_seed.push(serde_json::json!({
+            "seed": seed, "score": score, "entropy": entropy, "mmd": mmd,
+            "episodes": eps.len(), "mode_counts": mode_counts,
+            "successes": eps.iter().filter(|e| e.success).count(),
+        }));
+        if k == 0 {
+            trajectories = eps
+                .iter()
+                .map(|e| serde_json::json!({"mode": e.mode, "success": e.success, "xy": e.xy}))
+                .collect();
+        }
+        scores.push(score);
+        entropies.push(entropy);
+        mmds.push(mmd);
+    }
+    bar.finish_and_clear();
+    let ms = |v: &[f64]| {
+        let (m, se) = eval::mean_stderr(v);
+        serde_json::json!({"mean": m, "stderr": se})
+    };
+    let result = serde_json::json!({
+        "env": cfg.env(),
+        "checkpoint": policy_path.display().to_string(),
+        "version": meta.get("version"),
+        "iteration": meta.get("iteration"),
+        "episodes": args.episodes,
+        "seeds": args.seeds,
+        "first_seed": args.seed,
+        "score": ms(&scores),
+        "entropy": ms(&entropies),
+        "max_entropy": (spec.num_modes.max(1) as f64).ln(),
+        "mmd": ms(&mmds),
+        "mmd_bandwidths": bandwidths,
+        "mmd_points": args.mmd_points,
+        "per_seed": per_seed,
+        "sampler": {"execute": rollout.execute, "temperature": rollout.temperature},
+    });
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| args.run.join("eval.json"));
+    dpail_common::io::atomic_write(&out, serde_json::to_string_pretty(&result)?.as_bytes())?;
+    dpail_common::io::atomic_write(
+        &out.with_file_name("eval_trajectories.json"),
+        serde_json::to_string(&trajectories)?.as_bytes(),
+    )?;
+    println!(
+        "{}",
+        serde_json::to_string(&serde_json::json!({
+            "eval": out.display().to_string(),
+            "score": result["score"], "entropy": result["entropy"], "mmd": result["mmd"],
+            "version": result["version"],
+        }))?
+    );
+    Ok(())
+}
