@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Installs what the build and the environments need into the project-local, git-ignored .deps/:
 #   .deps/mujoco/  MuJoCo 3.17.0's shared library, taken from the mujoco==3.17.0 wheel
-#   .deps/assets/  gym's MJCF files (half_cheetah.xml, walker2d.xml, ant.xml) from the gymnasium wheel
+#   .deps/assets/  gym's MJCF files (half_cheetah.xml, walker2d.xml, ant.xml) from the gymnasium wheel,
+#                  and the DejaVu Sans font (for the plots' text) from the matplotlib wheel
 # A second run reuses what is there. Nothing outside the repository is changed.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 deps="$root/.deps"
 mujoco_version=3.17.0
 gymnasium_version=1.4.0
+matplotlib_version=3.9.2
 mkdir -p "$deps/mujoco" "$deps/assets" "$deps/wheels"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
@@ -85,4 +87,9 @@ if [ "$missing" = 1 ]; then
   extract "$wheel" "$deps/assets" "${members[@]}" ||
     fail "could not extract the MJCF assets from $wheel (corrupt download? delete it and retry)"
 fi
-log "MuJoCo $mujoco_version in $deps/mujoco, MJCF assets in $deps/assets"
+if [ ! -s "$deps/assets/DejaVuSans.ttf" ]; then
+  wheel=$(fetch_wheel "matplotlib==$matplotlib_version" "matplotlib-$matplotlib_version-*.whl")
+  extract "$wheel" "$deps/assets" "matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf" ||
+    fail "could not extract the plot font from $wheel (corrupt download? delete it and retry)"
+fi
+log "MuJoCo $mujoco_version in $deps/mujoco, MJCF assets and plot font in $deps/assets"

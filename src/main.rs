@@ -6,6 +6,7 @@ mod bench_transport;
 mod cmd_demos;
 mod cmd_env;
 mod cmd_eval;
+mod cmd_plot;
 mod cmd_train;
 
 use clap::{Parser, Subcommand};
@@ -33,6 +34,8 @@ enum Command {
     Train(cmd_train::TrainArgs),
     /// Evaluate a run's policy as the paper does (score, mode entropy, MMD) into RUN/eval.json.
     Eval(cmd_eval::EvalArgs),
+    /// Draw a run's pictures (learning curves; maze trajectories like the paper's Figure 1).
+    Plot(cmd_plot::PlotArgs),
     /// The learner's state over gRPC.
     Status(cmd_train::StatusArgs),
     /// The learner process alone (what `train` starts; use it to deploy by hand).
@@ -60,6 +63,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(a) => cmd_train::train(a),
         Command::Status(a) => cmd_train::status(a),
         Command::Eval(a) => cmd_eval::eval(a),
+        Command::Plot(a) => cmd_plot::plot(a),
         Command::Learner(f) => dpail_learner::cli::run_flags(f),
         Command::Actor(f) => dpail_actor::cli::run_flags(f),
     }

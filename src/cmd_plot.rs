@@ -1,0 +1,336 @@
+//! `dpail plot RUN_DIR`: the run's pictures. `learning_curves.png` (loss and its two terms,
+//! the expert error gap, against iteration and wall-clock, with evaluation points when the run
+//! has them) and, for mazes, `trajectories.png` like the paper's Figures 1 and 6 (walls, start,
+//! goals as stars; the expert demonstrations beside the policy's evaluation rollouts).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use dpail_common::config::RunConfig;
+use dpail_common::env::maze::MazeLayout;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// The run folder.
+    pub run: PathBuf,
+}
+
+const FONT: &[u8] = include_bytes!(env!("DPAIL_PLOT_FONT"));
+
+fn register_font() {
+    use std::sync::Once;
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+type Err = Box<dyn std::error::Error + Send + Sync>;
+
+fn err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
+const MODE_COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+fn series(rows: &[serde_json::Value], x: &str, y: &str) -> Vec<(f64, f64)> {
+    rows.iter()
+        .filter_map(|r| Some((r.get(x)?.as_f64()?, r.get(y)?.as_f64()?)))
+        .collect()
+}
+
+fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for x in v {
+        lo = lo.min(x);
+        hi = hi.max(x);
+    }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        return (lo - 0.5, hi + 0.5);
+    }
+    let pad = (hi - lo) * 0.05;
+    (lo - pad, hi + pad)
+}
+
+fn panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    xlabel: &str,
+    lines: &[(&str, Vec<(f64, f64)>, RGBColor)],
+) -> Result<(), Err> {
+    let (x0, x1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.0)));
+    let (y0, y1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1, y0..y1)?;
+    chart
+        .configure_mesh()
+        .x_desc(xlabel)
+        .label_style(("sans-serif", 14))
+        .draw()?;
+    for (name, pts, color) in lines {
+        let c = *color;
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        if pts.len() <= 40 {
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()?;
+    Ok(())
+}
+
+/// Learning curves from metrics.jsonl (and evals.jsonl, when present).
+pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
+    register_font();
+    let m = read_jsonl(&run.join("metrics.jsonl"));
+    anyhow::ensure!(
+        !m.is_empty(),
+        "{}: no metrics yet",
+        run.join("metrics.jsonl").display()
+    );
+    let evals = read_jsonl(&run.join("evals.jsonl"));
+    let minutes: Vec<serde_json::Value> = m
+        .iter()
+        .map(|r| {
+            let mut r = r.clone();
+            r["wall_min"] = (r["wall_s"].as_f64().unwrap_or(0.0) / 60.0).into();
+            r
+        })
+        .collect();
+    let root = BitMapBackend::new(out, (1400, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let panels = root.split_evenly((2, 2));
+    let blue = MODE_COLORS[0];
+    let orange = MODE_COLORS[1];
+    let green = MODE_COLORS[2];
+    panel(
+        &panels[0],
+        "DPAIL loss (minimised)",
+        "iteration",
+        &[("loss", series(&m, "iteration", "loss"), blue)],
+    )
+    .map_err(err)?;
+    panel(
+        &panels[1],
+        "surrogate terms (maximised)",
+        "iteration",
+        &[
+            ("expert, Eq. 9", series(&m, "iteration", "l_expert"), orange),
+            (
+                "generated, Eq. 10",
+                series(&m, "iteration", "l_generated"),
+                green,
+            ),
+        ],
+    )
+    .map_err(err)?;
+    if evals.is_empty() {
+        panel(
+            &panels[2],
+            "expert error gap e_old - e_theta",
+            "iteration",
+            &[(
+                "gap on expert windows",
+                series(&m, "iteration", "gap_expert"),
+                blue,
+            )],
+        )
+        .map_err(err)?;
+    } else {
+        panel(
+            &panels[2],
+            "evaluation",
+            "iteration",
+            &[
+                ("score", series(&evals, "iteration", "score"), blue),
+                (
+                    "mode entropy",
+                    series(&evals, "iteration", "entropy"),
+                    orange,
+                ),
+            ],
+        )
+        .map_err(err)?;
+    }
+    panel(
+        &panels[3],
+        "loss against wall-clock",
+        "minutes",
+        &[("loss", series(&minutes, "wall_min", "loss"), blue)],
+    )
+    .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+fn maze_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    layout: &MazeLayout,
+    title: &str,
+    paths: &[(usize, Vec<(f64, f64)>)],
+) -> Result<(), Err> {
+    let rows = layout.rows.len() as f64;
+    let cols = layout.rows[0].len() as f64;
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 22))
+        .margin(10)
+        .build_cartesian_2d(-0.5..cols - 0.5, -0.5..rows - 0.5)?;
+    // x (the maze's row index) runs down the picture, y (column) across, as D4RL draws it.
+    let at = |x: f64, y: f64| (y, rows - 1.0 - x);
+    for (r, line) in layout.rows.iter().enumerate() {
+        for (c, ch) in line.chars().enumerate() {
+            if ch == '#' {
+                let (px, py) = at(r as f64, c as f64);
+                chart.draw_series(std::iter::once(Rectangle::new(
+                    [(px - 0.5, py - 0.5), (px + 0.5, py + 0.5)],
+                    RGBColor(60, 60, 60).filled(),
+                )))?;
+            }
+        }
+    }
+    for (mode, pts) in paths {
+        let c = MODE_COLORS[mode % MODE_COLORS.len()];
+        chart.draw_series(LineSeries::new(
+            pts.iter().map(|&(x, y)| at(x, y)),
+            c.mix(0.7).stroke_width(2),
+        ))?;
+    }
+    let (sx, sy) = at(layout.start[0] as f64, layout.start[1] as f64);
+    chart.draw_series(std::iter::once(Circle::new((sx, sy), 9, BLACK.filled())))?;
+    for (g, goal) in layout.goals.iter().enumerate() {
+        let (gx, gy) = at(goal[0] as f64, goal[1] as f64);
+        let c = MODE_COLORS[g % MODE_COLORS.len()];
+        chart.draw_series(std::iter::once(star((gx, gy), 0.35, c)))?;
+    }
+    Ok(())
+}
+
+fn star(center: (f64, f64), r: f64, color: RGBColor) -> Polygon<(f64, f64)> {
+    let pts: Vec<(f64, f64)> = (0..10)
+        .map(|k| {
+            let a = std::f64::consts::PI / 2.0 + k as f64 * std::f64::consts::PI / 5.0;
+            let rr = if k % 2 == 0 { r } else { r * 0.45 };
+            (center.0 + rr * a.cos(), center.1 + rr * a.sin())
+        })
+        .collect();
+    Polygon::new(pts, color.filled())
+}
+
+/// Expert demonstrations beside the policy's evaluation rollouts (first seed).
+pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Result<()> {
+    register_font();
+    let layout = MazeLayout::by_name(cfg.env()).context("not a maze")?;
+    let expert = crate::cmd_eval::expert_for(run, cfg)?;
+    let o = cfg.model.obs_dim;
+    let expert_paths: Vec<(usize, Vec<(f64, f64)>)> = expert
+        .episodes
+        .iter()
+        .map(|e| {
+            let pts = e
+                .observations
+                .chunks_exact(o)
+                .map(|s| (s[0] as f64, s[1] as f64))
+                .collect();
+            (e.mode, pts)
+        })
+        .collect();
+    let rollouts: Vec<serde_json::Value> =
+        std::fs::read_to_string(run.join("eval_trajectories.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+    let policy_paths: Vec<(usize, Vec<(f64, f64)>)> = rollouts
+        .iter()
+        .map(|r| {
+            let mode = r["mode"].as_u64().unwrap_or(0) as usize;
+            let pts = r["xy"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|p| Some((p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            (mode, pts)
+        })
+        .collect();
+    let cols = layout.rows[0].len() as u32;
+    let rows = layout.rows.len() as u32;
+    let cell = 70;
+    let root =
+        BitMapBackend::new(out, (2 * cols * cell + 40, rows * cell + 60)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let halves = root.split_evenly((1, 2));
+    maze_panel(
+        &halves[0],
+        &layout,
+        &format!("expert ({} demos)", expert_paths.len()),
+        &expert_paths,
+    )
+    .map_err(err)?;
+    let title = if policy_paths.is_empty() {
+        "policy (run dpail eval first)".to_string()
+    } else {
+        format!("policy ({} evaluation episodes)", policy_paths.len())
+    };
+    maze_panel(&halves[1], &layout, &title, &policy_paths).map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Draws every picture the run supports; returns their paths.
+pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let cfg = RunConfig::load(&run.join("config.toml"), &[])?;
+    let mut out = Vec::new();
+    let curves = run.join("learning_curves.png");
+    learning_curves(run, &curves)?;
+    out.push(curves);
+    if cfg.env().starts_with("maze2d") {
+        let t = run.join("trajectories.png");
+        maze_trajectories(run, &cfg, &t)?;
+        out.push(t);
+    }
+    Ok(out)
+}
+
+pub fn plot(args: PlotArgs) -> anyhow::Result<()> {
+    let files = plot_run(&args.run)?;
+    println!(
+        "{}",
+        serde_json::json!({ "pictures": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>() })
+    );
+    Ok(())
+}
