@@ -36,6 +36,12 @@ pub struct EvalArgs {
     /// Where to write the result (default RUN/eval.json).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also append a summary line to this JSON-lines file (training's RUN/evals.jsonl).
+    #[arg(long)]
+    append: Option<PathBuf>,
+    /// Also report the figures to the learner at this gRPC address (best effort).
+    #[arg(long)]
+    report: Option<String>,
 }
 
 fn expert_rows(ds: &Dataset, o: usize, a: usize) -> Vec<f32> {
@@ -189,6 +195,52 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         &out.with_file_name("eval_trajectories.json"),
         serde_json::to_string(&trajectories)?.as_bytes(),
     )?;
+    let (score_m, _) = eval::mean_stderr(&scores);
+    let (entropy_m, _) = eval::mean_stderr(&entropies);
+    let (mmd_m, _) = eval::mean_stderr(&mmds);
+    if let Some(path) = &args.append {
+        use std::io::Write;
+        let line = serde_json::json!({
+            "iteration": meta.get("iteration"), "version": meta.get("version"),
+            "score": score_m, "entropy": entropy_m, "mmd": mmd_m,
+            "episodes": args.episodes, "seeds": args.seeds,
+            "unix_s": std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+        });
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)?;
+        writeln!(f, "{line}")?;
+        f.sync_data()?;
+    }
+    if let Some(addr) = &args.report {
+        let report = dpail_common::proto::Evaluation {
+            version: meta.get("version").and_then(|v| v.as_u64()).unwrap_or(0),
+            score: score_m,
+            entropy: entropy_m,
+            mmd: mmd_m,
+            episodes: (args.episodes as u64 * args.seeds) as u32,
+        };
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?;
+        let sent = rt.block_on(async {
+            let url = if addr.contains("://") {
+                addr.clone()
+            } else {
+                format!("http://{addr}")
+            };
+            let mut c = dpail_common::proto::learner_client::LearnerClient::connect(url).await?;
+            c.report_evaluation(report).await?;
+            anyhow::Ok(())
+        });
+        if let Err(e) = sent {
+            tracing::warn!("could not report the evaluation to {addr}: {e}");
+        }
+    }
     println!(
         "{}",
         serde_json::to_string(&serde_json::json!({

@@ -74,11 +74,14 @@ fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// One curve: its legend name, its points and its colour.
+type Curve<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
+
 fn panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     title: &str,
     xlabel: &str,
-    lines: &[(&str, Vec<(f64, f64)>, RGBColor)],
+    lines: &[Curve<'_>],
 ) -> Result<(), Err> {
     let (x0, x1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.0)));
     let (y0, y1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));

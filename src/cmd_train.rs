@@ -354,28 +354,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         })
         .collect::<anyhow::Result<_>>()?;
 
-    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        std::thread::spawn(move || {
-            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            else {
-                return;
-            };
-            rt.block_on(async {
-                let mut term =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                        .expect("signal handler");
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            });
-            flag.store(true, std::sync::atomic::Ordering::SeqCst);
-        });
-    }
+    let interrupted = dpail_common::process::stop_on_signal();
 
     // Without a terminal (a log file, CI) progress goes out as periodic log lines instead.
     let quiet = args.quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -392,6 +371,37 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     bar.set_prefix("train");
     let mut last_log = Instant::now();
     let mut sent_term = false;
+    // Evaluation during training: a separate, lower-priority process on each new checkpoint.
+    let mut evaluating: Option<Child> = None;
+    let mut last_eval: Option<u64> = None;
+    let mut seen_policy: Option<std::time::SystemTime> = None;
+    let mut iteration = 0u64;
+    let spawn_eval = || -> anyhow::Result<Child> {
+        use std::os::unix::process::CommandExt;
+        let (out, err) = log_file(&run_dir.join("logs"), "eval.log")?;
+        let mut c = Command::new(&exe);
+        c.arg("eval")
+            .arg("--run")
+            .arg(&run_dir)
+            .args(["--episodes", &config.eval.episodes.to_string()])
+            .args(["--seeds", &config.eval.seeds.to_string()])
+            .arg("--out")
+            .arg(run_dir.join("eval-latest.json"))
+            .arg("--append")
+            .arg(run_dir.join("evals.jsonl"))
+            .args(["--report", &addr, "--backend", &args.backend])
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err);
+        // SAFETY: nice(2) in the child before exec; it touches no memory of the parent.
+        unsafe {
+            c.pre_exec(|| {
+                libc::nice(10);
+                Ok(())
+            });
+        }
+        c.spawn().context("starting an evaluation")
+    };
     let learner_status = loop {
         if let Some(st) = learner.try_wait()? {
             break st;
@@ -423,12 +433,29 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 slot.child = Some(spawn_actor(i as u32)?);
             }
         }
+        if let Some(c) = evaluating.as_mut()
+            && !matches!(c.try_wait(), Ok(None))
+        {
+            evaluating = None;
+        }
+        if config.eval.every > 0 && evaluating.is_none() && !sent_term {
+            let policy = std::fs::metadata(run_dir.join("policy.safetensors"))
+                .and_then(|m| m.modified())
+                .ok();
+            let due = iteration >= last_eval.map_or(config.eval.every, |l| l + config.eval.every);
+            if policy.is_some() && policy != seen_policy && due {
+                seen_policy = policy;
+                last_eval = Some(iteration);
+                evaluating = Some(spawn_eval()?);
+            }
+        }
         if let Ok(s) = rt.block_on(async {
             tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr)).await
         }) && let Ok(s) = s
         {
             let st = s.state.unwrap_or_default();
             let u = s.last_update.unwrap_or_default();
+            iteration = st.iteration;
             bar.set_position(st.iteration);
             let eval = s
                 .last_evaluation
@@ -457,6 +484,23 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(250));
     };
     bar.finish_and_clear();
+    if let Some(c) = evaluating.as_mut() {
+        // Let a running evaluation finish (its line goes to evals.jsonl).
+        wait_or_kill(c, Duration::from_secs(300));
+    }
+    // The final snapshot is always evaluated once when evaluation is on.
+    let final_policy = std::fs::metadata(run_dir.join("policy.safetensors"))
+        .and_then(|m| m.modified())
+        .ok();
+    if config.eval.every > 0
+        && learner_status.success()
+        && !sent_term
+        && final_policy.is_some()
+        && final_policy != seen_policy
+    {
+        let mut c = spawn_eval()?;
+        wait_or_kill(&mut c, Duration::from_secs(600));
+    }
     // Actors leave by themselves once they see the run finished; stragglers are stopped.
     for slot in &mut slots {
         if let Some(c) = slot.child.as_mut() {

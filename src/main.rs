@@ -48,13 +48,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    dpail_common::env::route_mujoco_logs();
+    dpail_common::process::init_logging();
     dpail_common::model::backend::init_cpu_threads();
     match Cli::parse().command {
         Command::Env(c) => cmd_env::run(c),

@@ -52,6 +52,9 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         "actor.num_envs=2",
         "actor.execute=8",
         "actor.subtrajectory_len=16",
+        "learner.checkpoint_every=1",
+        "eval.every=1",
+        "eval.episodes=2",
     ];
     let mut train = dpail();
     train.args([
@@ -69,6 +72,11 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         train.args(["--set", s]);
     }
     ok(&mut train);
+    // Evaluation ran during training, in its own process, on a checkpoint's policy.
+    let evals = std::fs::read_to_string(run.join("evals.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(evals.lines().next().unwrap()).unwrap();
+    assert!(first["version"].as_u64().is_some_and(|v| v >= 1), "{first}");
+    assert!(first["score"].as_f64().is_some_and(f64::is_finite));
     let printed = ok(dpail()
         .args(["eval", "--episodes", "3", "--seeds", "2", "--run"])
         .arg(&run));

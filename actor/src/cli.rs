@@ -1,8 +1,6 @@
 //! The actor's command line, shared by `dpail-actor` and `dpail actor`.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use dpail_common::config::RunConfig;
 use dpail_common::transport::shm::ShmLimits;
@@ -35,35 +33,10 @@ pub struct ActorArgs {
     pub flags: ActorFlags,
 }
 
-/// Sets `stop` on Ctrl-C or SIGTERM, so the actor leaves between steps with its
-/// shared-memory ports closed properly.
-fn stop_on_signal(stop: Arc<AtomicBool>) {
-    std::thread::spawn(move || {
-        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        else {
-            return;
-        };
-        rt.block_on(async {
-            let mut term =
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(t) => t,
-                    Err(_) => return,
-                };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-        });
-        stop.store(true, Ordering::SeqCst);
-    });
-}
-
 pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
     let config = RunConfig::load(&flags.config, &flags.overrides)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    stop_on_signal(stop.clone());
+    // Leaves between steps, with its shared-memory ports closed properly.
+    let stop = dpail_common::process::stop_on_signal();
     let opts = crate::ActorOptions {
         shm_limits: ShmLimits::for_run(&config),
         config,
@@ -76,17 +49,7 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn init_logging() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .try_init();
-    dpail_common::env::route_mujoco_logs();
-}
-
 pub fn main(args: ActorArgs) -> anyhow::Result<()> {
-    init_logging();
+    dpail_common::process::init_logging();
     run_flags(args.flags)
 }

@@ -222,20 +222,11 @@ fn rollouts(
             .filter(|&i| tracks[i].plan.is_empty())
             .collect();
         if !need.is_empty() {
-            let states: Vec<f32> = need
-                .iter()
-                .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
-                .collect();
             let t = Instant::now();
-            let acts = policy.sample_actions(&states, cfg.temperature, &mut rng);
+            let plans = policy.plan(&obs, &need, execute, cfg.temperature, &mut rng);
             summary.sample_s += t.elapsed().as_secs_f64();
-            for (k, &i) in need.iter().enumerate() {
-                let w = &acts[k * h * a..(k + 1) * h * a];
-                tracks[i].plan = w
-                    .chunks_exact(a)
-                    .take(execute)
-                    .map(|r| r.iter().map(|&x| x as f64).collect())
-                    .collect();
+            for (&i, plan) in need.iter().zip(plans) {
+                tracks[i].plan = plan;
             }
         }
         let actions: Vec<Vec<f64>> = tracks

@@ -132,6 +132,28 @@ impl Default for ActorConfig {
     }
 }
 
+/// Evaluation during training: a separate `dpail eval` process on the newest checkpoint's
+/// policy, never blocking the learner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate after at least this many iterations since the last evaluation (0: never
+    /// during training); it runs when a checkpoint's policy file appears.
+    pub every: u64,
+    pub episodes: usize,
+    pub seeds: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            episodes: 20,
+            seeds: 1,
+        }
+    }
+}
+
 /// The whole run: what `configs/*.toml` hold.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -141,6 +163,7 @@ pub struct RunConfig {
     pub dpail: DpailConfig,
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
+    pub eval: EvalConfig,
 }
 
 impl RunConfig {

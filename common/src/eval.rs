@@ -134,7 +134,7 @@ pub fn run_episodes(
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<EpisodeRecord>, EnvError> {
     let cfg = &policy.config;
-    let (o, a, h) = (cfg.obs_dim, cfg.act_dim, cfg.horizon);
+    let (o, h) = (cfg.obs_dim, cfg.horizon);
     let execute = spec.execute.clamp(1, h);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e7a1);
     let mut out = Vec::with_capacity(episodes);
@@ -170,17 +170,9 @@ pub fn run_episodes(
                 .filter(|&i| !done[i] && plans[i].is_empty())
                 .collect();
             if !need.is_empty() {
-                let states: Vec<f32> = need
-                    .iter()
-                    .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
-                    .collect();
-                let acts = policy.sample_actions(&states, spec.temperature, &mut rng);
-                for (k, &i) in need.iter().enumerate() {
-                    plans[i] = acts[k * h * a..(k + 1) * h * a]
-                        .chunks_exact(a)
-                        .take(execute)
-                        .map(|r| r.iter().map(|&x| x as f64).collect())
-                        .collect();
+                let fresh = policy.plan(&obs, &need, execute, spec.temperature, &mut rng);
+                for (&i, plan) in need.iter().zip(fresh) {
+                    plans[i] = plan;
                 }
             }
             for i in 0..n {

@@ -8,6 +8,7 @@ pub mod env;
 pub mod eval;
 pub mod io;
 pub mod model;
+pub mod process;
 pub mod proto;
 pub mod transport;
 

@@ -54,16 +54,6 @@ pub fn check_listen(addr: &SocketAddr, allow_remote: bool) -> anyhow::Result<()>
     Ok(())
 }
 
-pub fn init_logging() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .try_init();
-    dpail_common::env::route_mujoco_logs();
-}
-
 /// Resolves after Ctrl-C or SIGTERM.
 pub async fn shutdown_signal() {
     let term = async {
@@ -109,6 +99,6 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
 }
 
 pub fn main(args: LearnerArgs) -> anyhow::Result<()> {
-    init_logging();
+    dpail_common::process::init_logging();
     run_flags(args.flags)
 }

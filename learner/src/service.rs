@@ -184,6 +184,32 @@ impl Learner for LearnerService {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
+    async fn report_evaluation(
+        &self,
+        req: Request<proto::Evaluation>,
+    ) -> Result<Response<proto::ReportReply>, Status> {
+        let e = req.into_inner();
+        if !(e.score.is_finite() && e.entropy.is_finite() && e.mmd.is_finite()) {
+            return Err(Status::invalid_argument(
+                "evaluation figures must be finite",
+            ));
+        }
+        tracing::info!(
+            version = e.version,
+            score = e.score,
+            entropy = e.entropy,
+            "evaluation reported"
+        );
+        self.hub.lock().last_evaluation = Some(crate::hub::Evaluation {
+            version: e.version,
+            score: e.score,
+            entropy: e.entropy,
+            mmd: e.mmd,
+            episodes: e.episodes,
+        });
+        Ok(Response::new(proto::ReportReply {}))
+    }
+
     async fn status(
         &self,
         _req: Request<proto::StatusRequest>,

@@ -212,6 +212,10 @@ impl Training {
                     "gap_expert": mean.gap_expert,
                     "gap_generated": mean.gap_generated,
                     "grad_norm": mean.grad_norm,
+                    "eval_version": s.last_evaluation.as_ref().map(|e| e.version),
+                    "eval_score": s.last_evaluation.as_ref().map(|e| e.score),
+                    "eval_entropy": s.last_evaluation.as_ref().map(|e| e.entropy),
+                    "eval_mmd": s.last_evaluation.as_ref().map(|e| e.mmd),
                 })
             };
             tracing::info!(

@@ -97,6 +97,32 @@ impl DiffusionPolicy {
         out
     }
 
+    /// Plans for the environments `need` (indices into `obs`, raw observations): one batch of
+    /// windows conditioned on their states, and the first `execute` actions of each, in order.
+    pub fn plan(
+        &self,
+        obs: &[Vec<f64>],
+        need: &[usize],
+        execute: usize,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<std::collections::VecDeque<Vec<f64>>> {
+        let (a, h) = (self.config.act_dim, self.config.horizon);
+        let states: Vec<f32> = need
+            .iter()
+            .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
+            .collect();
+        let acts = self.sample_actions(&states, temperature, rng);
+        acts.chunks_exact(h * a)
+            .map(|w| {
+                w.chunks_exact(a)
+                    .take(execute.clamp(1, h))
+                    .map(|r| r.iter().map(|&x| x as f64).collect())
+                    .collect()
+            })
+            .collect()
+    }
+
     /// The H actions of each sampled window: B × H × act_dim, raw.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
         let cfg = &self.config;
