@@ -44,17 +44,6 @@ pub struct EvalArgs {
     report: Option<String>,
 }
 
-fn expert_rows(ds: &Dataset, o: usize, a: usize) -> Vec<f32> {
-    let mut rows = Vec::new();
-    for e in &ds.episodes {
-        for t in 0..e.len() {
-            rows.extend_from_slice(&e.observations[t * o..(t + 1) * o]);
-            rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
-        }
-    }
-    rows
-}
-
 fn rows_of(eps: &[EpisodeRecord], o: usize, a: usize) -> Vec<f32> {
     let mut rows = Vec::new();
     for e in eps {
@@ -101,7 +90,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     for (r, c) in expert_return.iter_mut().zip(&expert_count) {
         *r /= (*c).max(1) as f64;
     }
-    let mut expert_pts = expert_rows(&expert, o, a);
+    let mut expert_pts = expert.transition_rows();
     policy.normalizer.normalize(&mut expert_pts, d);
     let rollout = RolloutSpec {
         env: cfg.env().to_string(),
@@ -228,11 +217,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .enable_all()
             .build()?;
         let sent = rt.block_on(async {
-            let url = if addr.contains("://") {
-                addr.clone()
-            } else {
-                format!("http://{addr}")
-            };
+            let url = dpail_common::transport::link::endpoint(addr);
             let mut c = dpail_common::proto::learner_client::LearnerClient::connect(url).await?;
             c.report_evaluation(report).await?;
             anyhow::Ok(())

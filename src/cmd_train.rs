@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use dpail_common::config::RunConfig;
 use dpail_common::proto::{self, learner_client::LearnerClient};
+use dpail_common::transport::link::endpoint;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -53,14 +54,6 @@ pub struct StatusArgs {
     /// Print the reply as JSON.
     #[arg(long)]
     json: bool,
-}
-
-fn endpoint(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.into()
-    } else {
-        format!("http://{addr}")
-    }
 }
 
 pub async fn fetch_status(addr: &str) -> anyhow::Result<proto::StatusReply> {

@@ -93,6 +93,19 @@ pub struct Dataset {
 }
 
 impl Dataset {
+    /// Every transition as a row `[observation, action]`, episodes in order (T × (obs + act)).
+    pub fn transition_rows(&self) -> Vec<f32> {
+        let (o, a) = (self.meta.obs_dim, self.meta.act_dim);
+        let mut rows = Vec::with_capacity(self.num_transitions() * (o + a));
+        for e in &self.episodes {
+            for t in 0..e.len() {
+                rows.extend_from_slice(&e.observations[t * o..(t + 1) * o]);
+                rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
+            }
+        }
+        rows
+    }
+
     pub fn num_transitions(&self) -> usize {
         self.episodes.iter().map(Episode::len).sum()
     }

@@ -139,13 +139,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     let dataset = expert_dataset(cfg, &opts.run_dir)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
-    let mut rows = Vec::with_capacity(dataset.num_transitions() * d);
-    for e in &dataset.episodes {
-        for t in 0..e.len() {
-            rows.extend_from_slice(&e.observations[t * o..(t + 1) * o]);
-            rows.extend_from_slice(&e.actions[t * a..(t + 1) * a]);
-        }
-    }
+    let rows = dataset.transition_rows();
     let normalizer = Normalizer::fit(&rows, d, o, false);
     device.seed(cfg.learner.seed);
     let policy = DiffusionPolicy::new(cfg.model.clone(), normalizer.clone(), &device);

@@ -116,7 +116,8 @@ pub struct GrpcLink {
     have: Option<u64>,
 }
 
-fn endpoint(addr: &str) -> String {
+/// A gRPC URL for `host:port` (an address that already has a scheme is kept).
+pub fn endpoint(addr: &str) -> String {
     if addr.contains("://") {
         addr.to_string()
     } else {
