@@ -16,6 +16,10 @@ pub struct EvalArgs {
     /// The run folder (its config.toml, policy.safetensors and expert data are used).
     #[arg(long)]
     run: PathBuf,
+    /// Override the run's config for this evaluation, e.g. `--set actor.temperature=0.5`
+    /// (the sampler: actor.execute, actor.temperature).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
     /// A policy file other than RUN/policy.safetensors.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -66,7 +70,7 @@ pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let cfg = RunConfig::load(&args.run.join("config.toml"), &[])?;
+    let cfg = RunConfig::load(&args.run.join("config.toml"), &args.overrides)?;
     let device = model::backend::device(&args.backend)?;
     let policy_path = args
         .checkpoint

@@ -139,6 +139,26 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
     let blue = MODE_COLORS[0];
     let orange = MODE_COLORS[1];
     let green = MODE_COLORS[2];
+    if m[0].get("iteration").is_none() && m[0].get("step").is_some() {
+        // A Diffusion-BC run (`dpail bc`): its loss per saved step.
+        let (top, bottom) = root.split_vertically(450);
+        panel(
+            &top,
+            "Diffusion-BC loss (Eq. 3)",
+            "gradient step",
+            &[("loss", series(&m, "step", "loss"), blue)],
+        )
+        .map_err(err)?;
+        panel(
+            &bottom,
+            "loss against wall-clock",
+            "minutes",
+            &[("loss", series(&minutes, "wall_min", "loss"), blue)],
+        )
+        .map_err(err)?;
+        root.present().map_err(err)?;
+        return Ok(());
+    }
     panel(
         &panels[0],
         "DPAIL loss (minimised)",

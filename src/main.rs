@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_transport;
+mod cmd_bc;
 mod cmd_demos;
 mod cmd_env;
 mod cmd_eval;
@@ -32,6 +33,8 @@ enum Command {
     Demos(cmd_demos::DemosCommand),
     /// Train: the learner plus N actor processes on this host.
     Train(cmd_train::TrainArgs),
+    /// Train the Diffusion-BC baseline (paper Eq. 3) into a run folder.
+    Bc(cmd_bc::BcArgs),
     /// Evaluate a run's policy as the paper does (score, mode entropy, MMD) into RUN/eval.json.
     Eval(cmd_eval::EvalArgs),
     /// Draw a run's pictures (learning curves; maze trajectories like the paper's Figure 1).
@@ -56,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(c) => bench::run(c),
         Command::Train(a) => cmd_train::train(a),
         Command::Status(a) => cmd_train::status(a),
+        Command::Bc(a) => cmd_bc::run(a),
         Command::Eval(a) => cmd_eval::eval(a),
         Command::Plot(a) => cmd_plot::plot(a),
         Command::Learner(f) => dpail_learner::cli::run_flags(f),

@@ -113,3 +113,126 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         (2 * 8 * 70 + 40, 8 * 70 + 60)
     );
 }
+
+/// The Diffusion-BC baseline: `dpail bc` writes a run folder that eval and plot read, resumes
+/// exactly where it stopped, and a DPAIL run can start from its policy.
+#[test]
+fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = [
+        "model.dim=8",
+        "model.dim_mults=[1,2]",
+        "model.horizon=8",
+        "model.steps=5",
+        "learner.batch_size=8",
+        "learner.bc_lr=1e-3",
+        "actor.execute=8",
+    ];
+    let bc = |run: &std::path::Path, steps: &str, resume: bool| {
+        let mut c = dpail();
+        c.args([
+            "bc",
+            "--config",
+            CONFIG,
+            "--save-every",
+            "3",
+            "--steps",
+            steps,
+        ]);
+        c.arg("--run-dir").arg(run);
+        if resume {
+            c.arg("--resume");
+        }
+        for s in small {
+            c.args(["--set", s]);
+        }
+        ok(&mut c)
+    };
+    let losses = |run: &std::path::Path| -> Vec<(u64, f64)> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+            })
+            .collect()
+    };
+    let straight = dir.path().join("straight");
+    let s = bc(&straight, "9", false);
+    assert_eq!(
+        (s["steps"].as_u64(), s["completed"].as_bool()),
+        (Some(9), Some(true))
+    );
+    let split = dir.path().join("split");
+    bc(&split, "6", false);
+    assert_eq!(losses(&split).len(), 2);
+    let r = bc(&split, "9", true);
+    assert_eq!(
+        r["run_id"],
+        bc(&split, "9", true)["run_id"],
+        "resume keeps the run id"
+    );
+    // 6 steps, a new process, 3 more: the same batches, noise and weights as 9 in one go.
+    assert_eq!(losses(&split), losses(&straight));
+    assert_eq!(
+        losses(&straight).iter().map(|l| l.0).collect::<Vec<_>>(),
+        vec![3, 6, 9]
+    );
+
+    let e = ok(dpail()
+        .args(["eval", "--episodes", "2", "--seeds", "1", "--run"])
+        .arg(&straight));
+    assert!(
+        e["score"]["mean"].as_f64().is_some_and(f64::is_finite),
+        "{e}"
+    );
+    let p = ok(dpail().arg("plot").arg(&straight));
+    assert_eq!(p["pictures"].as_array().unwrap().len(), 2);
+    assert_eq!(png_size(&straight.join("learning_curves.png")), (1400, 900));
+
+    // DPAIL from the baseline's weights; a policy of another shape is refused clearly.
+    let policy = straight.join("policy.safetensors");
+    let dpail_run = dir.path().join("dpail");
+    let mut train = dpail();
+    train.args([
+        "train",
+        "--config",
+        CONFIG,
+        "--listen",
+        "127.0.0.1:0",
+        "--actors",
+        "1",
+        "--quiet",
+    ]);
+    train.arg("--run-dir").arg(&dpail_run);
+    for s in small.iter().copied().chain([
+        "learner.iterations=1",
+        "learner.transitions_per_iteration=200",
+        "learner.updates_per_iteration=2",
+        "actor.num_envs=2",
+        "actor.subtrajectory_len=16",
+        "eval.every=0",
+    ]) {
+        train.args(["--set", s]);
+    }
+    train
+        .arg("--set")
+        .arg(format!("learner.init_policy={}", policy.display()));
+    let t = ok(&mut train);
+    assert_eq!(t["iteration"], 1, "{t}");
+    let mut wrong = dpail();
+    wrong.args(["bc", "--config", CONFIG, "--steps", "1"]);
+    wrong.arg("--run-dir").arg(dir.path().join("wrong"));
+    for s in small {
+        wrong.args(["--set", s]);
+    }
+    wrong.args(["--set", "model.dim=16"]);
+    wrong
+        .arg("--set")
+        .arg(format!("learner.init_policy={}", policy.display()));
+    let out = wrong.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("model") || err.contains("shape"), "{err}");
+}

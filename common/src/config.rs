@@ -62,6 +62,13 @@ pub struct LearnerConfig {
     /// Diffusion-BC steps on the expert data before the first snapshot (0: start from random
     /// weights as the paper does).
     pub bc_warmup_steps: u64,
+    /// Learning rate of Diffusion-BC, the warm start and `dpail bc` alike (0: `dpail.lr`);
+    /// BC tolerates a larger one than the DPAIL surrogate.
+    pub bc_lr: f64,
+    /// Start θ = θ_old from this policy file (e.g. a `dpail bc` run's policy.safetensors,
+    /// with the same [model]) instead of random weights; its normaliser is kept. Empty: the
+    /// paper's random initialisation (then `bc_warmup_steps` may warm-start it).
+    pub init_policy: String,
     /// Write a checkpoint every this many iterations (and at the end).
     pub checkpoint_every: u64,
     /// Checkpoints kept on disk (oldest removed first).
@@ -88,6 +95,8 @@ impl Default for LearnerConfig {
             updates_per_iteration: 1000,
             batch_size: 128,
             bc_warmup_steps: 0,
+            bc_lr: 0.0,
+            init_policy: String::new(),
             checkpoint_every: 5,
             keep_checkpoints: 3,
             max_version_lag: 0,

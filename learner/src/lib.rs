@@ -4,6 +4,7 @@
 //! [`run`] takes a bound listener and a shutdown future, so tests bind `127.0.0.1:0` and stop
 //! it when they like; the `dpail-learner` binary (and `dpail learner`) is a thin front-end.
 
+pub mod bc;
 pub mod checkpoint;
 pub mod cli;
 pub mod hub;
@@ -97,7 +98,7 @@ fn expert_dataset(cfg: &RunConfig, run_dir: &Path) -> Result<Dataset, LearnerErr
     Ok(ds)
 }
 
-fn new_run_id(seed: u64) -> String {
+pub(crate) fn new_run_id(seed: u64) -> String {
     let t = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap_or_default();
@@ -111,6 +112,15 @@ fn new_run_id(seed: u64) -> String {
 /// Keeps metrics lines only up to `iteration` (a crash may have left lines of iterations the
 /// checkpoint does not hold).
 fn truncate_metrics(run_dir: &Path, iteration: u64) -> Result<(), LearnerError> {
+    truncate_metrics_by(run_dir, "iteration", iteration)
+}
+
+/// Keeps the lines of RUN/metrics.jsonl whose `key` is at most `upto`.
+pub(crate) fn truncate_metrics_by(
+    run_dir: &Path,
+    key: &str,
+    upto: u64,
+) -> Result<(), LearnerError> {
     let path = run_dir.join("metrics.jsonl");
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(());
@@ -120,8 +130,8 @@ fn truncate_metrics(run_dir: &Path, iteration: u64) -> Result<(), LearnerError> 
         .filter(|l| {
             serde_json::from_str::<serde_json::Value>(l)
                 .ok()
-                .and_then(|v| v.get("iteration").and_then(|i| i.as_u64()))
-                .is_some_and(|i| i <= iteration)
+                .and_then(|v| v.get(key).and_then(|i| i.as_u64()))
+                .is_some_and(|i| i <= upto)
         })
         .map(|l| format!("{l}\n"))
         .collect();
@@ -129,27 +139,44 @@ fn truncate_metrics(run_dir: &Path, iteration: u64) -> Result<(), LearnerError> 
     Ok(())
 }
 
-/// Builds the training state: a fresh run, or the newest checkpoint's.
-pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
-    let cfg = &opts.config;
+/// What a fresh run starts from: θ = θ_old at initialisation, the expert windows and the
+/// batch stream. Shared by DPAIL ([`prepare`]) and the Diffusion-BC baseline ([`bc`]).
+pub struct Setup {
+    pub policy: DiffusionPolicy,
+    pub normalizer: Normalizer,
+    pub trainer: Trainer,
+    pub expert: windows::WindowBank,
+    pub batch_rng: rand_chacha::ChaCha8Rng,
+}
+
+/// Validates the config, makes the run folder, reads (or generates) the expert data and
+/// initialises the model from the seeds.
+pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, LearnerError> {
     cfg.validate()?;
-    std::fs::create_dir_all(&opts.run_dir)?;
+    std::fs::create_dir_all(run_dir)?;
     let device =
-        model::backend::device(&opts.backend).map_err(|e| LearnerError::Backend(e.to_string()))?;
-    let dataset = expert_dataset(cfg, &opts.run_dir)?;
+        model::backend::device(backend).map_err(|e| LearnerError::Backend(e.to_string()))?;
+    let dataset = expert_dataset(cfg, run_dir)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
-    let d = o + a;
-    let rows = dataset.transition_rows();
-    let normalizer = Normalizer::fit(&rows, d, o, false);
     device.seed(cfg.learner.seed);
-    let policy = DiffusionPolicy::new(cfg.model.clone(), normalizer.clone(), &device);
+    let policy = if cfg.learner.init_policy.is_empty() {
+        let rows = dataset.transition_rows();
+        let normalizer = Normalizer::fit(&rows, o + a, o, false);
+        DiffusionPolicy::new(cfg.model.clone(), normalizer, &device)
+    } else {
+        let path = Path::new(&cfg.learner.init_policy);
+        let (policy, _) = model::load_policy(path, Some(&cfg.model), &device)?;
+        tracing::info!(path = %path.display(), "θ and θ_old start from this policy");
+        policy
+    };
+    let normalizer = policy.normalizer.clone();
     let mut dcfg = cfg.dpail.clone();
     dcfg.seed = cfg
         .learner
         .seed
         .wrapping_mul(0x9E37_79B9)
         .wrapping_add(dcfg.seed);
-    let mut trainer = Trainer::new(&policy, dcfg, &device);
+    let trainer = Trainer::new(&policy, dcfg, &device);
     let mut expert = windows::WindowBank::new(cfg.model.horizon, o, a);
     for e in &dataset.episodes {
         expert.add_piece(&e.observations, &e.actions, &normalizer);
@@ -160,7 +187,27 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             cfg.model.horizon
         )));
     }
-    let mut batch_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    let batch_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    Ok(Setup {
+        policy,
+        normalizer,
+        trainer,
+        expert,
+        batch_rng,
+    })
+}
+
+/// Builds the training state: a fresh run, or the newest checkpoint's.
+pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
+    let cfg = &opts.config;
+    let Setup {
+        policy,
+        normalizer,
+        mut trainer,
+        expert,
+        mut batch_rng,
+    } = setup(cfg, &opts.run_dir, &opts.backend)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let (mut iteration, mut version, mut elapsed, mut run_id) =
         (0, 0, 0.0, new_run_id(cfg.learner.seed));
     let mut transitions_total = 0;
@@ -182,26 +229,28 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         truncate_metrics(&opts.run_dir, iteration)?;
         tracing::info!(path = %path.display(), iteration, version, "resuming");
     } else if cfg.learner.bc_warmup_steps > 0 {
-        let width = cfg.model.horizon * d;
-        let mut buf = Vec::new();
-        let (start, mut last_log) = (std::time::Instant::now(), std::time::Instant::now());
         let steps = cfg.learner.bc_warmup_steps;
-        for k in 0..steps {
-            expert.sample(cfg.learner.batch_size, &mut batch_rng, &mut buf);
-            let (loss, _) = trainer.bc_step(model::objective::Windows {
-                data: &buf,
-                count: buf.len() / width,
-            });
-            if last_log.elapsed() > Duration::from_secs(10) || k + 1 == steps {
-                last_log = std::time::Instant::now();
-                let rate = (k + 1) as f64 / start.elapsed().as_secs_f64();
+        let started = std::time::Instant::now();
+        let lr = trainer.config.lr;
+        if cfg.learner.bc_lr > 0.0 {
+            trainer.config.lr = cfg.learner.bc_lr;
+        }
+        bc::steps(
+            &mut trainer,
+            &expert,
+            &mut batch_rng,
+            cfg.learner.batch_size,
+            0..steps,
+            |k, loss| {
+                let rate = (k + 1) as f64 / started.elapsed().as_secs_f64();
                 tracing::info!(
                     "Diffusion-BC warm start {}/{steps}: loss {loss:.4} ({rate:.1} steps/s, eta {:.0} s)",
                     k + 1,
                     (steps - k - 1) as f64 / rate
                 );
-            }
-        }
+            },
+        );
+        trainer.config.lr = lr;
         // θ_old starts from the warm-started weights.
         let keep = trainer.config.snapshot_update;
         trainer.config.snapshot_update = model::SnapshotUpdate::Copy;
