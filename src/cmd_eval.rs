@@ -192,7 +192,6 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let (entropy_m, _) = eval::mean_stderr(&entropies);
     let (mmd_m, _) = eval::mean_stderr(&mmds);
     if let Some(path) = &args.append {
-        use std::io::Write;
         let line = serde_json::json!({
             "iteration": meta.get("iteration"), "version": meta.get("version"),
             "score": score_m, "entropy": entropy_m, "mmd": mmd_m,
@@ -202,12 +201,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
         });
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)?;
-        writeln!(f, "{line}")?;
-        f.sync_data()?;
+        dpail_common::io::append_json_line(path, &line)?;
     }
     if let Some(addr) = &args.report {
         let report = dpail_common::proto::Evaluation {

@@ -22,6 +22,23 @@ fn ok(c: &mut Command) -> serde_json::Value {
     serde_json::from_str(text.lines().last().unwrap()).unwrap()
 }
 
+/// `dpail train` on loopback with one actor and no progress line, into `run`.
+fn train(run: &std::path::Path) -> Command {
+    let mut c = dpail();
+    c.args([
+        "train",
+        "--config",
+        CONFIG,
+        "--listen",
+        "127.0.0.1:0",
+        "--actors",
+        "1",
+        "--quiet",
+    ]);
+    c.arg("--run-dir").arg(run);
+    c
+}
+
 /// Width and height from a PNG's IHDR chunk, after checking the signature.
 fn png_size(path: &std::path::Path) -> (u32, u32) {
     let b = std::fs::read(path).unwrap();
@@ -56,18 +73,7 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         "eval.every=1",
         "eval.episodes=2",
     ];
-    let mut train = dpail();
-    train.args([
-        "train",
-        "--config",
-        CONFIG,
-        "--listen",
-        "127.0.0.1:0",
-        "--actors",
-        "1",
-        "--quiet",
-    ]);
-    train.arg("--run-dir").arg(&run);
+    let mut train = train(&run);
     for s in sets {
         train.args(["--set", s]);
     }
@@ -194,18 +200,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     // DPAIL from the baseline's weights; a policy of another shape is refused clearly.
     let policy = straight.join("policy.safetensors");
     let dpail_run = dir.path().join("dpail");
-    let mut train = dpail();
-    train.args([
-        "train",
-        "--config",
-        CONFIG,
-        "--listen",
-        "127.0.0.1:0",
-        "--actors",
-        "1",
-        "--quiet",
-    ]);
-    train.arg("--run-dir").arg(&dpail_run);
+    let mut train = train(&dpail_run);
     for s in small.iter().copied().chain([
         "learner.iterations=1",
         "learner.transitions_per_iteration=200",

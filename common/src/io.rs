@@ -4,6 +4,17 @@ use std::fs::{self, File};
 use std::io::{self, Write};
 use std::path::Path;
 
+/// Appends `line` and a newline to a JSON-lines record (metrics, evaluations), synced before
+/// returning so a crash loses at most the line being written.
+pub fn append_json_line(path: &Path, line: &serde_json::Value) -> io::Result<()> {
+    let mut f = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)?;
+    writeln!(f, "{line}")?;
+    f.sync_data()
+}
+
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one, never a
 /// torn mix: temp file in the same folder, fsync, rename over the target, fsync the folder.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {

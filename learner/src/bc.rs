@@ -2,7 +2,6 @@
 //! model. It is both the paper's "Diffusion" baseline ([`run`], `dpail bc`) and DPAIL's
 //! optional warm start ([`steps`], `learner.bc_warmup_steps`).
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -91,15 +90,7 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
     let (mut done, mut elapsed_before, mut run_id) = (0, 0.0, crate::new_run_id(cfg.learner.seed));
     if opts.resume {
         if let Some((path, ck)) = Checkpoint::newest(&dir)? {
-            let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
-            if saved.model != cfg.model {
-                return Err(LearnerError::Resume(format!(
-                    "{} was written with another [model] than the config given now",
-                    path.display()
-                )));
-            }
-            trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
-            batch_rng = ck.batch_rng.rng();
+            crate::restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
             (done, elapsed_before, run_id) = (ck.iteration, ck.elapsed_s, ck.run_id);
             crate::truncate_metrics_by(&opts.run_dir, "step", done)?;
             tracing::info!(path = %path.display(), steps = done, "resuming Diffusion-BC");
@@ -158,12 +149,7 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         let line = serde_json::json!({
             "step": done, "loss": loss, "steps_per_s": rate, "wall_s": wall(elapsed_before),
         });
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(opts.run_dir.join("metrics.jsonl"))?;
-        writeln!(f, "{line}")?;
-        f.sync_data()?;
+        dpail_common::io::append_json_line(&opts.run_dir.join("metrics.jsonl"), &line)?;
     }
     Ok(BcSummary {
         run_id,

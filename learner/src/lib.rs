@@ -197,6 +197,27 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     })
 }
 
+/// Puts a checkpoint's θ, θ_old, Adam and both random streams back, after checking it was
+/// written with the [model] given now (DPAIL and Diffusion-BC resume alike).
+pub(crate) fn restore(
+    path: &Path,
+    ck: &Checkpoint,
+    cfg: &RunConfig,
+    trainer: &mut Trainer,
+    batch_rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(), LearnerError> {
+    let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+    if saved.model != cfg.model {
+        return Err(LearnerError::Resume(format!(
+            "{} was written with another [model] than the config given now",
+            path.display()
+        )));
+    }
+    trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
+    *batch_rng = ck.batch_rng.rng();
+    Ok(())
+}
+
 /// Builds the training state: a fresh run, or the newest checkpoint's.
 pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
     let cfg = &opts.config;
@@ -215,15 +236,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         let dir = opts.run_dir.join("checkpoints");
         let (path, ck) = Checkpoint::newest(&dir)?
             .ok_or_else(|| checkpoint::CheckpointError::None(dir.display().to_string()))?;
-        let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
-        if saved.model != cfg.model {
-            return Err(LearnerError::Resume(format!(
-                "{} was written with another [model] than the config given now",
-                path.display()
-            )));
-        }
-        trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
-        batch_rng = ck.batch_rng.rng();
+        restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
         (iteration, version, elapsed, run_id) = (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
         transitions_total = ck.transitions_total;
         truncate_metrics(&opts.run_dir, iteration)?;

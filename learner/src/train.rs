@@ -1,7 +1,6 @@
 //! Algorithm 1: collect m transitions with θ_old, take the configured DPAIL steps on expert
 //! and generated windows, republish θ_old, repeat for K iterations; checkpoint on the way.
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -103,13 +102,7 @@ impl Training {
     }
 
     fn append_metrics(&self, line: serde_json::Value) -> Result<(), LearnerError> {
-        let path = self.run_dir.join("metrics.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)?;
-        writeln!(f, "{line}")?;
-        f.sync_data()?;
+        dpail_common::io::append_json_line(&self.run_dir.join("metrics.jsonl"), &line)?;
         Ok(())
     }
 
