@@ -3,13 +3,8 @@
 
 use std::process::Command;
 
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/maze2d-medium.toml");
-
-fn dpail() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dpail"));
-    c.env("RUST_LOG", "warn");
-    c
-}
+mod support;
+use support::{CONFIG, dpail, train_command};
 
 fn ok(c: &mut Command) -> serde_json::Value {
     let out = c.output().unwrap();
@@ -20,23 +15,6 @@ fn ok(c: &mut Command) -> serde_json::Value {
     );
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     serde_json::from_str(text.lines().last().unwrap()).unwrap()
-}
-
-/// `dpail train` on loopback with one actor and no progress line, into `run`.
-fn train(run: &std::path::Path) -> Command {
-    let mut c = dpail();
-    c.args([
-        "train",
-        "--config",
-        CONFIG,
-        "--listen",
-        "127.0.0.1:0",
-        "--actors",
-        "1",
-        "--quiet",
-    ]);
-    c.arg("--run-dir").arg(run);
-    c
 }
 
 /// Width and height from a PNG's IHDR chunk, after checking the signature.
@@ -73,7 +51,7 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         "eval.every=1",
         "eval.episodes=2",
     ];
-    let mut train = train(&run);
+    let mut train = train_command(&run, 1);
     for s in sets {
         train.args(["--set", s]);
     }
@@ -200,7 +178,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     // DPAIL from the baseline's weights; a policy of another shape is refused clearly.
     let policy = straight.join("policy.safetensors");
     let dpail_run = dir.path().join("dpail");
-    let mut train = train(&dpail_run);
+    let mut train = train_command(&dpail_run, 1);
     for s in small.iter().copied().chain([
         "learner.iterations=1",
         "learner.transitions_per_iteration=200",

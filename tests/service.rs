@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use dpail_common::proto::{self, learner_client::LearnerClient};
 use serde_json::Value;
 
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/maze2d-medium.toml");
+mod support;
+use support::{CONFIG, dpail, train_command};
 
 /// A model and budget small enough for a test to train in seconds.
 fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
@@ -33,12 +34,6 @@ fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
     ])
     .flat_map(|s| ["--set".to_string(), s])
     .collect()
-}
-
-fn dpail() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_dpail"));
-    c.env("RUST_LOG", "warn");
-    c
 }
 
 /// The learner's address, once it is serving (it writes learner.json after binding).
@@ -201,19 +196,7 @@ fn two_actors_three_iterations_over_grpc_and_shared_memory() {
 }
 
 fn train(run_dir: &Path, args: &[String]) -> Child {
-    dpail()
-        .args([
-            "train",
-            "--config",
-            CONFIG,
-            "--listen",
-            "127.0.0.1:0",
-            "--actors",
-            "2",
-            "--quiet",
-        ])
-        .arg("--run-dir")
-        .arg(run_dir)
+    train_command(run_dir, 2)
         .args(args)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

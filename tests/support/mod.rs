@@ -1,0 +1,30 @@
+//! Helpers shared by the integration tests that run the `dpail` binary.
+
+use std::path::Path;
+use std::process::Command;
+
+pub const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/maze2d-medium.toml");
+
+pub fn dpail() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dpail"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+/// `dpail train` on loopback with `actors` actor processes and no progress line, into `run`.
+pub fn train_command(run: &Path, actors: usize) -> Command {
+    let mut c = dpail();
+    c.args([
+        "train",
+        "--config",
+        CONFIG,
+        "--listen",
+        "127.0.0.1:0",
+        "--quiet",
+    ])
+    .arg("--actors")
+    .arg(actors.to_string())
+    .arg("--run-dir")
+    .arg(run);
+    c
+}
