@@ -65,6 +65,11 @@ pub struct LearnerConfig {
     /// Learning rate of Diffusion-BC, the warm start and `dpail bc` alike (0: `dpail.lr`);
     /// BC tolerates a larger one than the DPAIL surrogate.
     pub bc_lr: f64,
+    /// Diffusion-BC keeps an exponential moving average of θ with this decay, updated every
+    /// 10 steps and a plain copy for the first 2000 (Diffuser's EMA: 0.995); `dpail bc`
+    /// saves the average as its policy and the warm start hands it to DPAIL. 0: no average,
+    /// the last θ is the policy.
+    pub bc_ema: f64,
     /// Start θ = θ_old from this policy file (e.g. a `dpail bc` run's policy.safetensors,
     /// with the same [model]) instead of random weights; its normaliser is kept. Empty: the
     /// paper's random initialisation (then `bc_warmup_steps` may warm-start it).
@@ -96,6 +101,7 @@ impl Default for LearnerConfig {
             batch_size: 128,
             bc_warmup_steps: 0,
             bc_lr: 0.0,
+            bc_ema: 0.0,
             init_policy: String::new(),
             checkpoint_every: 5,
             keep_checkpoints: 3,

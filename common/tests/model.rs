@@ -443,3 +443,127 @@ fn restored_trainer_continues_exactly_like_the_original() {
     c.dpail_step(batch(&x), batch(&g));
     assert!(c.state().theta != a.state().theta);
 }
+
+/// Every float parameter of a net, flattened in visiting order.
+fn flat_params(net: &dpail_common::model::TemporalUnet) -> Vec<f32> {
+    struct Flat(Vec<f32>);
+    impl burn::module::ModuleVisitor for Flat {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0
+                .extend(param.val().into_data().try_to_vec::<f32>().expect("f32"));
+        }
+    }
+    let mut flat = Flat(Vec::new());
+    net.visit(&mut flat);
+    flat.0
+}
+
+#[test]
+fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
+    let cfg = small(3, 2, 8);
+    let mut t = Trainer::new(&policy(&cfg, 4), DpailConfig::default(), &Device::flex());
+    let batch = random_windows(16, 8 * 5, 9);
+    for _ in 0..3 {
+        t.bc_step(Windows {
+            data: &batch,
+            count: 16,
+        });
+    }
+    let (old, theta) = (flat_params(&t.snapshot), flat_params(&t.theta_plain()));
+    assert_ne!(
+        old, theta,
+        "three BC steps must move θ away from the snapshot"
+    );
+    t.average_into_snapshot(0.75);
+    let avg = flat_params(&t.snapshot);
+    for ((a, o), th) in avg.iter().zip(&old).zip(&theta) {
+        assert!((a - (0.75 * o + 0.25 * th)).abs() <= 1e-6 * (1.0 + o.abs() + th.abs()));
+    }
+    assert_eq!(
+        flat_params(&t.theta_plain()),
+        theta,
+        "θ itself is untouched"
+    );
+    t.theta_from_snapshot();
+    assert_eq!(flat_params(&t.theta_plain()), avg);
+    // Adam keeps working on the handed-back weights.
+    t.bc_step(Windows {
+        data: &batch,
+        count: 16,
+    });
+    assert_ne!(flat_params(&t.theta_plain()), avg);
+}
+
+#[test]
+fn an_update_split_over_threads_matches_one_graph() {
+    // Two shares of uneven size (7 = 3 + 4 rows): the split must weight them by the batch.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 21);
+    let w = 8 * 5;
+    let (expert, generated) = (random_windows(4, w, 1), random_windows(3, w, 2));
+    let run = |threads: usize| {
+        let mut t = Trainer::new(
+            &p,
+            DpailConfig {
+                threads,
+                ..DpailConfig::default()
+            },
+            &Device::flex(),
+        );
+        // A first step so θ ≠ θ_old and both terms have gradients.
+        let mut stats = Vec::new();
+        for _ in 0..2 {
+            stats.push(t.dpail_step(
+                Windows {
+                    data: &expert,
+                    count: 4,
+                },
+                Windows {
+                    data: &generated,
+                    count: 3,
+                },
+            ));
+            t.update_snapshot();
+        }
+        let (bc, _) = t.bc_step(Windows {
+            data: &generated,
+            count: 3,
+        });
+        (stats, bc, flex_params(&t))
+    };
+    let (s1, bc1, p1) = run(1);
+    let (s2, bc2, p2) = run(2);
+    for (a, b) in s1.iter().zip(&s2) {
+        for (x, y) in [
+            (a.loss, b.loss),
+            (a.l_expert, b.l_expert),
+            (a.l_generated, b.l_generated),
+            (a.gap_expert, b.gap_expert),
+            (a.grad_norm, b.grad_norm),
+        ] {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + x.abs()), "{a:?} vs {b:?}");
+        }
+    }
+    assert!(
+        (bc1 - bc2).abs() <= 1e-5 * (1.0 + bc1.abs()),
+        "{bc1} vs {bc2}"
+    );
+    let max_diff = p1
+        .iter()
+        .zip(&p2)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        max_diff < 1e-4,
+        "θ after the same steps differs by {max_diff}"
+    );
+    assert_ne!(p1, flex_params_of(&p), "the steps moved θ");
+}
+
+fn flex_params(t: &Trainer) -> Vec<f32> {
+    flat_params(&t.theta_plain())
+}
+
+fn flex_params_of(p: &DiffusionPolicy) -> Vec<f32> {
+    flat_params(&p.net)
+}

@@ -16,13 +16,21 @@ use crate::checkpoint::{self, Checkpoint, RngState};
 use crate::windows::WindowBank;
 use crate::{LearnerError, Setup};
 
+/// Steps between updates of the BC average, and the steps before which it is a plain copy
+/// (Diffuser's `update_ema_every` and `step_start_ema`).
+const EMA_EVERY: u64 = 10;
+const EMA_START: u64 = 2000;
+
 /// Takes the BC steps `range` (step numbers, for the callback), calling `progress(step,
-/// loss)` about every 10 s and after the last one. Returns the mean loss over the range.
+/// loss)` about every 10 s and after the last one. With `ema` > 0 the trainer's snapshot
+/// holds the moving average of θ (see `LearnerConfig::bc_ema`), else it is left alone.
+/// Returns the mean loss over the range.
 pub fn steps(
     trainer: &mut Trainer,
     expert: &WindowBank,
     batch_rng: &mut ChaCha8Rng,
     batch_size: usize,
+    ema: f64,
     range: std::ops::Range<u64>,
     mut progress: impl FnMut(u64, f64),
 ) -> f64 {
@@ -37,6 +45,16 @@ pub fn steps(
         });
         sum += loss;
         n += 1;
+        if ema > 0.0 {
+            if k < EMA_START {
+                // A copy at the end of a short run too, so the average is never the start.
+                if (k + 1) % EMA_EVERY == 0 || k == last {
+                    trainer.snapshot = trainer.theta_plain();
+                }
+            } else if (k + 1) % EMA_EVERY == 0 {
+                trainer.average_into_snapshot(ema);
+            }
+        }
         if last_log.elapsed().as_secs_f64() > 10.0 || k == last {
             last_log = Instant::now();
             progress(k, loss);
@@ -80,7 +98,7 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         mut batch_rng,
         ..
     } = crate::setup(cfg, &opts.run_dir, &opts.backend)?;
-    // The policy is θ itself: no snapshot lags behind it.
+    // The policy is θ itself, or with `bc_ema` its moving average, kept in the snapshot slot.
     trainer.config.snapshot_update = SnapshotUpdate::Copy;
     if cfg.learner.bc_lr > 0.0 {
         trainer.config.lr = cfg.learner.bc_lr;
@@ -112,6 +130,7 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
             &expert,
             &mut batch_rng,
             cfg.learner.batch_size,
+            cfg.learner.bc_ema,
             done..end,
             |k, l| {
                 let rate = (k + 1 - first) as f64 / t.elapsed().as_secs_f64();
@@ -124,7 +143,9 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         );
         let rate = (end - done) as f64 / t.elapsed().as_secs_f64();
         done = end;
-        trainer.update_snapshot();
+        if cfg.learner.bc_ema <= 0.0 {
+            trainer.update_snapshot();
+        }
         let ck = Checkpoint {
             iteration: done,
             version: 0,

@@ -253,6 +253,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             &expert,
             &mut batch_rng,
             cfg.learner.batch_size,
+            cfg.learner.bc_ema,
             0..steps,
             |k, loss| {
                 let rate = (k + 1) as f64 / started.elapsed().as_secs_f64();
@@ -264,11 +265,15 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             },
         );
         trainer.config.lr = lr;
-        // θ_old starts from the warm-started weights.
-        let keep = trainer.config.snapshot_update;
-        trainer.config.snapshot_update = model::SnapshotUpdate::Copy;
-        trainer.update_snapshot();
-        trainer.config.snapshot_update = keep;
+        // θ_old starts from the warm-started weights: BC's average where it kept one.
+        if cfg.learner.bc_ema > 0.0 {
+            trainer.theta_from_snapshot();
+        } else {
+            let keep = trainer.config.snapshot_update;
+            trainer.config.snapshot_update = model::SnapshotUpdate::Copy;
+            trainer.update_snapshot();
+            trainer.config.snapshot_update = keep;
+        }
     }
     let facts = RunFacts {
         shm_prefix: if cfg.learner.shm {

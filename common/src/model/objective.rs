@@ -58,6 +58,11 @@ pub struct DpailConfig {
     pub grad_clip: f64,
     pub lr: f64,
     pub seed: u64,
+    /// Threads one update step's batch is split over, each computing the loss and gradients
+    /// of its share on its own core (the small tensors of a Maze2d update stay below the CPU
+    /// backend's own threading threshold). The sums equal the single graph's up to float
+    /// rounding, so a run reproduces bit for bit only with the same value; 1: one graph.
+    pub threads: usize,
 }
 
 impl Default for DpailConfig {
@@ -71,6 +76,7 @@ impl Default for DpailConfig {
             grad_clip: 0.5,
             lr: 2e-4,
             seed: 0,
+            threads: 2,
         }
     }
 }
@@ -207,13 +213,10 @@ impl Trainer {
         })
     }
 
-    /// The surrogate's loss graph on a batch, with noise from `rng`.
-    fn surrogate(
-        &self,
-        expert: &Windows<'_>,
-        generated: &Windows<'_>,
-        rng: &mut ChaCha8Rng,
-    ) -> (Tensor<1>, StepStats) {
+    /// Draws the diffusion steps and noise for a batch of expert then generated windows:
+    /// everything random about one surrogate evaluation, drawn before any shard runs so the
+    /// stream does not depend on `threads`.
+    fn draw(&self, expert: &Windows<'_>, generated: &Windows<'_>, rng: &mut ChaCha8Rng) -> Draw {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let (be, bg) = (expert.count, generated.count);
         let b = be + bg;
@@ -231,24 +234,49 @@ impl Trainer {
         let n = self.schedule.len();
         let steps: Vec<usize> = (0..b).map(|_| rng.random_range(0..n)).collect();
         let (xt, eps) = self.noised(&x0, b, &steps, rng);
-        let (xt_old, eps_old) = if self.config.shared_noise {
-            (xt.clone(), eps.clone())
-        } else {
-            self.noised(&x0, b, &steps, rng)
-        };
+        let old = (!self.config.shared_noise).then(|| self.noised(&x0, b, &steps, rng));
+        Draw {
+            be,
+            bg,
+            steps,
+            xt,
+            eps,
+            old,
+        }
+    }
+
+    /// The surrogate's share from windows `rows` of a drawn batch, with θ = `theta` (an
+    /// autodiff copy of this trainer's θ). Sums over the share are divided by the whole
+    /// batch's counts, so the shares' losses and statistics add up to the batch's.
+    fn surrogate_share(
+        &self,
+        theta: &TemporalUnet,
+        draw: &Draw,
+        rows: std::ops::Range<usize>,
+    ) -> (Tensor<1>, StepStats) {
+        let (h, d) = (self.model.horizon, self.model.transition_dim());
+        let w = h * d;
+        let (be, bg) = (draw.be, draw.bg);
+        let b = rows.len();
+        let ne = rows.end.min(be).saturating_sub(rows.start);
+        let ng = b - ne;
         let ad = self.device.clone().autodiff();
         let plain = &self.device;
-        let t_f: Vec<f32> = steps.iter().map(|&s| s as f32).collect();
         let shape = [b, h, d];
+        let part = |v: &[f32]| v[rows.start * w..rows.end * w].to_vec();
         let tens =
             |v: Vec<f32>, dev: &Device| Tensor::<3>::from_data(TensorData::new(v, shape), dev);
+        let t_f: Vec<f32> = draw.steps[rows.clone()].iter().map(|&s| s as f32).collect();
         let t_ad = Tensor::<1>::from_data(TensorData::new(t_f.clone(), [b]), &ad);
         let t_plain = Tensor::<1>::from_data(TensorData::new(t_f, [b]), plain);
         let mask = self.condition_mask(b);
-
+        let (xt_old, eps_old) = match &draw.old {
+            Some((x, e)) => (part(x), part(e)),
+            None => (part(&draw.xt), part(&draw.eps)),
+        };
         let e_theta = window_error(
-            tens(eps, &ad),
-            self.theta.forward(tens(xt, &ad), t_ad),
+            tens(part(&draw.eps), &ad),
+            theta.forward(tens(part(&draw.xt), &ad), t_ad),
             mask.clone().map(|m| m.to_device(&ad)),
         );
         let e_old = window_error(
@@ -257,46 +285,113 @@ impl Trainer {
             mask,
         );
         let kappa = self.config.kappa;
-        let e_theta_x = e_theta.clone().narrow(0, 0, be);
-        let e_old_x = e_old.clone().narrow(0, 0, be);
-        let gap_x = e_old_x.to_device(&ad) - e_theta_x;
-        let l_expert = log_sigmoid(gap_x.clone() * kappa).mean();
-        let (l_generated, gap_g) = if bg > 0 {
-            let e_theta_g = e_theta.narrow(0, be, bg);
-            let e_old_g = e_old.narrow(0, be, bg);
+        let mut stats = StepStats::default();
+        let mut objective: Option<Tensor<1>> = None;
+        if ne > 0 {
+            let gap =
+                e_old.clone().narrow(0, 0, ne).to_device(&ad) - e_theta.clone().narrow(0, 0, ne);
+            let l = log_sigmoid(gap.clone() * kappa).sum() / be as f64;
+            stats.l_expert = scalar(l.clone().inner());
+            stats.gap_expert = scalar(gap.inner().sum()) / be as f64;
+            objective = Some(l);
+        }
+        if ng > 0 {
+            let e_old_g = e_old.narrow(0, ne, ng);
             let e_hat = match self.config.generated_old_error {
                 GeneratedOldError::Clip { max } => e_old_g.clamp_max(max),
                 GeneratedOldError::Zero => e_old_g.zeros_like(),
                 GeneratedOldError::Raw => e_old_g,
             };
-            let gap = e_theta_g - e_hat.to_device(&ad);
-            (Some(log_sigmoid(gap.clone() * kappa).mean()), Some(gap))
-        } else {
-            (None, None)
-        };
-        let objective = match &l_generated {
-            Some(g) => l_expert.clone() + g.clone(),
-            None => l_expert.clone(),
-        };
-        let loss = -objective;
-        let stats = StepStats {
-            loss: scalar(loss.clone().inner()),
-            l_expert: scalar(l_expert.inner()),
-            l_generated: l_generated.map(|g| scalar(g.inner())).unwrap_or(0.0),
-            gap_expert: scalar(gap_x.inner().mean()),
-            gap_generated: gap_g.map(|g| scalar(g.inner().mean())).unwrap_or(0.0),
-            grad_norm: 0.0,
-        };
+            let gap = e_theta.narrow(0, ne, ng) - e_hat.to_device(&ad);
+            let l = log_sigmoid(gap.clone() * kappa).sum() / bg as f64;
+            stats.l_generated = scalar(l.clone().inner());
+            stats.gap_generated = scalar(gap.inner().sum()) / bg as f64;
+            objective = Some(match objective {
+                Some(o) => o + l,
+                None => l,
+            });
+        }
+        let loss = -objective.expect("a share holds at least one window");
+        stats.loss = scalar(loss.clone().inner());
         (loss, stats)
+    }
+
+    /// The loss and gradients of a batch of `rows` windows, split into `config.threads`
+    /// shares that run on their own threads (each on a fresh autodiff copy of θ, so no graph
+    /// is shared); `share(θ, rows)` builds one share's loss, scaled so the shares add up.
+    /// Returns the summed gradients and the shares' statistics in order.
+    fn sharded_grads<S: Send>(
+        &self,
+        rows: usize,
+        share: impl Fn(&TemporalUnet, std::ops::Range<usize>) -> (Tensor<1>, S) + Sync,
+    ) -> (GradientsParams, Vec<S>) {
+        let threads = self.config.threads.clamp(1, rows.max(1));
+        let ranges: Vec<std::ops::Range<usize>> = (0..threads)
+            .map(|k| rows * k / threads..rows * (k + 1) / threads)
+            .filter(|r| !r.is_empty())
+            .collect();
+        let run = |r: std::ops::Range<usize>| {
+            let theta = if ranges.len() == 1 {
+                self.theta.clone()
+            } else {
+                self.theta
+                    .valid()
+                    .to_device(&self.device.clone().autodiff())
+                    .train()
+            };
+            let (loss, stats) = share(&theta, r);
+            (GradientsParams::from_grads(loss.backward(), &theta), stats)
+        };
+        let mut results: Vec<(GradientsParams, S)> = if ranges.len() == 1 {
+            vec![run(ranges[0].clone())]
+        } else {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = ranges[1..]
+                    .iter()
+                    .map(|r| {
+                        let r = r.clone();
+                        let run = &run;
+                        scope.spawn(move || {
+                            // MXCSR is per thread: this one flushes denormals too.
+                            super::backend::init_cpu_threads();
+                            run(r)
+                        })
+                    })
+                    .collect();
+                let mut out = vec![run(ranges[0].clone())];
+                out.extend(handles.into_iter().map(|h| h.join().expect("update share")));
+                out
+            })
+        };
+        let (mut grads, first) = results.remove(0);
+        let mut stats = vec![first];
+        for (g, st) in results {
+            let mut add = AddGrads {
+                into: &mut grads,
+                from: g,
+            };
+            self.theta.visit(&mut add);
+            stats.push(st);
+        }
+        (grads, stats)
+    }
+
+    /// The whole surrogate on a drawn batch: loss graph gradients and summed statistics.
+    fn surrogate(&self, draw: &Draw) -> (GradientsParams, StepStats) {
+        let (grads, shares) = self.sharded_grads(draw.be + draw.bg, |theta, rows| {
+            self.surrogate_share(theta, draw, rows)
+        });
+        (grads, sum_stats(&shares))
     }
 
     /// One DPAIL update on a batch of expert and generated windows (normalised). With no
     /// generated windows only the expert term is used.
     pub fn dpail_step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
         let mut rng = self.rng.clone();
-        let (loss, stats) = self.surrogate(&expert, &generated, &mut rng);
+        let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
-        let grad_norm = self.apply(loss);
+        let (grads, stats) = self.surrogate(&draw);
+        let grad_norm = self.apply(grads);
         self.steps_done += 1;
         StepStats { grad_norm, ..stats }
     }
@@ -305,13 +400,16 @@ impl Trainer {
     /// evaluations of different weights see the same noise).
     pub fn evaluate(&self, expert: Windows<'_>, generated: Windows<'_>, seed: u64) -> StepStats {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        self.surrogate(&expert, &generated, &mut rng).1
+        let draw = self.draw(&expert, &generated, &mut rng);
+        self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg)
+            .1
     }
 
     /// One Diffusion-BC step (Eq. 3, mean squared noise error on expert windows). Returns
     /// (loss, gradient norm).
     pub fn bc_step(&mut self, expert: Windows<'_>) -> (f64, f64) {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
+        let w = h * d;
         let b = expert.count;
         let n = self.schedule.len();
         let mut rng = self.rng.clone();
@@ -319,28 +417,32 @@ impl Trainer {
         let (xt, eps) = self.noised(expert.data, b, &steps, &mut rng);
         self.rng = rng;
         let ad = self.device.clone().autodiff();
-        let t: Vec<f32> = steps.iter().map(|&s| s as f32).collect();
-        let pred = self.theta.forward(
-            Tensor::<3>::from_data(TensorData::new(xt, [b, h, d]), &ad),
-            Tensor::<1>::from_data(TensorData::new(t, [b]), &ad),
-        );
-        let mask = self.condition_mask(b).map(|m| m.to_device(&ad));
-        let loss = window_error(
-            Tensor::<3>::from_data(TensorData::new(eps, [b, h, d]), &ad),
-            pred,
-            mask,
-        )
-        .mean()
-            / h as f64;
-        let value = scalar(loss.clone().inner());
-        let g = self.apply(loss);
+        let (grads, shares) = self.sharded_grads(b, |theta, rows| {
+            let n = rows.len();
+            let t: Vec<f32> = steps[rows.clone()].iter().map(|&s| s as f32).collect();
+            let slice = |v: &[f32]| v[rows.start * w..rows.end * w].to_vec();
+            let pred = theta.forward(
+                Tensor::<3>::from_data(TensorData::new(slice(&xt), [n, h, d]), &ad),
+                Tensor::<1>::from_data(TensorData::new(t, [n]), &ad),
+            );
+            let mask = self.condition_mask(n).map(|m| m.to_device(&ad));
+            let loss = window_error(
+                Tensor::<3>::from_data(TensorData::new(slice(&eps), [n, h, d]), &ad),
+                pred,
+                mask,
+            )
+            .sum()
+                / (b * h) as f64;
+            let value = scalar(loss.clone().inner());
+            (loss, value)
+        });
+        let g = self.apply(grads);
         self.steps_done += 1;
-        (value, g)
+        (shares.iter().sum(), g)
     }
 
-    /// Backward, global-norm clip, Adam step. Returns the norm before clipping.
-    fn apply(&mut self, loss: Tensor<1>) -> f64 {
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.theta);
+    /// Global-norm clip, Adam step. Returns the norm before clipping.
+    fn apply(&mut self, mut grads: GradientsParams) -> f64 {
         let mut norm = GradNorm {
             grads: &grads,
             sum: 0.0,
@@ -398,24 +500,76 @@ impl Trainer {
 
     /// Ends an iteration: θ_old follows θ as configured.
     pub fn update_snapshot(&mut self) {
-        let theta = self.theta.valid();
-        self.snapshot = match self.config.snapshot_update {
-            SnapshotUpdate::Copy => theta,
-            SnapshotUpdate::Average { keep } => {
-                let mut collect = Collect { values: Vec::new() };
-                theta.visit(&mut collect);
-                let mut avg = Average {
-                    values: collect.values.into_iter(),
-                    keep,
-                };
-                self.snapshot.clone().map(&mut avg)
-            }
+        match self.config.snapshot_update {
+            SnapshotUpdate::Copy => self.snapshot = self.theta.valid(),
+            SnapshotUpdate::Average { keep } => self.average_into_snapshot(keep),
+        }
+    }
+
+    /// θ_old ← keep·θ_old + (1 − keep)·θ. Diffusion-BC uses the snapshot slot for its
+    /// exponential moving average (Diffuser's EMA), which no DPAIL term reads during BC.
+    pub fn average_into_snapshot(&mut self, keep: f64) {
+        let mut collect = Collect { values: Vec::new() };
+        self.theta.valid().visit(&mut collect);
+        let mut avg = Average {
+            values: collect.values.into_iter(),
+            keep,
         };
+        self.snapshot = self.snapshot.clone().map(&mut avg);
+    }
+
+    /// θ ← θ_old, keeping Adam's moments: a BC warm start hands its EMA weights to DPAIL.
+    pub fn theta_from_snapshot(&mut self) {
+        self.theta = self
+            .snapshot
+            .clone()
+            .to_device(&self.device.clone().autodiff())
+            .train();
     }
 }
 
 fn scalar(t: Tensor<1>) -> f64 {
     t.into_data().try_to_vec::<f32>().expect("f32 tensor")[0] as f64
+}
+
+/// The random part of one surrogate evaluation (see [`Trainer::draw`]).
+struct Draw {
+    be: usize,
+    bg: usize,
+    steps: Vec<usize>,
+    xt: Vec<f32>,
+    eps: Vec<f32>,
+    /// θ_old's own (x_t, ε) when the noise is not shared.
+    old: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+fn sum_stats(shares: &[StepStats]) -> StepStats {
+    shares.iter().fold(StepStats::default(), |a, s| StepStats {
+        loss: a.loss + s.loss,
+        l_expert: a.l_expert + s.l_expert,
+        l_generated: a.l_generated + s.l_generated,
+        gap_expert: a.gap_expert + s.gap_expert,
+        gap_generated: a.gap_generated + s.gap_generated,
+        grad_norm: 0.0,
+    })
+}
+
+/// Adds another share's gradients into `into`, parameter by parameter.
+struct AddGrads<'a> {
+    into: &'a mut GradientsParams,
+    from: GradientsParams,
+}
+
+impl ModuleVisitor for AddGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.from.remove::<D>(param.id) {
+            let sum = match self.into.remove::<D>(param.id) {
+                Some(acc) => acc + g,
+                None => g,
+            };
+            self.into.register(param.id, sum);
+        }
+    }
 }
 
 struct GradNorm<'a> {
