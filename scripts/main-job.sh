@@ -1,10 +1,9 @@
 #!/usr/bin/env bash
 # The main job, from a fresh clone: set-up, release build, then DPAIL on Maze2d-medium with the
 # learner plus 2 actor processes on this host (shared-memory transport), using the quick config
-# (about 10 minutes of training on 2 cores). SEED=… changes the seed; CONFIG=… the config
+# (about 9 minutes of training on 2 cores). SEED=… changes the seed; CONFIG=… the config
 # (configs/maze2d-medium.toml is the full-quality one); the run goes to runs/main-seed$SEED.
-# Then the paper's evaluation (5 seeds × 50 episodes) with the authors' sampling temperature 0.5
-# (TEMPERATURE=1 for the actors' own), and the pictures.
+# Then the paper's evaluation (5 seeds × 50 episodes) and the pictures.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -20,7 +19,7 @@ else
   target/release/dpail train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 \
     --set learner.seed="$seed" --set demos.seed="$seed"
 fi
-target/release/dpail eval --run "$run" --episodes 50 --seeds 5 --set actor.temperature="${TEMPERATURE:-0.5}"
+target/release/dpail eval --run "$run" --episodes 50 --seeds 5
 target/release/dpail plot "$run"
 python3 - "$run" <<'PY'
 import json, sys

@@ -234,6 +234,15 @@ impl RunConfig {
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
             return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());
         }
+        if !(0.0..1.0).contains(&l.bc_ema) {
+            return bad(format!(
+                "[learner] bc_ema {} must be within [0, 1) (0: no average)",
+                l.bc_ema
+            ));
+        }
+        if self.dpail.threads == 0 {
+            return bad("[dpail] threads must be at least 1".into());
+        }
         if l.max_subtrajectory_len < self.model.horizon {
             return bad(format!(
                 "[learner] max_subtrajectory_len {} is shorter than the horizon {}",
@@ -319,6 +328,8 @@ mod tests {
         assert!(RunConfig::from_toml("", &["learner.nope=1".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["iterations=1".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["actor.execute=99".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["learner.bc_ema=1.0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }
