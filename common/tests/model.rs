@@ -567,3 +567,29 @@ fn flex_params(t: &Trainer) -> Vec<f32> {
 fn flex_params_of(p: &DiffusionPolicy) -> Vec<f32> {
     flat_params(&p.net)
 }
+
+#[test]
+fn sampling_split_over_threads_matches_one_batch() {
+    let cfg = small(3, 2, 8);
+    let mut p = policy(&cfg, 8);
+    let states: Vec<f32> = random_windows(5, 3, 4);
+    let one = {
+        p.sample_threads = 1;
+        p.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(6))
+    };
+    p.sample_threads = 2;
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let two = p.sample_windows(&states, 1.0, &mut rng);
+    assert_eq!(one.len(), two.len());
+    let diff = one
+        .iter()
+        .zip(&two)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(diff < 1e-4, "windows differ by {diff}");
+    // Both consumed the same noise: the streams continue alike.
+    let mut again = ChaCha8Rng::seed_from_u64(6);
+    p.sample_threads = 1;
+    p.sample_windows(&states, 1.0, &mut again);
+    assert_eq!(rng.random::<u64>(), again.random::<u64>());
+}

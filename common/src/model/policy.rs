@@ -21,6 +21,10 @@ pub struct DiffusionPolicy {
     pub net: TemporalUnet,
     pub schedule: Schedule,
     pub normalizer: Normalizer,
+    /// Threads a batch of windows is sampled on, each denoising its share of the windows
+    /// (every window's chain is independent, and all noise is drawn before the split, so the
+    /// samples do not depend on it beyond float rounding). 1: one batch.
+    pub sample_threads: usize,
 }
 
 impl DiffusionPolicy {
@@ -31,6 +35,7 @@ impl DiffusionPolicy {
             schedule: Schedule::new(config.schedule, config.steps),
             normalizer,
             config,
+            sample_threads: 2,
         }
     }
 
@@ -54,8 +59,6 @@ impl DiffusionPolicy {
         let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
-        let device = self.device();
-        let net = self.net.valid();
         // Normalised states padded to a transition so the normaliser sees full rows.
         let mut cond = vec![0f32; b * d];
         for i in 0..b {
@@ -65,15 +68,78 @@ impl DiffusionPolicy {
         let cond: Vec<f32> = (0..b)
             .flat_map(|i| cond[i * d..i * d + o].to_vec())
             .collect();
-        let cond = Tensor::<3>::from_data(TensorData::new(cond, [b, 1, o]), &device);
-        let inpaint = |x: Tensor<3>| x.slice_assign([0..b, 0..1, 0..o], cond.clone());
-        let mut x = Tensor::<3>::from_data(
-            TensorData::new(normal_vec(rng, b * h * d, temperature), [b, h, d]),
-            &device,
-        );
-        x = inpaint(x);
+        // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;
-        for i in (0..s.len()).rev() {
+        let start = normal_vec(rng, b * h * d, temperature);
+        let steps: Vec<Vec<f32>> = (1..s.len())
+            .rev()
+            .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
+            .collect();
+        let threads = self.sample_threads.clamp(1, b.max(1));
+        let ranges: Vec<std::ops::Range<usize>> = (0..threads)
+            .map(|k| b * k / threads..b * (k + 1) / threads)
+            .filter(|r| !r.is_empty())
+            .collect();
+        let share = |r: std::ops::Range<usize>| {
+            let w = h * d;
+            let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
+            self.denoise(&cond[r.start * o..r.end * o], part(&start), |k| {
+                part(&steps[k])
+            })
+        };
+        let mut out: Vec<f32> = if ranges.len() <= 1 {
+            share(0..b)
+        } else {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = ranges[1..]
+                    .iter()
+                    .map(|r| {
+                        let (r, share) = (r.clone(), &share);
+                        scope.spawn(move || {
+                            // MXCSR is per thread: this one flushes denormals too.
+                            super::backend::init_cpu_threads();
+                            share(r)
+                        })
+                    })
+                    .collect();
+                let mut out = share(ranges[0].clone());
+                for h in handles {
+                    out.extend(h.join().expect("sampling share"));
+                }
+                out
+            })
+        };
+        self.normalizer.unnormalize(&mut out, d);
+        // The conditioned entries come back exactly as given, not through the normaliser's
+        // round trip.
+        for i in 0..b {
+            out[i * h * d..i * h * d + o].copy_from_slice(&states[i * o..(i + 1) * o]);
+        }
+        out
+    }
+
+    /// Algorithm 3 on one batch: from `start` noise (normalised, n × H × D), conditioned on
+    /// `cond` (n × obs_dim, normalised), adding `noise(k)` after the k-th step but the last.
+    /// Returns the normalised windows.
+    fn denoise(
+        &self,
+        cond: &[f32],
+        start: Vec<f32>,
+        noise: impl Fn(usize) -> Vec<f32>,
+    ) -> Vec<f32> {
+        let cfg = &self.config;
+        let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
+        let b = cond.len() / o;
+        let device = self.device();
+        let net = self.net.valid();
+        let cond = Tensor::<3>::from_data(TensorData::new(cond.to_vec(), [b, 1, o]), &device);
+        let inpaint = |x: Tensor<3>| x.slice_assign([0..b, 0..1, 0..o], cond.clone());
+        let mut x = inpaint(Tensor::<3>::from_data(
+            TensorData::new(start, [b, h, d]),
+            &device,
+        ));
+        let s = &self.schedule;
+        for (k, i) in (0..s.len()).rev().enumerate() {
             let t = Tensor::<1>::full([b], i as f32, &device);
             let eps = net.forward(x.clone(), t);
             let mut x0 = x.clone() * s.recip[i] - eps * s.recipm1[i];
@@ -82,19 +148,12 @@ impl DiffusionPolicy {
             }
             x = x0 * s.c1[i] + x * s.c2[i];
             if i > 0 {
-                let z = normal_vec(rng, b * h * d, temperature * s.sigma[i]);
+                let z = noise(k);
                 x = x + Tensor::<3>::from_data(TensorData::new(z, [b, h, d]), &device);
             }
             x = inpaint(x);
         }
-        let mut out: Vec<f32> = x.into_data().try_to_vec::<f32>().expect("f32 data");
-        self.normalizer.unnormalize(&mut out, d);
-        // The conditioned entries come back exactly as given, not through the normaliser's
-        // round trip.
-        for i in 0..b {
-            out[i * h * d..i * h * d + o].copy_from_slice(&states[i * o..(i + 1) * o]);
-        }
-        out
+        x.into_data().try_to_vec::<f32>().expect("f32 data")
     }
 
     /// Plans for the environments `need` (indices into `obs`, raw observations): one batch of
