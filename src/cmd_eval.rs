@@ -9,6 +9,7 @@ use dpail_common::Dataset;
 use dpail_common::config::RunConfig;
 use dpail_common::eval::{self, EpisodeRecord, RolloutSpec};
 use dpail_common::model::{self, load_policy};
+use dpail_learner::checkpoint::{CHECKPOINT_FORMAT, Checkpoint};
 use rand::SeedableRng;
 
 #[derive(clap::Args, Debug)]
@@ -20,7 +21,8 @@ pub struct EvalArgs {
     /// (the sampler: actor.execute, actor.temperature).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
-    /// A policy file other than RUN/policy.safetensors.
+    /// A policy file other than RUN/policy.safetensors, or a training checkpoint
+    /// (RUN/checkpoints/iter-*.ckpt: its θ_old, with the run's normaliser).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Episodes per seed (paper: 50).
@@ -69,6 +71,55 @@ pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
     Dataset::read_for_env(&path, &spec).with_context(|| format!("expert data {}", path.display()))
 }
 
+/// A policy file as it is, or θ_old of a training checkpoint of this run: the snapshot that
+/// version's actors sampled with. The normaliser is the run's (fitted once, stored with every
+/// policy file it writes).
+fn policy_to_evaluate(
+    path: &Path,
+    run: &Path,
+    cfg: &RunConfig,
+    device: &burn::tensor::Device,
+) -> anyhow::Result<(model::DiffusionPolicy, dpail_common::io::Metadata)> {
+    let is_checkpoint = dpail_common::io::TensorFile::read(path)
+        .ok()
+        .and_then(|f| f.meta_str("format").ok().map(|s| s == CHECKPOINT_FORMAT))
+        .unwrap_or(false);
+    if !is_checkpoint {
+        return Ok(load_policy(path, Some(&cfg.model), device)?);
+    }
+    let ck = Checkpoint::read(path)?;
+    let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+    if saved.model != cfg.model {
+        anyhow::bail!(
+            "{} was written with another [model] than {}",
+            path.display(),
+            run.join("config.toml").display()
+        );
+    }
+    let run_policy = run.join("policy.safetensors");
+    let (mut policy, run_meta) = load_policy(&run_policy, Some(&cfg.model), device)
+        .with_context(|| format!("the run's normaliser, from {}", run_policy.display()))?;
+    if run_meta.get("run_id").and_then(|v| v.as_str()) != Some(ck.run_id.as_str()) {
+        anyhow::bail!(
+            "{} belongs to run {}, {} to run {}",
+            path.display(),
+            ck.run_id,
+            run_policy.display(),
+            run_meta
+                .get("run_id")
+                .and_then(|v| v.as_str())
+                .unwrap_or("?")
+        );
+    }
+    policy.net = model::checkpoint::net_from_bytes(&cfg.model, &ck.trainer.snapshot, device)
+        .map_err(|e| anyhow::anyhow!("{}: θ_old: {e}", path.display()))?;
+    let mut meta = dpail_common::io::Metadata::new();
+    meta.insert("version".into(), ck.version.into());
+    meta.insert("iteration".into(), ck.iteration.into());
+    meta.insert("run_id".into(), ck.run_id.into());
+    Ok((policy, meta))
+}
+
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let cfg = RunConfig::load(&args.run.join("config.toml"), &args.overrides)?;
     let device = model::backend::device(&args.backend)?;
@@ -76,7 +127,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .checkpoint
         .clone()
         .unwrap_or_else(|| args.run.join("policy.safetensors"));
-    let (policy, meta) = load_policy(&policy_path, Some(&cfg.model), &device)?;
+    let (policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
     let expert = expert_for(&args.run, &cfg)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;

@@ -63,11 +63,20 @@ pub async fn fetch_status(addr: &str) -> anyhow::Result<proto::StatusReply> {
     Ok(c.status(proto::StatusRequest {}).await?.into_inner())
 }
 
+fn warm_start_line(w: &proto::WarmStart) -> String {
+    let eta = (w.steps - w.step.min(w.steps)) as f64 / w.steps_per_s.max(1e-9);
+    format!(
+        "Diffusion-BC warm start {}/{}: loss {:.4} ({:.1} steps/s, eta {eta:.0} s)",
+        w.step, w.steps, w.loss, w.steps_per_s
+    )
+}
+
 fn phase_name(p: i32) -> &'static str {
     match proto::Phase::try_from(p).unwrap_or(proto::Phase::Unspecified) {
         proto::Phase::Collecting => "collecting",
         proto::Phase::Updating => "updating",
         proto::Phase::Finished => "finished",
+        proto::Phase::WarmStart => "warm start",
         proto::Phase::Unspecified => "starting",
     }
 }
@@ -106,6 +115,9 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
         "last_collect_s": s.last_collect_s,
         "last_update_s": s.last_update_s,
         "uptime_s": s.uptime_s,
+        "warm_start": s.warm_start.map(|w| serde_json::json!({
+            "step": w.step, "steps": w.steps, "loss": w.loss, "steps_per_s": w.steps_per_s, "done": w.done,
+        })),
         "last_evaluation": s.last_evaluation.map(|e| serde_json::json!({
             "version": e.version, "score": e.score, "entropy": e.entropy, "mmd": e.mmd, "episodes": e.episodes,
         })),
@@ -134,6 +146,13 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         phase_name(st.phase),
         s.snapshot_version.map_or("none".into(), |v| v.to_string())
     );
+    if let Some(w) = &s.warm_start {
+        println!(
+            "{}{}",
+            warm_start_line(w),
+            if w.done { " (done)" } else { "" }
+        );
+    }
     println!(
         "transitions: {}/{} this iteration, {} in total ({} surplus), {:.0}/s while collecting",
         s.transitions_this_iteration,
@@ -246,7 +265,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         (Some(c), _) => RunConfig::load(c, &args.overrides)?,
         (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
     };
-    if args.resume && !run_dir.join("checkpoints").is_dir() {
+    // A run stopped during its warm start has no checkpoint yet; the learner starts it over.
+    if args.resume && !run_dir.join("checkpoints").is_dir() && config.learner.bc_warmup_steps == 0 {
         bail!("{}: no checkpoints to resume from", run_dir.display());
     }
     dpail_common::io::atomic_write(&saved, config.to_toml().as_bytes())?;
@@ -294,6 +314,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     // The learner writes learner.json once its listener is bound (it holds the real port).
+    // It serves from then on, a Diffusion-BC warm start included (actors wait for its
+    // snapshot), so only the data set-up comes before: a fixed limit is enough.
     let started = Instant::now();
     let addr = loop {
         if let Some(status) = learner.try_wait()? {
@@ -459,15 +481,18 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                     )
                 })
                 .unwrap_or_default();
-            let msg = format!(
-                "{} v{} {}/{} trans ({:.0}/s), loss {:.4}{eval}",
-                phase_name(st.phase),
-                s.snapshot_version.unwrap_or(0),
-                s.transitions_this_iteration,
-                s.transitions_per_iteration,
-                s.transitions_per_s,
-                u.loss
-            );
+            let msg = match s.warm_start {
+                Some(w) if st.phase == proto::Phase::WarmStart as i32 => warm_start_line(&w),
+                _ => format!(
+                    "{} v{} {}/{} trans ({:.0}/s), loss {:.4}{eval}",
+                    phase_name(st.phase),
+                    s.snapshot_version.unwrap_or(0),
+                    s.transitions_this_iteration,
+                    s.transitions_per_iteration,
+                    s.transitions_per_s,
+                    u.loss
+                ),
+            };
             if quiet && last_log.elapsed() > Duration::from_secs(10) {
                 last_log = Instant::now();
                 tracing::info!("iteration {}/{}: {msg}", st.iteration, st.iterations);

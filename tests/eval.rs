@@ -88,6 +88,23 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
     );
     assert_eq!(e["mmd_bandwidths"].as_array().unwrap().len(), 20);
 
+    // A training checkpoint evaluates as its θ_old: the last one is the final policy.
+    let last = run.join("checkpoints/iter-000002.ckpt");
+    let from_ck = ok(dpail()
+        .args(["eval", "--episodes", "3", "--seeds", "2", "--run"])
+        .arg(&run)
+        .arg("--checkpoint")
+        .arg(&last));
+    for k in ["score", "entropy", "mmd", "version"] {
+        assert_eq!(from_ck[k], printed[k], "{k}");
+    }
+    let first_ck = ok(dpail()
+        .args(["eval", "--episodes", "1", "--seeds", "1", "--run"])
+        .arg(&run)
+        .arg("--checkpoint")
+        .arg(run.join("checkpoints/iter-000001.ckpt")));
+    assert_eq!(first_ck["version"], 1);
+
     let p = ok(dpail().arg("plot").arg(&run));
     assert_eq!(p["pictures"].as_array().unwrap().len(), 2);
     assert_eq!(png_size(&run.join("learning_curves.png")), (1400, 900));

@@ -325,6 +325,71 @@ fn resumed_run_ends_where_an_uninterrupted_one_does() {
     assert_eq!(metrics_versions(&stopped), vec![1, 2, 3, 4]);
 }
 
+/// A Diffusion-BC warm start runs while the learner serves: status shows its progress before
+/// any snapshot exists and actors wait for the snapshot it ends with. A stop during it is
+/// prompt, a resume runs it again, and its result is saved as iteration 0.
+#[test]
+fn warm_start_is_served_with_progress_stops_promptly_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = tiny("shm", 2, 1000);
+    args.extend(["--set".into(), "learner.bc_warmup_steps=2000".into()]);
+    let mut t = train(&run_dir, &args);
+    let addr = wait_for_learner(&run_dir, &mut t);
+    let s = wait_until(&addr, "warm-start progress", |s| {
+        s["warm_start"]["step"].as_u64() > Some(0)
+    });
+    assert_eq!(s["phase"], "warm start", "{s}");
+    assert_eq!(s["snapshot_version"], Value::Null, "{s}");
+    assert_eq!(s["warm_start"]["steps"], 2000, "{s}");
+    assert_eq!(s["warm_start"]["done"], false, "{s}");
+    assert!(s["warm_start"]["loss"].as_f64().is_some_and(f64::is_finite));
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &t.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let out = t.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stopped = last_json_line(&out.stdout);
+    assert_eq!(
+        (stopped["completed"].clone(), stopped["iteration"].clone()),
+        (Value::Bool(false), Value::from(0)),
+        "{stopped}"
+    );
+    assert!(!run_dir.join("checkpoints/iter-000000.ckpt").exists());
+
+    let out = dpail()
+        .args([
+            "train",
+            "--resume",
+            "--listen",
+            "127.0.0.1:0",
+            "--actors",
+            "2",
+            "--quiet",
+        ])
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = last_json_line(&out.stdout);
+    assert_eq!(summary["completed"], true, "{summary}");
+    assert_eq!(metrics_versions(&run_dir), vec![1, 2]);
+    assert!(run_dir.join("checkpoints/iter-000000.ckpt").exists());
+}
+
 fn sub(actor_id: u32, version: u64, t: usize) -> proto::SubtrajectoryMessage {
     proto::SubtrajectoryMessage {
         actor_id,

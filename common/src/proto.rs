@@ -95,6 +95,7 @@ impl From<crate::transport::LearnerState> for LearnerState {
     fn from(s: crate::transport::LearnerState) -> Self {
         use crate::transport::Phase as P;
         let phase = match s.phase {
+            P::WarmStart => Phase::WarmStart,
             P::Collecting => Phase::Collecting,
             P::Updating => Phase::Updating,
             P::Finished => Phase::Finished,
@@ -113,6 +114,7 @@ impl LearnerState {
     pub fn to_state(&self) -> Option<crate::transport::LearnerState> {
         use crate::transport::Phase as P;
         let phase = match Phase::try_from(self.phase).ok()? {
+            Phase::WarmStart => P::WarmStart,
             Phase::Collecting => P::Collecting,
             Phase::Updating => P::Updating,
             Phase::Finished => P::Finished,

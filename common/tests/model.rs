@@ -529,7 +529,7 @@ fn an_update_split_over_threads_matches_one_graph() {
             data: &generated,
             count: 3,
         });
-        (stats, bc, flex_params(&t))
+        (stats, bc, flat_params(&t.theta_plain()))
     };
     let (s1, bc1, p1) = run(1);
     let (s2, bc2, p2) = run(2);
@@ -548,24 +548,12 @@ fn an_update_split_over_threads_matches_one_graph() {
         (bc1 - bc2).abs() <= 1e-5 * (1.0 + bc1.abs()),
         "{bc1} vs {bc2}"
     );
-    let max_diff = p1
-        .iter()
-        .zip(&p2)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let max_diff = dpail_common::model::max_abs_diff(&p1, &p2);
     assert!(
         max_diff < 1e-4,
         "θ after the same steps differs by {max_diff}"
     );
-    assert_ne!(p1, flex_params_of(&p), "the steps moved θ");
-}
-
-fn flex_params(t: &Trainer) -> Vec<f32> {
-    flat_params(&t.theta_plain())
-}
-
-fn flex_params_of(p: &DiffusionPolicy) -> Vec<f32> {
-    flat_params(&p.net)
+    assert_ne!(p1, flat_params(&p.net), "the steps moved θ");
 }
 
 #[test]
@@ -581,11 +569,7 @@ fn sampling_split_over_threads_matches_one_batch() {
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let two = p.sample_windows(&states, 1.0, &mut rng);
     assert_eq!(one.len(), two.len());
-    let diff = one
-        .iter()
-        .zip(&two)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
+    let diff = dpail_common::model::max_abs_diff(&one, &two);
     assert!(diff < 1e-4, "windows differ by {diff}");
     // Both consumed the same noise: the streams continue alike.
     let mut again = ChaCha8Rng::seed_from_u64(6);

@@ -47,11 +47,7 @@ fn one_update_and_one_sampling_loop_match_flex() {
     let states = vec![0.3f32, -0.2, 0.5, 0.1];
     let a = flex.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(1));
     let b = on_gpu.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(1));
-    let worst = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max);
+    let worst = dpail_common::model::max_abs_diff(&a, &b);
     assert!(
         worst < 1e-3,
         "sampling differs between flex and wgpu by {worst}"

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use dpail_common::config::RunConfig;
+use dpail_common::config::{LearnerConfig, RunConfig};
 use dpail_common::io::Metadata;
 use dpail_common::model::objective::Windows;
 use dpail_common::model::{SnapshotUpdate, Trainer, save_policy};
@@ -22,22 +22,29 @@ const EMA_EVERY: u64 = 10;
 const EMA_START: u64 = 2000;
 
 /// Takes the BC steps `range` (step numbers, for the callback), calling `progress(step,
-/// loss)` about every 10 s and after the last one. With `ema` > 0 the trainer's snapshot
-/// holds the moving average of θ (see `LearnerConfig::bc_ema`), else it is left alone.
-/// Returns the mean loss over the range.
+/// loss)` about every 10 s and after the last one, on batches of `cfg.batch_size`. With
+/// `cfg.bc_ema` > 0 the trainer's snapshot holds the moving average of θ, else it is left
+/// alone.
+/// `stop` is asked before every step. Returns the mean loss and the step reached (the
+/// range's end unless stopped).
 pub fn steps(
     trainer: &mut Trainer,
     expert: &WindowBank,
     batch_rng: &mut ChaCha8Rng,
-    batch_size: usize,
-    ema: f64,
+    cfg: &LearnerConfig,
     range: std::ops::Range<u64>,
     mut progress: impl FnMut(u64, f64),
-) -> f64 {
+    stop: impl Fn() -> bool,
+) -> (f64, u64) {
+    let (batch_size, ema) = (cfg.batch_size, cfg.bc_ema);
     let width = trainer.model.horizon * trainer.model.transition_dim();
     let (mut buf, mut last_log, mut sum, mut n) = (Vec::new(), Instant::now(), 0.0, 0u64);
     let last = range.end.saturating_sub(1);
+    let mut end = range.start;
     for k in range {
+        if stop() {
+            break;
+        }
         expert.sample(batch_size, batch_rng, &mut buf);
         let (loss, _) = trainer.bc_step(Windows {
             data: &buf,
@@ -59,8 +66,9 @@ pub fn steps(
             last_log = Instant::now();
             progress(k, loss);
         }
+        end = k + 1;
     }
-    sum / n.max(1) as f64
+    (sum / n.max(1) as f64, end)
 }
 
 /// What `dpail bc` is told to do.
@@ -125,12 +133,12 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         let end = (done + opts.save_every.max(1)).min(total);
         let t = Instant::now();
         let first = done;
-        loss = steps(
+        let reached;
+        (loss, reached) = steps(
             &mut trainer,
             &expert,
             &mut batch_rng,
-            cfg.learner.batch_size,
-            cfg.learner.bc_ema,
+            &cfg.learner,
             done..end,
             |k, l| {
                 let rate = (k + 1 - first) as f64 / t.elapsed().as_secs_f64();
@@ -140,9 +148,14 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
                     (total - k - 1) as f64 / rate
                 );
             },
+            || stop.load(Ordering::SeqCst),
         );
-        let rate = (end - done) as f64 / t.elapsed().as_secs_f64();
-        done = end;
+        if reached == done {
+            break;
+        }
+        let rate = (reached - done) as f64 / t.elapsed().as_secs_f64();
+        // Stopped mid-way: saved where it stopped, so that resuming takes the same steps.
+        done = reached;
         if cfg.learner.bc_ema <= 0.0 {
             trainer.update_snapshot();
         }

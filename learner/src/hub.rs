@@ -52,6 +52,16 @@ pub struct Evaluation {
     pub episodes: u32,
 }
 
+/// Where the Diffusion-BC warm start stands (`dpail status`, the launcher's progress line).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WarmStart {
+    pub step: u64,
+    pub steps: u64,
+    pub loss: f64,
+    pub steps_per_s: f64,
+    pub done: bool,
+}
+
 /// Mutable state behind one lock; every path into a training batch goes through [`Hub::offer`].
 pub struct HubState {
     pub state: LearnerState,
@@ -70,6 +80,8 @@ pub struct HubState {
     pub last_collect_s: f64,
     pub last_update_s: f64,
     pub last_evaluation: Option<Evaluation>,
+    /// The Diffusion-BC warm start's progress, when the run has one.
+    pub warm_start: Option<WarmStart>,
     /// Iterations finished (what `state.iteration` reads once the run is over).
     pub completed: u64,
     collect_started: Instant,
@@ -116,6 +128,7 @@ impl Hub {
                 last_collect_s: 0.0,
                 last_update_s: 0.0,
                 last_evaluation: None,
+                warm_start: None,
                 completed: state.iteration,
                 collect_started: now,
                 next_actor_id: 1,
@@ -288,6 +301,22 @@ impl Hub {
         }
     }
 
+    /// Records warm-start progress; the phase is WarmStart until it is `done`.
+    pub fn warm_start_progress(&self, progress: WarmStart) {
+        let mut s = self.lock();
+        s.warm_start = Some(progress);
+        if !progress.done && s.state.phase != Phase::Finished {
+            s.state.phase = Phase::WarmStart;
+        } else if progress.done && s.state.phase == Phase::WarmStart {
+            s.state.phase = Phase::Updating;
+        } else {
+            return;
+        }
+        let st = s.state;
+        drop(s);
+        self.state_tx.send_replace(st);
+    }
+
     pub fn publish(&self, snapshot: Snapshot) {
         let mut s = self.lock();
         s.snapshot_version = Some(snapshot.version);
@@ -367,6 +396,13 @@ impl Hub {
                 episodes: e.episodes,
             }),
             updates_per_iteration: f.updates_per_iteration,
+            warm_start: s.warm_start.map(|w| proto::WarmStart {
+                step: w.step,
+                steps: w.steps,
+                loss: w.loss,
+                steps_per_s: w.steps_per_s,
+                done: w.done,
+            }),
         }
     }
 }

@@ -232,49 +232,32 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     let (mut iteration, mut version, mut elapsed, mut run_id) =
         (0, 0, 0.0, new_run_id(cfg.learner.seed));
     let mut transitions_total = 0;
-    if opts.resume {
-        let dir = opts.run_dir.join("checkpoints");
-        let (path, ck) = Checkpoint::newest(&dir)?
-            .ok_or_else(|| checkpoint::CheckpointError::None(dir.display().to_string()))?;
+    let dir = opts.run_dir.join("checkpoints");
+    let newest = if opts.resume {
+        Checkpoint::newest(&dir)?
+    } else {
+        None
+    };
+    // Stopped during the warm start, before iteration 0 was saved: nothing to resume, so the
+    // warm start runs again (it is deterministic: the same steps and result).
+    let fresh_warm_start = opts.resume && newest.is_none() && cfg.learner.bc_warmup_steps > 0;
+    if fresh_warm_start {
+        tracing::info!("no checkpoint yet: the warm start starts over");
+    }
+    if opts.resume && !fresh_warm_start {
+        let (path, ck) =
+            newest.ok_or_else(|| checkpoint::CheckpointError::None(dir.display().to_string()))?;
         restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
         (iteration, version, elapsed, run_id) = (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
         transitions_total = ck.transitions_total;
         truncate_metrics(&opts.run_dir, iteration)?;
         tracing::info!(path = %path.display(), iteration, version, "resuming");
-    } else if cfg.learner.bc_warmup_steps > 0 {
-        let steps = cfg.learner.bc_warmup_steps;
-        let started = std::time::Instant::now();
-        let lr = trainer.config.lr;
-        if cfg.learner.bc_lr > 0.0 {
-            trainer.config.lr = cfg.learner.bc_lr;
-        }
-        bc::steps(
-            &mut trainer,
-            &expert,
-            &mut batch_rng,
-            cfg.learner.batch_size,
-            cfg.learner.bc_ema,
-            0..steps,
-            |k, loss| {
-                let rate = (k + 1) as f64 / started.elapsed().as_secs_f64();
-                tracing::info!(
-                    "Diffusion-BC warm start {}/{steps}: loss {loss:.4} ({rate:.1} steps/s, eta {:.0} s)",
-                    k + 1,
-                    (steps - k - 1) as f64 / rate
-                );
-            },
-        );
-        trainer.config.lr = lr;
-        // θ_old starts from the warm-started weights: BC's average where it kept one.
-        if cfg.learner.bc_ema > 0.0 {
-            trainer.theta_from_snapshot();
-        } else {
-            let keep = trainer.config.snapshot_update;
-            trainer.config.snapshot_update = model::SnapshotUpdate::Copy;
-            trainer.update_snapshot();
-            trainer.config.snapshot_update = keep;
-        }
     }
+    let warm_start_steps = if opts.resume && !fresh_warm_start {
+        0
+    } else {
+        cfg.learner.bc_warmup_steps
+    };
     let facts = RunFacts {
         shm_prefix: if cfg.learner.shm {
             prefix_for_run(&run_id)
@@ -294,7 +277,11 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         max_version_lag: cfg.learner.max_version_lag,
     };
     let state = LearnerState {
-        phase: Phase::Updating,
+        phase: if warm_start_steps > 0 {
+            Phase::WarmStart
+        } else {
+            Phase::Updating
+        },
         version,
         iteration,
         iterations: cfg.learner.iterations,
@@ -313,6 +300,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             version,
             batch_rng,
             elapsed_before_s: elapsed,
+            warm_start_steps,
         },
         facts,
     ))

@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::LearnerError;
 use crate::checkpoint::{self, Checkpoint, RngState};
-use crate::hub::Hub;
+use crate::hub::{Hub, WarmStart};
 use crate::windows::WindowBank;
 
 pub struct Training {
@@ -30,6 +30,8 @@ pub struct Training {
     pub version: u64,
     pub batch_rng: ChaCha8Rng,
     pub elapsed_before_s: f64,
+    /// Diffusion-BC steps to take before the first snapshot (0 when resuming).
+    pub warm_start_steps: u64,
 }
 
 /// What a finished (or stopped) run reached.
@@ -106,8 +108,89 @@ impl Training {
         Ok(())
     }
 
+    /// Diffusion-BC on the expert windows, then θ = θ_old = its result. Runs while the
+    /// learner already serves, so `dpail status` and the launcher see its progress and
+    /// actors wait for the snapshot it ends with. `false` when asked to stop first.
+    fn warm_start(&mut self, started: Instant) -> Result<bool, LearnerError> {
+        // Chunks keep the progress fresh; bc::steps over consecutive ranges takes the same
+        // steps as over one.
+        const CHUNK: u64 = 50;
+        let steps = self.warm_start_steps;
+        let cfg = self.config.learner.clone();
+        let lr = self.trainer.config.lr;
+        if cfg.bc_lr > 0.0 {
+            self.trainer.config.lr = cfg.bc_lr;
+        }
+        let t = Instant::now();
+        let mut last_log = Instant::now();
+        let mut progress = WarmStart {
+            steps,
+            ..WarmStart::default()
+        };
+        self.hub.warm_start_progress(progress);
+        let hub = self.hub.clone();
+        while progress.step < steps {
+            let end = (progress.step + CHUNK).min(steps);
+            let reached;
+            (progress.loss, reached) = crate::bc::steps(
+                &mut self.trainer,
+                &self.expert,
+                &mut self.batch_rng,
+                &cfg,
+                progress.step..end,
+                |_, _| {},
+                || hub.stopping(),
+            );
+            if reached < end {
+                // Not resumable mid-way (no checkpoint before iteration 0): a resume
+                // starts the warm start over.
+                self.trainer.config.lr = lr;
+                return Ok(false);
+            }
+            progress.step = end;
+            progress.steps_per_s = end as f64 / t.elapsed().as_secs_f64();
+            self.hub.warm_start_progress(progress);
+            if last_log.elapsed().as_secs_f64() > 10.0 || end == steps {
+                last_log = Instant::now();
+                tracing::info!(
+                    "Diffusion-BC warm start {end}/{steps}: loss {:.4} ({:.1} steps/s, eta {:.0} s)",
+                    progress.loss,
+                    progress.steps_per_s,
+                    (steps - end) as f64 / progress.steps_per_s
+                );
+            }
+        }
+        self.trainer.config.lr = lr;
+        // θ_old starts from the warm-started weights: BC's average where it kept one.
+        if cfg.bc_ema > 0.0 {
+            self.trainer.theta_from_snapshot();
+        } else {
+            let keep = self.trainer.config.snapshot_update;
+            self.trainer.config.snapshot_update = dpail_common::model::SnapshotUpdate::Copy;
+            self.trainer.update_snapshot();
+            self.trainer.config.snapshot_update = keep;
+        }
+        self.warm_start_steps = 0;
+        // A crash in the first iterations must not cost the warm start: iteration 0 is saved.
+        self.save(started)?;
+        progress.done = true;
+        self.hub.warm_start_progress(progress);
+        Ok(true)
+    }
+
     pub fn run(mut self) -> Result<Summary, LearnerError> {
         let started = Instant::now();
+        if self.warm_start_steps > 0 && !self.warm_start(started)? {
+            self.hub.finish();
+            return Ok(Summary {
+                run_id: self.hub.facts.run_id.clone(),
+                iteration: 0,
+                version: 0,
+                transitions_total: 0,
+                completed: false,
+                wall_s: self.elapsed_before_s + started.elapsed().as_secs_f64(),
+            });
+        }
         let cfg = self.config.learner.clone();
         let (obs, act, h) = (
             self.config.model.obs_dim,

@@ -35,6 +35,46 @@ pub fn device(name: &str) -> Result<Device, BackendError> {
     }
 }
 
+/// Splits `0..rows` into at most `threads` contiguous, non-empty shares and runs `f` on each,
+/// the first on this thread and the others on scoped threads; results come back in order.
+/// Used where a batch's passes are below burn-flex's threading threshold (256 Ki elements),
+/// so that one pass alone would leave the other cores idle.
+pub fn run_shares<T: Send>(
+    rows: usize,
+    threads: usize,
+    f: impl Fn(std::ops::Range<usize>) -> T + Sync,
+) -> Vec<T> {
+    let threads = threads.clamp(1, rows.max(1));
+    let ranges: Vec<std::ops::Range<usize>> = (0..threads)
+        .map(|k| rows * k / threads..rows * (k + 1) / threads)
+        .filter(|r| !r.is_empty())
+        .collect();
+    match ranges.as_slice() {
+        [] => vec![f(0..0)],
+        [only] => vec![f(only.clone())],
+        [first, rest @ ..] => std::thread::scope(|scope| {
+            let f = &f;
+            let handles: Vec<_> = rest
+                .iter()
+                .map(|r| {
+                    let r = r.clone();
+                    scope.spawn(move || {
+                        init_cpu_threads();
+                        f(r)
+                    })
+                })
+                .collect();
+            let mut out = vec![f(first.clone())];
+            out.extend(
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("a share panicked")),
+            );
+            out
+        }),
+    }
+}
+
 /// Sets up the CPU threads that run the model: the global rayon pool (which flex's GEMM uses)
 /// and the calling thread get x86's flush-to-zero and denormals-are-zero modes. Subnormal
 /// floats arise in the U-Net's activations and make every FMA that touches them ~100× slower

@@ -20,6 +20,16 @@ pub use objective::{
 pub use policy::DiffusionPolicy;
 pub use unet::TemporalUnet;
 
+/// The largest element-wise difference of two equally long vectors: how agreeing outputs
+/// (threads vs one batch, flex vs wgpu, a custom op vs burn's) are compared.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "compared vectors differ in length");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
 use serde::{Deserialize, Serialize};
 
 /// The shape of the policy: what a checkpoint must match to be loaded.

@@ -325,44 +325,19 @@ impl Trainer {
         rows: usize,
         share: impl Fn(&TemporalUnet, std::ops::Range<usize>) -> (Tensor<1>, S) + Sync,
     ) -> (GradientsParams, Vec<S>) {
-        let threads = self.config.threads.clamp(1, rows.max(1));
-        let ranges: Vec<std::ops::Range<usize>> = (0..threads)
-            .map(|k| rows * k / threads..rows * (k + 1) / threads)
-            .filter(|r| !r.is_empty())
-            .collect();
-        let run = |r: std::ops::Range<usize>| {
-            let theta = if ranges.len() == 1 {
-                self.theta.clone()
-            } else {
+        let fresh_copies = self.config.threads.min(rows) > 1;
+        let mut results = super::backend::run_shares(rows, self.config.threads, |r| {
+            let theta = if fresh_copies {
                 self.theta
                     .valid()
                     .to_device(&self.device.clone().autodiff())
                     .train()
+            } else {
+                self.theta.clone()
             };
             let (loss, stats) = share(&theta, r);
             (GradientsParams::from_grads(loss.backward(), &theta), stats)
-        };
-        let mut results: Vec<(GradientsParams, S)> = if ranges.len() == 1 {
-            vec![run(ranges[0].clone())]
-        } else {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = ranges[1..]
-                    .iter()
-                    .map(|r| {
-                        let r = r.clone();
-                        let run = &run;
-                        scope.spawn(move || {
-                            // MXCSR is per thread: this one flushes denormals too.
-                            super::backend::init_cpu_threads();
-                            run(r)
-                        })
-                    })
-                    .collect();
-                let mut out = vec![run(ranges[0].clone())];
-                out.extend(handles.into_iter().map(|h| h.join().expect("update share")));
-                out
-            })
-        };
+        });
         let (mut grads, first) = results.remove(0);
         let mut stats = vec![first];
         for (g, st) in results {

@@ -75,40 +75,14 @@ impl DiffusionPolicy {
             .rev()
             .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
             .collect();
-        let threads = self.sample_threads.clamp(1, b.max(1));
-        let ranges: Vec<std::ops::Range<usize>> = (0..threads)
-            .map(|k| b * k / threads..b * (k + 1) / threads)
-            .filter(|r| !r.is_empty())
-            .collect();
-        let share = |r: std::ops::Range<usize>| {
-            let w = h * d;
+        let w = h * d;
+        let mut out: Vec<f32> = super::backend::run_shares(b, self.sample_threads, |r| {
             let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
             self.denoise(&cond[r.start * o..r.end * o], part(&start), |k| {
                 part(&steps[k])
             })
-        };
-        let mut out: Vec<f32> = if ranges.len() <= 1 {
-            share(0..b)
-        } else {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = ranges[1..]
-                    .iter()
-                    .map(|r| {
-                        let (r, share) = (r.clone(), &share);
-                        scope.spawn(move || {
-                            // MXCSR is per thread: this one flushes denormals too.
-                            super::backend::init_cpu_threads();
-                            share(r)
-                        })
-                    })
-                    .collect();
-                let mut out = share(ranges[0].clone());
-                for h in handles {
-                    out.extend(h.join().expect("sampling share"));
-                }
-                out
-            })
-        };
+        })
+        .concat();
         self.normalizer.unnormalize(&mut out, d);
         // The conditioned entries come back exactly as given, not through the normaliser's
         // round trip.

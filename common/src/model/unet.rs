@@ -388,11 +388,7 @@ mod tests {
         assert_eq!(a.dims(), b.dims(), "{what}: shapes");
         let a: Vec<f32> = a.into_data().try_to_vec().unwrap();
         let b: Vec<f32> = b.into_data().try_to_vec().unwrap();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
+        let worst = crate::model::max_abs_diff(&a, &b);
         assert!(
             worst < 1e-4,
             "{what}: differs from burn's module by {worst}"

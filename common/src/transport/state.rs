@@ -1,6 +1,8 @@
 /// What the learner is doing, as actors need to know it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Phase {
+    /// Diffusion-BC warm start before the first snapshot: nothing to generate yet.
+    WarmStart,
     /// Accepting subtrajectories generated with `version`.
     Collecting,
     /// The iteration has its transitions; θ is being updated.
