@@ -23,6 +23,10 @@ pub enum DemosCommand {
         /// Gaussian action-noise std (D4RL --noisy: 0.5).
         #[arg(long)]
         action_noise: Option<f64>,
+        /// With --action-noise: record the controller's own action at each noisy state
+        /// (DART-style) instead of the noisy one executed (D4RL).
+        #[arg(long)]
+        record_expert_action: bool,
         #[arg(long)]
         out: PathBuf,
     },
@@ -38,6 +42,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             episodes,
             seed,
             action_noise,
+            record_expert_action,
             out,
         } => {
             let mut cfg = match &config {
@@ -53,6 +58,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             cfg.episodes = episodes.unwrap_or(cfg.episodes);
             cfg.seed = seed.unwrap_or(cfg.seed);
             cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
+            cfg.record_expert_action |= record_expert_action;
             let episodes = cfg.episodes;
             let bar = indicatif::ProgressBar::new(episodes as u64).with_style(
                 indicatif::ProgressStyle::with_template(

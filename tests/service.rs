@@ -235,20 +235,8 @@ fn killed_actor_is_restarted_and_the_run_completes() {
             && s["transitions_this_iteration"].as_u64() > Some(0)
     });
     let pid = s["actors"][0]["pid"].as_u64().unwrap();
-    assert!(
-        Command::new("kill")
-            .args(["-9", &pid.to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
-    let out = t.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary = last_json_line(&out.stdout);
+    signal(pid, "-9");
+    let summary = finished(t);
     assert_eq!(summary["completed"], true, "{summary}");
     assert_eq!(summary["iteration"], 4);
     assert!(
@@ -258,56 +246,39 @@ fn killed_actor_is_restarted_and_the_run_completes() {
     assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3, 4]);
 }
 
-#[test]
-fn resumed_run_ends_where_an_uninterrupted_one_does() {
-    let dir = tempfile::tempdir().unwrap();
-    let args = tiny("shm", 4, 2000);
-    let whole = dir.path().join("whole");
-    let out = train(&whole, &args).wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let a = last_json_line(&out.stdout);
-
-    let stopped = dir.path().join("stopped");
-    let mut t = train(&stopped, &args);
-    let addr = wait_for_learner(&stopped, &mut t);
-    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+fn signal(pid: impl std::fmt::Display, sig: &str) {
     assert!(
         Command::new("kill")
-            .args(["-TERM", &t.id().to_string()])
+            .args([sig, &pid.to_string()])
             .status()
             .unwrap()
             .success()
     );
+}
+
+/// Waits for a `dpail train`, which must exit cleanly; its summary line.
+fn finished(t: Child) -> Value {
     let out = t.wait_with_output().unwrap();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let b = last_json_line(&out.stdout);
-    assert_eq!(
-        b["completed"], false,
-        "the stop came too late to test resuming: {b}"
-    );
-    let reached = b["iteration"].as_u64().unwrap();
-    assert!((2..4).contains(&reached));
+    last_json_line(&out.stdout)
+}
 
+/// SIGTERM to a `dpail train`, which must then exit cleanly; its summary line.
+fn terminate(t: Child) -> Value {
+    signal(t.id(), "-TERM");
+    finished(t)
+}
+
+/// `dpail train --resume` on a run folder (its saved config), to the end; its summary line.
+fn resume(run_dir: &Path) -> Value {
     let out = dpail()
-        .args([
-            "train",
-            "--resume",
-            "--listen",
-            "127.0.0.1:0",
-            "--actors",
-            "2",
-            "--quiet",
-        ])
-        .arg("--run-dir")
-        .arg(&stopped)
+        .args(["train", "--resume", "--listen", "127.0.0.1:0"])
+        .args(["--actors", "2", "--quiet", "--run-dir"])
+        .arg(run_dir)
         .output()
         .unwrap();
     assert!(
@@ -315,7 +286,29 @@ fn resumed_run_ends_where_an_uninterrupted_one_does() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let c = last_json_line(&out.stdout);
+    last_json_line(&out.stdout)
+}
+
+#[test]
+fn resumed_run_ends_where_an_uninterrupted_one_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = tiny("shm", 4, 2000);
+    let whole = dir.path().join("whole");
+    let a = finished(train(&whole, &args));
+
+    let stopped = dir.path().join("stopped");
+    let mut t = train(&stopped, &args);
+    let addr = wait_for_learner(&stopped, &mut t);
+    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    let b = terminate(t);
+    assert_eq!(
+        b["completed"], false,
+        "the stop came too late to test resuming: {b}"
+    );
+    let reached = b["iteration"].as_u64().unwrap();
+    assert!((2..4).contains(&reached));
+
+    let c = resume(&stopped);
     assert_eq!(c["completed"], true);
     assert_eq!(
         (c["iteration"].clone(), c["version"].clone()),
@@ -344,20 +337,7 @@ fn warm_start_is_served_with_progress_stops_promptly_and_resumes() {
     assert_eq!(s["warm_start"]["steps"], 2000, "{s}");
     assert_eq!(s["warm_start"]["done"], false, "{s}");
     assert!(s["warm_start"]["loss"].as_f64().is_some_and(f64::is_finite));
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &t.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
-    let out = t.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stopped = last_json_line(&out.stdout);
+    let stopped = terminate(t);
     assert_eq!(
         (stopped["completed"].clone(), stopped["iteration"].clone()),
         (Value::Bool(false), Value::from(0)),
@@ -365,26 +345,7 @@ fn warm_start_is_served_with_progress_stops_promptly_and_resumes() {
     );
     assert!(!run_dir.join("checkpoints/iter-000000.ckpt").exists());
 
-    let out = dpail()
-        .args([
-            "train",
-            "--resume",
-            "--listen",
-            "127.0.0.1:0",
-            "--actors",
-            "2",
-            "--quiet",
-        ])
-        .arg("--run-dir")
-        .arg(&run_dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary = last_json_line(&out.stdout);
+    let summary = resume(&run_dir);
     assert_eq!(summary["completed"], true, "{summary}");
     assert_eq!(metrics_versions(&run_dir), vec![1, 2]);
     assert!(run_dir.join("checkpoints/iter-000000.ckpt").exists());

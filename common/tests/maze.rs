@@ -115,7 +115,11 @@ fn reach_rate(layout: MazeLayout) -> Vec<usize> {
     (0..n_goals)
         .map(|goal| {
             (0..100)
-                .filter(|&seed| controller_episode(&mut env, goal, seed, 0.0).unwrap().1)
+                .filter(|&seed| {
+                    controller_episode(&mut env, goal, seed, 0.0, false)
+                        .unwrap()
+                        .1
+                })
                 .count()
         })
         .collect()
@@ -174,4 +178,36 @@ fn state_replay_is_exact() {
         env.set_state(&bad).is_err(),
         "a state of the wrong size must be refused"
     );
+}
+
+/// DART-style demonstrations: the same noisy states as D4RL's `--noisy`, labelled with the
+/// controller's own action at each of them instead of the executed noisy one.
+#[test]
+fn expert_labels_keep_the_noisy_states_and_record_the_clean_action() {
+    let mut env = medium();
+    let (noisy, _) = controller_episode(&mut env, 0, 7, 0.5, false).unwrap();
+    let (labelled, _) = controller_episode(&mut env, 0, 7, 0.5, true).unwrap();
+    let (clean, _) = controller_episode(&mut env, 0, 7, 0.0, false).unwrap();
+    assert_eq!(noisy.observations, labelled.observations);
+    assert_ne!(
+        noisy.observations, clean.observations,
+        "the noise moved the states"
+    );
+    assert_ne!(noisy.actions, labelled.actions);
+    // Replaying the recorded actions reproduces the states only for the executed ones.
+    let replay = |actions: &[f32]| {
+        let mut env = medium();
+        env.reset(Some(7));
+        let mut last = Vec::new();
+        for a in actions.chunks_exact(2) {
+            last = env.step(&[a[0] as f64, a[1] as f64]).unwrap().obs;
+        }
+        last
+    };
+    let end = |ep: &dpail_common::dataset::Episode| {
+        ep.next_observations[ep.next_observations.len() - 4..].to_vec()
+    };
+    let close = |a: &[f64], b: &[f32]| a.iter().zip(b).all(|(x, y)| (*x as f32 - y).abs() < 1e-4);
+    assert!(close(&replay(&noisy.actions), &end(&noisy)));
+    assert!(!close(&replay(&labelled.actions), &end(&labelled)));
 }

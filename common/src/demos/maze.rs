@@ -157,6 +157,11 @@ pub struct MazeDemoConfig {
     pub seed: u64,
     /// Std of Gaussian noise added to the controller's action (D4RL's `--noisy` uses 0.5).
     pub action_noise: f64,
+    /// With `action_noise`: record the controller's own action at each (perturbed) state
+    /// instead of the noisy one executed (DART-style noise injection: the demonstrations
+    /// then show how the expert recovers from states off its path). D4RL records the noisy
+    /// action (false).
+    pub record_expert_action: bool,
     /// Attempts per episode before giving up when the controller ends at another goal or times out.
     pub max_attempts: usize,
 }
@@ -168,6 +173,7 @@ impl Default for MazeDemoConfig {
             episodes: 15,
             seed: 0,
             action_noise: 0.0,
+            record_expert_action: false,
             max_attempts: 20,
         }
     }
@@ -189,13 +195,16 @@ pub enum DemoError {
     },
 }
 
-/// One controller episode from a fresh reset toward goal `goal`. Returns the episode and
-/// whether it ended within the success radius of that goal.
+/// One controller episode from a fresh reset toward goal `goal`, executing the controller's
+/// action plus N(0, `action_noise`²) and recording the executed action, or the controller's
+/// own with `record_expert_action`. Returns the episode and whether it ended within the
+/// success radius of that goal.
 pub fn controller_episode(
     env: &mut Maze2d,
     goal: usize,
     seed: u64,
     action_noise: f64,
+    record_expert_action: bool,
 ) -> Result<(Episode, bool), EnvError> {
     let layout = env.layout().clone();
     let target = [layout.goals[goal][0] as f64, layout.goals[goal][1] as f64];
@@ -214,15 +223,17 @@ pub fn controller_episode(
         seed,
     };
     loop {
-        let mut a = ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], target);
+        let expert = ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], target);
+        let mut a = expert;
         if action_noise > 0.0 {
             for x in &mut a {
                 *x = (*x + noise.sample(&mut noise_rng)).clamp(-1.0, 1.0);
             }
         }
         let step = env.step(&a)?;
+        let recorded = if record_expert_action { &expert } else { &a };
         ep.observations.extend(obs.iter().map(|&v| v as f32));
-        ep.actions.extend(a.iter().map(|&v| v as f32));
+        ep.actions.extend(recorded.iter().map(|&v| v as f32));
         ep.rewards.push(step.reward as f32);
         ep.next_observations
             .extend(step.obs.iter().map(|&v| v as f32));
@@ -257,7 +268,13 @@ pub fn generate_maze_demos(
                 .wrapping_mul(1_000_003)
                 .wrapping_add((e as u64) << 16)
                 .wrapping_add(attempt as u64);
-            let (ep, reached) = controller_episode(&mut env, goal, seed, cfg.action_noise)?;
+            let (ep, reached) = controller_episode(
+                &mut env,
+                goal,
+                seed,
+                cfg.action_noise,
+                cfg.record_expert_action,
+            )?;
             if reached {
                 done = Some(ep);
                 break;
