@@ -226,3 +226,76 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("model") || err.contains("shape"), "{err}");
 }
+
+/// SIGTERM stops `dpail bc` within a step, not at the next `--save-every` boundary: it saves
+/// where it stopped, and `--resume` goes on from there.
+#[test]
+fn diffusion_bc_stops_mid_chunk_and_resumes_from_there() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("bc");
+    let small = [
+        "model.dim=8",
+        "model.dim_mults=[1,2]",
+        "model.horizon=8",
+        "model.steps=5",
+        "learner.batch_size=8",
+        "actor.execute=8",
+    ];
+    let bc = |steps: &str, resume: bool| {
+        let mut c = dpail();
+        c.args(["bc", "--config", CONFIG, "--steps", steps]);
+        c.args(["--save-every", "1000000"])
+            .arg("--run-dir")
+            .arg(&run);
+        if resume {
+            c.arg("--resume");
+        }
+        for s in small {
+            c.args(["--set", s]);
+        }
+        c.stdout(std::process::Stdio::piped());
+        c
+    };
+    // Far more steps than it could take before the stop, in one save chunk.
+    let mut child = bc("1000000", false).spawn().unwrap();
+    let started = std::time::Instant::now();
+    while !run.join("config.toml").exists() {
+        assert!(child.try_wait().unwrap().is_none(), "bc exited early");
+        assert!(started.elapsed().as_secs() < 60, "bc never started");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let stopped_at = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if stopped_at.elapsed().as_secs() > 60 {
+            let _ = child.kill();
+            panic!("dpail bc kept going for a minute after SIGTERM");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    assert!(status.success());
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let steps = s["steps"].as_u64().unwrap();
+    assert_eq!(s["completed"], false, "{s}");
+    assert!(steps > 0 && steps < 1_000_000, "{s}");
+    let more = (steps + 3).to_string();
+    let r = ok(&mut bc(&more, true));
+    assert_eq!(
+        (r["steps"].as_u64(), r["completed"].as_bool()),
+        (Some(steps + 3), Some(true))
+    );
+    assert_eq!(r["run_id"], s["run_id"], "resume keeps the run id");
+}
