@@ -6,6 +6,16 @@ use std::process::Command;
 mod support;
 use support::{CONFIG, dpail, train_command};
 
+/// A model small enough for a test to train in seconds (plans of its whole horizon).
+const TINY: [&str; 6] = [
+    "model.dim=8",
+    "model.dim_mults=[1,2]",
+    "model.horizon=8",
+    "model.steps=5",
+    "learner.batch_size=8",
+    "actor.execute=8",
+];
+
 fn ok(c: &mut Command) -> serde_json::Value {
     let out = c.output().unwrap();
     assert!(
@@ -35,22 +45,16 @@ fn png_size(path: &std::path::Path) -> (u32, u32) {
 fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let sets = [
-        "model.dim=8",
-        "model.dim_mults=[1,2]",
-        "model.horizon=8",
-        "model.steps=5",
+    let sets = TINY.into_iter().chain([
         "learner.iterations=2",
         "learner.transitions_per_iteration=300",
         "learner.updates_per_iteration=2",
-        "learner.batch_size=8",
         "actor.num_envs=2",
-        "actor.execute=8",
         "actor.subtrajectory_len=16",
         "learner.checkpoint_every=1",
         "eval.every=1",
         "eval.episodes=2",
-    ];
+    ]);
     let mut train = train_command(&run, 1);
     for s in sets {
         train.args(["--set", s]);
@@ -120,15 +124,7 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
 #[test]
 fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     let dir = tempfile::tempdir().unwrap();
-    let small = [
-        "model.dim=8",
-        "model.dim_mults=[1,2]",
-        "model.horizon=8",
-        "model.steps=5",
-        "learner.batch_size=8",
-        "learner.bc_lr=1e-3",
-        "actor.execute=8",
-    ];
+    let small: Vec<&str> = TINY.into_iter().chain(["learner.bc_lr=1e-3"]).collect();
     let bc = |run: &std::path::Path, steps: &str, resume: bool| {
         let mut c = dpail();
         c.args([
@@ -144,7 +140,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
         if resume {
             c.arg("--resume");
         }
-        for s in small {
+        for s in &small {
             c.args(["--set", s]);
         }
         ok(&mut c)
@@ -214,7 +210,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     let mut wrong = dpail();
     wrong.args(["bc", "--config", CONFIG, "--steps", "1"]);
     wrong.arg("--run-dir").arg(dir.path().join("wrong"));
-    for s in small {
+    for s in &small {
         wrong.args(["--set", s]);
     }
     wrong.args(["--set", "model.dim=16"]);
@@ -233,14 +229,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
 fn diffusion_bc_stops_mid_chunk_and_resumes_from_there() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("bc");
-    let small = [
-        "model.dim=8",
-        "model.dim_mults=[1,2]",
-        "model.horizon=8",
-        "model.steps=5",
-        "learner.batch_size=8",
-        "actor.execute=8",
-    ];
+    let small = TINY;
     let bc = |steps: &str, resume: bool| {
         let mut c = dpail();
         c.args(["bc", "--config", CONFIG, "--steps", steps]);
