@@ -52,15 +52,8 @@ pub struct Evaluation {
     pub episodes: u32,
 }
 
-/// Where the Diffusion-BC warm start stands (`dpail status`, the launcher's progress line).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct WarmStart {
-    pub step: u64,
-    pub steps: u64,
-    pub loss: f64,
-    pub steps_per_s: f64,
-    pub done: bool,
-}
+/// Where the Diffusion-BC warm start stands, as `dpail status` reports it.
+pub use proto::WarmStart;
 
 /// Mutable state behind one lock; every path into a training batch goes through [`Hub::offer`].
 pub struct HubState {
@@ -396,13 +389,7 @@ impl Hub {
                 episodes: e.episodes,
             }),
             updates_per_iteration: f.updates_per_iteration,
-            warm_start: s.warm_start.map(|w| proto::WarmStart {
-                step: w.step,
-                steps: w.steps,
-                loss: w.loss,
-                steps_per_s: w.steps_per_s,
-                done: w.done,
-            }),
+            warm_start: s.warm_start,
         }
     }
 }

@@ -238,25 +238,27 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     } else {
         None
     };
-    // Stopped during the warm start, before iteration 0 was saved: nothing to resume, so the
-    // warm start runs again (it is deterministic: the same steps and result).
-    let fresh_warm_start = opts.resume && newest.is_none() && cfg.learner.bc_warmup_steps > 0;
-    if fresh_warm_start {
-        tracing::info!("no checkpoint yet: the warm start starts over");
-    }
-    if opts.resume && !fresh_warm_start {
-        let (path, ck) =
-            newest.ok_or_else(|| checkpoint::CheckpointError::None(dir.display().to_string()))?;
-        restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
-        (iteration, version, elapsed, run_id) = (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
-        transitions_total = ck.transitions_total;
-        truncate_metrics(&opts.run_dir, iteration)?;
-        tracing::info!(path = %path.display(), iteration, version, "resuming");
-    }
-    let warm_start_steps = if opts.resume && !fresh_warm_start {
-        0
-    } else {
-        cfg.learner.bc_warmup_steps
+    let warm_start_steps = match newest {
+        Some((path, ck)) => {
+            restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
+            (iteration, version, elapsed, run_id) =
+                (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
+            transitions_total = ck.transitions_total;
+            truncate_metrics(&opts.run_dir, iteration)?;
+            tracing::info!(path = %path.display(), iteration, version, "resuming");
+            0
+        }
+        None if opts.resume && cfg.learner.bc_warmup_steps == 0 => {
+            return Err(checkpoint::CheckpointError::None(dir.display().to_string()).into());
+        }
+        None => {
+            // Stopped during the warm start, before iteration 0 was saved: nothing to
+            // resume, so the warm start runs again (deterministic: the same steps and result).
+            if opts.resume {
+                tracing::info!("no checkpoint yet: the warm start starts over");
+            }
+            cfg.learner.bc_warmup_steps
+        }
     };
     let facts = RunFacts {
         shm_prefix: if cfg.learner.shm {

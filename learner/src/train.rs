@@ -129,6 +129,7 @@ impl Training {
         };
         self.hub.warm_start_progress(progress);
         let hub = self.hub.clone();
+        let mut stopped = false;
         while progress.step < steps {
             let end = (progress.step + CHUNK).min(steps);
             let reached;
@@ -141,11 +142,11 @@ impl Training {
                 |_, _| {},
                 || hub.stopping(),
             );
-            if reached < end {
-                // Not resumable mid-way (no checkpoint before iteration 0): a resume
-                // starts the warm start over.
-                self.trainer.config.lr = lr;
-                return Ok(false);
+            // Not resumable mid-way (no checkpoint before iteration 0): a resume starts the
+            // warm start over.
+            stopped = reached < end;
+            if stopped {
+                break;
             }
             progress.step = end;
             progress.steps_per_s = end as f64 / t.elapsed().as_secs_f64();
@@ -161,14 +162,14 @@ impl Training {
             }
         }
         self.trainer.config.lr = lr;
+        if stopped {
+            return Ok(false);
+        }
         // θ_old starts from the warm-started weights: BC's average where it kept one.
         if cfg.bc_ema > 0.0 {
             self.trainer.theta_from_snapshot();
         } else {
-            let keep = self.trainer.config.snapshot_update;
-            self.trainer.config.snapshot_update = dpail_common::model::SnapshotUpdate::Copy;
-            self.trainer.update_snapshot();
-            self.trainer.config.snapshot_update = keep;
+            self.trainer.snapshot = self.trainer.theta_plain();
         }
         self.warm_start_steps = 0;
         // A crash in the first iterations must not cost the warm start: iteration 0 is saved.
