@@ -6,6 +6,7 @@
 pub mod backend;
 pub mod checkpoint;
 pub mod diffusion;
+pub mod fused;
 pub mod normalizer;
 pub mod objective;
 pub mod policy;

@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
 use super::ModelConfig;
+use super::fused::{group_norm_mish, time_unfold};
 
 /// Mish, x·tanh(softplus(x)), in the closed form x·n/(n+2) with n = eˣ(eˣ+2): exact, and
 /// 10× faster on flex than burn's tanh-of-softplus (whose tanh is scalar there). Inputs above
@@ -56,25 +57,9 @@ impl TemporalConv {
         let (cols, h_out) = if k == 1 {
             (x, h)
         } else {
-            let pad = k / 2;
-            let xp = x.pad((0, 0, pad, pad), 0.0);
-            if self.stride == 1 {
-                let shifted = (0..k).map(|j| xp.clone().narrow(1, j, h)).collect();
-                (Tensor::cat(shifted, 2), h)
-            } else {
-                // Stride 2: every other position of each shifted copy.
-                let ho = h / 2;
-                let shifted = (0..k)
-                    .map(|j| {
-                        xp.clone()
-                            .narrow(1, j, h)
-                            .reshape([b, ho, 2, c])
-                            .narrow(2, 0, 1)
-                            .reshape([b, ho, c])
-                    })
-                    .collect();
-                (Tensor::cat(shifted, 2), ho)
-            }
+            let cols = time_unfold(x, k, self.stride);
+            let h_out = cols.dims()[1];
+            (cols, h_out)
         };
         let o = self.bias.dims()[0];
         let y = cols.reshape([b * h_out, k * c]).matmul(self.weight.val())
@@ -163,7 +148,14 @@ impl Conv1dBlock {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        let norm = &self.norm;
+        group_norm_mish(
+            self.conv.forward(x),
+            norm.gamma.val(),
+            norm.beta.val(),
+            norm.groups,
+            |x| mish(norm.forward(x)),
+        )
     }
 }
 
