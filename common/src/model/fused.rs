@@ -69,7 +69,7 @@ fn dims3(shape: &[usize], what: &str) -> [usize; 3] {
 }
 
 fn f32_slice(t: &FlexTensor) -> &[f32] {
-    assert_eq!(t.dtype(), DType::F32, "time window ops run on f32 tensors");
+    assert_eq!(t.dtype(), DType::F32, "the fused ops run on f32 tensors");
     t.as_slice::<f32>().expect("contiguous after to_contiguous")
 }
 
@@ -447,7 +447,7 @@ impl GroupStats {
 
 /// e^x for x ≤ 20 without a libm call, so that the loops around it vectorise: 2^k·p(r) with
 /// k = round(x/ln 2), r = x − k·ln 2 (two-part ln 2) and p the degree-6 Taylor polynomial
-/// (relative error below 3e-7 on |r| ≤ ln 2 / 2); inputs below −87 give 0.
+/// (relative error below 3e-7 on |r| ≤ ln 2 / 2); inputs are clamped to [−87, 20].
 #[inline(always)]
 fn exp_approx(x: f32) -> f32 {
     let x = x.clamp(-87.0, 20.0);
@@ -717,6 +717,19 @@ mod tests {
             );
             assert!(g_ours.iter().any(|v| *v != 0.0));
         }
+    }
+
+    #[test]
+    fn exp_without_libm_is_accurate_where_mish_uses_it() {
+        let mut worst = 0f64;
+        for i in -8700..=2000 {
+            let x = i as f32 * 0.01;
+            let (ours, libm) = (exp_approx(x) as f64, (x as f64).exp());
+            worst = worst.max((ours - libm).abs() / libm);
+        }
+        assert!(worst < 1e-6, "relative error {worst}");
+        assert_eq!(exp_approx(0.0), 1.0);
+        assert!(exp_approx(-1000.0) < 1e-37 && exp_approx(1000.0) == exp_approx(20.0));
     }
 
     /// The fused GroupNorm + Mish against burn's composed ops (our GroupNormCl then mish):
