@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job, from a fresh clone: set-up, release build, then DPAIL on Maze2d-medium with the
 # learner plus 2 actor processes on this host (shared-memory transport), using the quick config
-# (about 9 minutes of training on 2 cores). SEED=… changes the seed; CONFIG=… the config
+# (about 6–7 minutes of training on 2 cores). SEED=… changes the seed; CONFIG=… the config
 # (configs/maze2d-medium.toml is the full-quality one); the run goes to runs/main-seed$SEED.
 # Then the paper's evaluation (5 seeds × 50 episodes) and the pictures.
 set -euo pipefail
