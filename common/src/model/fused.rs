@@ -651,14 +651,23 @@ pub fn time_unfold(x: Tensor<3>, kernel: usize, stride: usize) -> Tensor<3> {
     }
 }
 
+/// The composed form of [`group_norm_mish`]: burn's ops (the U-Net's GroupNorm, then Mish).
+pub fn group_norm_mish_composed(
+    x: Tensor<3>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    groups: usize,
+) -> Tensor<3> {
+    super::unet::mish(super::unet::group_norm(x, gamma, beta, groups))
+}
+
 /// mish(GroupNorm(x)·γ + β) on channels-last (B, H, C), see
-/// [`FusedOps::group_norm_mish`]; the custom op on flex, `composed` elsewhere.
+/// [`FusedOps::group_norm_mish`]; the custom op on flex.
 pub fn group_norm_mish(
     x: Tensor<3>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
     groups: usize,
-    composed: impl FnOnce(Tensor<3>) -> Tensor<3>,
 ) -> Tensor<3> {
     if on_flex(&x) {
         Tensor::from_dispatch(<burn::backend::Dispatch as FusedOps>::group_norm_mish(
@@ -668,7 +677,7 @@ pub fn group_norm_mish(
             groups,
         ))
     } else {
-        composed(x)
+        group_norm_mish_composed(x, gamma, beta, groups)
     }
 }
 
@@ -732,11 +741,10 @@ mod tests {
         assert!(exp_approx(-1000.0) < 1e-37 && exp_approx(1000.0) == exp_approx(20.0));
     }
 
-    /// The fused GroupNorm + Mish against burn's composed ops (our GroupNormCl then mish):
+    /// The fused GroupNorm + Mish against burn's composed ops (the U-Net's GroupNorm, then mish):
     /// values, and the gradients of a weighted sum with respect to x, γ and β.
     #[test]
     fn fused_group_norm_mish_equals_composed_forward_and_backward() {
-        use crate::model::unet::mish;
         let device = Device::flex();
         for (b, h, c, groups) in [(3, 16, 32, 8), (2, 4, 16, 8), (1, 1, 8, 8), (2, 8, 12, 3)] {
             let x = ramp([b, h, c], &device) * 3.0 + 0.5;
@@ -745,26 +753,16 @@ mod tests {
                 Tensor::<1>::from_data(TensorData::new(v, [c]), &device)
             };
             let (gamma, beta) = (ramp1(0.1), ramp1(0.05) - 1.0);
-            let composed = |x: Tensor<3>, gamma: Tensor<1>, beta: Tensor<1>| {
-                let [b, h, c] = x.dims();
-                let xg = x.reshape([b, h, groups, c / groups]);
-                let mean = xg.clone().mean_dim(3).mean_dim(1);
-                let centred = xg - mean;
-                let var = centred.clone().square().mean_dim(3).mean_dim(1);
-                let xn = (centred / (var + 1e-5).sqrt()).reshape([b, h, c]);
-                mish(xn * gamma.reshape([1, 1, c]) + beta.reshape([1, 1, c]))
-            };
             let weights = ramp([b, h, c], &device);
             let run = |fused: bool| {
                 let xa = x.clone().autodiff().require_grad();
                 let ga = gamma.clone().autodiff().require_grad();
                 let ba = beta.clone().autodiff().require_grad();
                 let y = if fused {
-                    group_norm_mish(xa.clone(), ga.clone(), ba.clone(), groups, |_| {
-                        unreachable!("flex runs the fused op")
-                    })
+                    assert!(on_flex(&xa), "flex runs the fused op");
+                    group_norm_mish(xa.clone(), ga.clone(), ba.clone(), groups)
                 } else {
-                    composed(xa.clone(), ga.clone(), ba.clone())
+                    group_norm_mish_composed(xa.clone(), ga.clone(), ba.clone(), groups)
                 };
                 let out = values(y.clone());
                 let g = (y * weights.clone().autodiff()).sum().backward();

@@ -119,17 +119,17 @@ impl GroupNormCl {
             groups,
         }
     }
+}
 
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, h, c] = x.dims();
-        let g = self.groups;
-        let xg = x.reshape([b, h, g, c / g]);
-        let mean = xg.clone().mean_dim(3).mean_dim(1);
-        let centred = xg - mean;
-        let var = centred.clone().square().mean_dim(3).mean_dim(1);
-        let xn = (centred / (var + 1e-5).sqrt()).reshape([b, h, c]);
-        xn * self.gamma.val().reshape([1, 1, c]) + self.beta.val().reshape([1, 1, c])
-    }
+/// GroupNorm(x)·γ + β over channels-last (B, H, C), composed from burn's ops (eps 1e-5).
+pub(super) fn group_norm(x: Tensor<3>, gamma: Tensor<1>, beta: Tensor<1>, g: usize) -> Tensor<3> {
+    let [b, h, c] = x.dims();
+    let xg = x.reshape([b, h, g, c / g]);
+    let mean = xg.clone().mean_dim(3).mean_dim(1);
+    let centred = xg - mean;
+    let var = centred.clone().square().mean_dim(3).mean_dim(1);
+    let xn = (centred / (var + 1e-5).sqrt()).reshape([b, h, c]);
+    xn * gamma.reshape([1, 1, c]) + beta.reshape([1, 1, c])
 }
 
 /// Conv (same padding) → GroupNorm → Mish.
@@ -154,7 +154,6 @@ impl Conv1dBlock {
             norm.gamma.val(),
             norm.beta.val(),
             norm.groups,
-            |x| mish(norm.forward(x)),
         )
     }
 }
@@ -445,7 +444,7 @@ mod tests {
         let gn = GroupNormConfig::new(4, c).init(&d);
         let ours = GroupNormCl::new(4, c, &d);
         close(
-            ours.forward(xl),
+            group_norm(xl, ours.gamma.val(), ours.beta.val(), ours.groups),
             gn.forward(x).swap_dims(1, 2),
             "group norm",
         );
