@@ -4,7 +4,7 @@
 use std::process::Command;
 
 mod support;
-use support::{CONFIG, dpail, train_command};
+use support::{CONFIG, dpail, signal, train_command};
 
 /// A model small enough for a test to train in seconds (plans of its whole horizon).
 const TINY: [&str; 6] = [
@@ -254,14 +254,7 @@ fn diffusion_bc_stops_mid_chunk_and_resumes_from_there() {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     std::thread::sleep(std::time::Duration::from_secs(2));
-    let pid = child.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    signal(child.id(), "-TERM");
     let stopped_at = std::time::Instant::now();
     let status = loop {
         if let Some(st) = child.try_wait().unwrap() {

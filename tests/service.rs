@@ -2,14 +2,14 @@
 //! loopback, real iceoryx2 shared memory.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use dpail_common::proto::{self, learner_client::LearnerClient};
 use serde_json::Value;
 
 mod support;
-use support::{CONFIG, dpail, train_command};
+use support::{CONFIG, dpail, signal, train_command};
 
 /// A model and budget small enough for a test to train in seconds.
 fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
@@ -244,16 +244,6 @@ fn killed_actor_is_restarted_and_the_run_completes() {
         "{summary}"
     );
     assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3, 4]);
-}
-
-fn signal(pid: impl std::fmt::Display, sig: &str) {
-    assert!(
-        Command::new("kill")
-            .args([sig, &pid.to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
 }
 
 /// Waits for a `dpail train`, which must exit cleanly; its summary line.

@@ -28,3 +28,14 @@ pub fn train_command(run: &Path, actors: usize) -> Command {
     .arg(run);
     c
 }
+
+/// Sends `sig` (e.g. "-TERM") to process `pid` with kill(1), which must succeed.
+pub fn signal(pid: impl std::fmt::Display, sig: &str) {
+    assert!(
+        Command::new("kill")
+            .args([sig, &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+}
