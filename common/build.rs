@@ -1,4 +1,4 @@
-// Embeds gym's MJCF files (installed by scripts/setup.sh), compiles proto/ with protox (no
+// Embeds gym's MJCF files (installed by scripts/setup.sh) and OpenBLAS's path, compiles proto/ with protox (no
 // protoc on a fresh machine) and gives this crate's own test binaries an rpath to libmujoco.
 use std::path::PathBuf;
 
@@ -40,6 +40,15 @@ fn main() {
     println!(
         "cargo::rustc-env=DPAIL_EMBEDDED_ASSETS={}",
         assets.display()
+    );
+    // The model loads OpenBLAS at run time from here (and runs without it where it is absent).
+    println!("cargo::rerun-if-env-changed=DPAIL_OPENBLAS_DIR");
+    let openblas = std::env::var("DPAIL_OPENBLAS_DIR").unwrap_or_default();
+    println!(
+        "cargo::rustc-env=DPAIL_OPENBLAS_LIB={}",
+        PathBuf::from(openblas)
+            .join("libscipy_openblas.so")
+            .display()
     );
     if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");

@@ -3,6 +3,8 @@
 #   .deps/mujoco/  MuJoCo 3.17.0's shared library, taken from the mujoco==3.17.0 wheel
 #   .deps/assets/  gym's MJCF files (half_cheetah.xml, walker2d.xml, ant.xml) from the gymnasium wheel,
 #                  and the DejaVu Sans font (for the plots' text) from the matplotlib wheel
+#   .deps/openblas/ OpenBLAS's shared library from the scipy-openblas32 wheel (self-contained, symbols
+#                  prefixed scipy_), which the model's matrix products load at run time
 # A second run reuses what is there. Nothing outside the repository is changed.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -10,7 +12,8 @@ deps="$root/.deps"
 mujoco_version=3.17.0
 gymnasium_version=1.4.0
 matplotlib_version=3.9.2
-mkdir -p "$deps/mujoco" "$deps/assets" "$deps/wheels"
+openblas_version=0.3.34.481.6
+mkdir -p "$deps/mujoco" "$deps/assets" "$deps/openblas" "$deps/wheels"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 fail() {
@@ -92,4 +95,9 @@ if [ ! -s "$deps/assets/DejaVuSans.ttf" ]; then
   extract "$wheel" "$deps/assets" "matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf" ||
     fail "could not extract the plot font from $wheel (corrupt download? delete it and retry)"
 fi
-log "MuJoCo $mujoco_version in $deps/mujoco, MJCF assets and plot font in $deps/assets"
+if [ ! -s "$deps/openblas/libscipy_openblas.so" ]; then
+  wheel=$(fetch_wheel "scipy-openblas32==$openblas_version" "scipy_openblas32-$openblas_version-*.whl")
+  extract "$wheel" "$deps/openblas" "scipy_openblas32/lib/libscipy_openblas.so" ||
+    fail "could not extract OpenBLAS from $wheel (corrupt download? delete it and retry)"
+fi
+log "MuJoCo $mujoco_version in $deps/mujoco, MJCF assets and plot font in $deps/assets, OpenBLAS in $deps/openblas"

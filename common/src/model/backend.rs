@@ -60,11 +60,15 @@ pub fn run_shares<T: Send>(
                     let r = r.clone();
                     scope.spawn(move || {
                         init_cpu_threads();
+                        IN_SHARE.set(true);
                         f(r)
                     })
                 })
                 .collect();
-            let mut out = vec![f(first.clone())];
+            let was = IN_SHARE.replace(true);
+            let first = f(first.clone());
+            IN_SHARE.set(was);
+            let mut out = vec![first];
             out.extend(
                 handles
                     .into_iter()
@@ -73,6 +77,16 @@ pub fn run_shares<T: Send>(
             out
         }),
     }
+}
+
+thread_local! {
+    static IN_SHARE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread runs one of several shares of [`run_shares`] right now: each share then
+/// has a core to itself, so its matrix products gain nothing from being split further.
+pub fn in_parallel_share() -> bool {
+    IN_SHARE.get()
 }
 
 /// Sets up the CPU threads that run the model: the global rayon pool (which flex's GEMM uses)

@@ -68,7 +68,7 @@ fn dims3(shape: &[usize], what: &str) -> [usize; 3] {
     }
 }
 
-fn f32_slice(t: &FlexTensor) -> &[f32] {
+pub(super) fn f32_slice(t: &FlexTensor) -> &[f32] {
     assert_eq!(t.dtype(), DType::F32, "the fused ops run on f32 tensors");
     t.as_slice::<f32>().expect("contiguous after to_contiguous")
 }
@@ -607,7 +607,7 @@ impl<B: Backend + FusedOps> Backward<B, 3> for GroupNormMish {
     }
 }
 
-fn on_flex(x: &Tensor<3>) -> bool {
+pub(super) fn on_flex<const D: usize>(x: &Tensor<D>) -> bool {
     matches!(
         x.device().without_autodiff().as_dispatch(),
         DispatchDevice::Flex(_)

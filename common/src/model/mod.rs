@@ -4,6 +4,7 @@
 //! Model code is backend-free (burn 0.22: the `Device` picks the backend); see [`backend`].
 
 pub mod backend;
+pub mod blas;
 pub mod checkpoint;
 pub mod diffusion;
 pub mod fused;

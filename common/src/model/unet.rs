@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
 use super::ModelConfig;
+use super::blas::matmul;
 use super::fused::{group_norm_mish, time_unfold};
 
 /// Mish, x·tanh(softplus(x)), in the closed form x·n/(n+2) with n = eˣ(eˣ+2): exact, and
@@ -62,7 +63,7 @@ impl TemporalConv {
             (cols, h_out)
         };
         let o = self.bias.dims()[0];
-        let y = cols.reshape([b * h_out, k * c]).matmul(self.weight.val())
+        let y = matmul(cols.reshape([b * h_out, k * c]), self.weight.val())
             + self.bias.val().unsqueeze_dim::<2>(0);
         y.reshape([b, h_out, o])
     }
@@ -92,10 +93,7 @@ impl Upsample {
         let xp = x.pad((0, 0, 1, 1), 0.0);
         let at = |j: usize| xp.clone().narrow(1, j, h);
         let mm = |parts: Vec<Tensor<3>>, w: &Param<Tensor<2>>| {
-            Tensor::cat(parts, 2)
-                .reshape([b * h, 2 * c])
-                .matmul(w.val())
-                .reshape([b, h, 1, c])
+            matmul(Tensor::cat(parts, 2).reshape([b * h, 2 * c]), w.val()).reshape([b, h, 1, c])
         };
         let even = mm(vec![at(1), at(0)], &self.w_even);
         let odd = mm(vec![at(2), at(1)], &self.w_odd);
