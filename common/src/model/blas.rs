@@ -1,10 +1,11 @@
 //! The U-Net's matrix products as one custom operation, `op(a)·op(b)` with either operand
 //! transposed, so that the forward products and both products of every backward run in the
-//! same kernel. On flex with the cargo feature `openblas` that kernel is the system's OpenBLAS
-//! `sgemm` (Debian: libopenblas-dev). burn-flex's `gemm` crate reaches 55–90 GFLOP/s per core on
-//! this model's shapes here and OpenBLAS 82–129, the widest gaps being the weight gradients'
-//! transposed products (docs/results.md, "OpenBLAS"). Without the feature, flex runs its own
-//! matmul, and other backends (wgpu) never reach this module's op.
+//! same kernel. With the cargo feature `openblas`, on a thread that has a core to itself, that
+//! kernel is OpenBLAS's `sgemm`, loaded at run time from the library scripts/setup.sh installs
+//! (the scipy-openblas32 wheel's). On one core here, burn-flex's `gemm` crate reached 55–90
+//! GFLOP/s on this model's shapes and OpenBLAS 82–129, the widest gaps being the weight
+//! gradients' transposed products (docs/results.md, "OpenBLAS"). Elsewhere, or without the
+//! library, flex runs its own matmul; other backends (wgpu) never reach this module's op.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
