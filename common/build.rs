@@ -1,5 +1,6 @@
-// Embeds gym's MJCF files (installed by scripts/setup.sh) and OpenBLAS's path, compiles proto/ with protox (no
-// protoc on a fresh machine) and gives this crate's own test binaries an rpath to libmujoco.
+// Embeds gym's MJCF files (installed by scripts/setup.sh) and OpenBLAS's path, compiles proto/
+// with protox (no protoc on a fresh machine) and gives this crate's own test binaries an rpath
+// to libmujoco.
 use std::path::PathBuf;
 
 fn compile_protos() {

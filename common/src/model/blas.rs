@@ -147,8 +147,8 @@ mod openblas {
     /// Products with fewer rows or a shorter inner dimension run on burn-flex's `gemm`.
     pub const MIN_DIM: usize = 16;
 
-    /// op(a)·op(b) into `c` (m × n, row-major), on this thread; false (and `c` untouched)
-    /// where the library is not loaded.
+    /// op(a)·op(b) into `c` (m × n, row-major), on this thread. Callers check
+    /// [`available`] first.
     pub fn sgemm(
         a: &[f32],
         trans_a: bool,
@@ -156,10 +156,11 @@ mod openblas {
         trans_b: bool,
         c: &mut [f32],
         mkn: [usize; 3],
-    ) -> bool {
-        let Some(lib) = LIB.get_or_init(load) else {
-            return false;
-        };
+    ) {
+        let lib = LIB
+            .get_or_init(load)
+            .as_ref()
+            .expect("sgemm called without OpenBLAS loaded (check available() first)");
         let [m, k, n] = mkn;
         assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
         let lda = if trans_a { m } else { k };
@@ -185,7 +186,6 @@ mod openblas {
                 int(n),
             )
         }
-        true
     }
 }
 
@@ -218,7 +218,7 @@ impl MatmulOps for Flex {
         {
             let (a, b) = (a.to_contiguous(), b.to_contiguous());
             let mut out = vec![0f32; m * n];
-            let done = openblas::sgemm(
+            openblas::sgemm(
                 super::fused::f32_slice(&a),
                 trans_a,
                 super::fused::f32_slice(&b),
@@ -226,7 +226,6 @@ impl MatmulOps for Flex {
                 &mut out,
                 [m, k, n],
             );
-            debug_assert!(done, "available() was checked");
             return FlexTensor::from_data(TensorData::new(out, [m, n]));
         }
         #[cfg(not(feature = "openblas"))]
