@@ -151,6 +151,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 transitions_per_iteration: u64::MAX,
                 updates_per_iteration: 0,
                 max_version_lag: 0,
+                lockstep_actors: 0,
             };
             let hub = Hub::new(
                 facts,

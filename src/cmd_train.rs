@@ -103,7 +103,9 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
             "transitions_this_iteration": a.transitions_this_iteration,
             "last_seen_s": a.last_seen_s,
             "surplus_transitions": a.surplus_transitions, "stale_transitions": a.stale_transitions,
+            "quota": a.quota,
         })).collect::<Vec<_>>(),
+        "lockstep_actors": s.lockstep_actors,
         "rejected": s.rejected.iter().map(|r| (r.reason.clone(), r.count)).collect::<std::collections::BTreeMap<_, _>>(),
         "last_update": {
             "loss": u.loss, "l_expert": u.l_expert, "l_generated": u.l_generated,
@@ -178,10 +180,22 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
             e.version, e.score, e.entropy, e.mmd, e.episodes
         );
     }
-    println!("actors:");
-    for a in &s.actors {
+    if s.lockstep_actors > 0 {
         println!(
-            "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({} this iteration), {} subtrajectories, seen {:.1} s ago",
+            "actors (lockstep over slots 0..{}, each owing its share of every iteration):",
+            s.lockstep_actors - 1
+        );
+    } else {
+        println!("actors (first come, first taken):");
+    }
+    for a in &s.actors {
+        let share = if a.quota > 0 {
+            format!("/{}", a.quota)
+        } else {
+            String::new()
+        };
+        println!(
+            "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({}{share} this iteration), {} subtrajectories, seen {:.1} s ago",
             a.actor_id,
             a.slot,
             a.transport,
@@ -260,11 +274,27 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     };
     std::fs::create_dir_all(run_dir.join("logs"))?;
     let saved = run_dir.join("config.toml");
-    let config = match (&args.config, args.resume) {
+    let mut config = match (&args.config, args.resume) {
         (None, true) => RunConfig::load(&saved, &args.overrides)?,
         (Some(c), _) => RunConfig::load(c, &args.overrides)?,
         (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
     };
+    // The launcher knows its actors, so it collects from them in lockstep (a run reproduces
+    // from its seed) unless told otherwise with --set.
+    let lockstep_given = args.overrides.iter().any(|o| {
+        o.split_once('=')
+            .is_some_and(|(k, _)| k.trim() == "learner.lockstep_actors")
+    });
+    if !lockstep_given {
+        config.learner.lockstep_actors = args.actors;
+        config.validate()?;
+    } else if config.learner.lockstep_actors != 0 && config.learner.lockstep_actors != args.actors {
+        bail!(
+            "learner.lockstep_actors = {} waits for that many actor slots, but --actors is {}",
+            config.learner.lockstep_actors,
+            args.actors
+        );
+    }
     // A run stopped during its warm start has no checkpoint yet; the learner starts it over.
     if args.resume && !run_dir.join("checkpoints").is_dir() && config.learner.bc_warmup_steps == 0 {
         bail!("{}: no checkpoints to resume from", run_dir.display());

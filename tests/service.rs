@@ -246,6 +246,59 @@ fn killed_actor_is_restarted_and_the_run_completes() {
     assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3, 4]);
 }
 
+/// What a run's metrics say it learned, iteration by iteration (no timings).
+fn learning(run_dir: &Path) -> Vec<Value> {
+    let keys = [
+        "iteration",
+        "transitions",
+        "generated_windows",
+        "surplus_transitions",
+        "loss",
+        "l_expert",
+        "l_generated",
+        "gap_expert",
+        "gap_generated",
+        "grad_norm",
+    ];
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).unwrap();
+            keys.iter().map(|k| v[*k].clone()).collect()
+        })
+        .collect()
+}
+
+/// `dpail train` collects from its actors in lockstep: each slot sends its share of every
+/// iteration and no more, so two runs from one seed learn the same thing however the two
+/// actor processes happen to be scheduled.
+#[test]
+fn lockstep_runs_reproduce_from_their_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    // 1000 per iteration: 500 per slot, sent as 4 rounds of 4 environments × 32 transitions.
+    let args = tiny("shm", 3, 1000);
+    let runs: Vec<Vec<Value>> = ["a", "b"]
+        .iter()
+        .map(|name| {
+            let run = dir.path().join(name);
+            let summary = finished(train(&run, &args));
+            assert_eq!(summary["completed"], true, "{summary}");
+            learning(&run)
+        })
+        .collect();
+    assert_eq!(runs[0].len(), 3);
+    for it in &runs[0] {
+        assert_eq!(
+            it[1],
+            2 * 512,
+            "each slot sends whole rounds up to its share: {it}"
+        );
+        assert_eq!(it[3], 0, "no actor sends past its share: {it}");
+    }
+    assert_eq!(runs[0], runs[1]);
+}
+
 /// Waits for a `dpail train`, which must exit cleanly; its summary line.
 fn finished(t: Child) -> Value {
     let out = t.wait_with_output().unwrap();

@@ -178,6 +178,9 @@ fn rollouts(
         })
         .collect();
     let mut version: Option<u64> = None;
+    // Transitions sent for `version`; in a lockstep run the actor stops at its quota, so the
+    // environments' states at every snapshot depend on the seed alone.
+    let mut sent_this_version = 0u64;
     let mut rng = ChaCha8Rng::seed_from_u64(env_seed);
     loop {
         if stop.load(Ordering::SeqCst) {
@@ -196,6 +199,7 @@ fn rollouts(
             // Data and plans of the previous snapshot are not this version's.
             rng = ChaCha8Rng::seed_from_u64(mix(env_seed, snap.version));
             tracks.iter_mut().for_each(EnvTrack::clear);
+            sent_this_version = 0;
             tracing::debug!(version = snap.version, "snapshot loaded");
         }
         let state = match link.state()? {
@@ -209,7 +213,8 @@ fn rollouts(
             summary.finished = true;
             return Ok(());
         }
-        if state.phase != Phase::Collecting || version != Some(state.version) {
+        let share_sent = reg.quota > 0 && sent_this_version >= reg.quota;
+        if state.phase != Phase::Collecting || version != Some(state.version) || share_sent {
             let t = Instant::now();
             nap(stop, Duration::from_millis(5));
             summary.wait_s += t.elapsed().as_secs_f64();
@@ -250,7 +255,8 @@ fn rollouts(
                 t.new_episode = true;
                 t.plan.clear();
             }
-            if t.actions.len() / a >= sub_len {
+            let owed = reg.quota == 0 || sent_this_version < reg.quota;
+            if owed && t.actions.len() / a >= sub_len {
                 let sub = Subtrajectory {
                     actor_id: reg.actor_id,
                     version: v,
@@ -265,6 +271,7 @@ fn rollouts(
                 link.send(&sub)?;
                 summary.send_s += t.elapsed().as_secs_f64();
                 summary.transitions_sent += sub.len() as u64;
+                sent_this_version += sub.len() as u64;
                 summary.subtrajectories_sent += 1;
             }
         }

@@ -81,6 +81,13 @@ pub struct LearnerConfig {
     /// Accept subtrajectories this many versions behind the current snapshot (0: only the
     /// current one, as Algorithm 1 has it); lagged ones are counted.
     pub max_version_lag: u64,
+    /// Collect each iteration in lockstep from this many actor slots (0..N-1): every slot
+    /// owes an equal share of `transitions_per_iteration` and stops once it has sent it, and
+    /// the learner orders the iteration's data by slot. The data then no longer depends on
+    /// which actor happens to be faster, so a run reproduces from its seed. 0: first come,
+    /// first taken, from any number of actors (a deployment whose actors come and go).
+    /// `dpail train --actors N` sets it to N unless it is given with `--set`.
+    pub lockstep_actors: u32,
     /// The longest subtrajectory one message may carry, in transitions.
     pub max_subtrajectory_len: usize,
     /// Snapshot chunk size over gRPC, bytes.
@@ -106,6 +113,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 5,
             keep_checkpoints: 3,
             max_version_lag: 0,
+            lockstep_actors: 0,
             max_subtrajectory_len: 4096,
             snapshot_chunk_bytes: 1 << 20,
             shm: true,
@@ -238,6 +246,18 @@ impl RunConfig {
             return bad(format!(
                 "[learner] bc_ema {} must be within [0, 1) (0: no average)",
                 l.bc_ema
+            ));
+        }
+        if l.lockstep_actors > 0 && l.max_version_lag > 0 {
+            return bad(format!(
+                "[learner] lockstep_actors {} and max_version_lag {}: actors in lockstep only send for the current snapshot (set one of them to 0)",
+                l.lockstep_actors, l.max_version_lag
+            ));
+        }
+        if u64::from(l.lockstep_actors) > l.transitions_per_iteration {
+            return bad(format!(
+                "[learner] lockstep_actors {} exceeds transitions_per_iteration {}",
+                l.lockstep_actors, l.transitions_per_iteration
             ));
         }
         if self.dpail.threads == 0 {

@@ -26,6 +26,22 @@ pub struct RunFacts {
     pub transitions_per_iteration: u64,
     pub updates_per_iteration: u64,
     pub max_version_lag: u64,
+    /// Slots collected in lockstep (0: first come); see [`RunFacts::quota`].
+    pub lockstep_actors: u32,
+}
+
+impl RunFacts {
+    /// The transitions slot `slot` owes each iteration in a lockstep run: an equal share of
+    /// `transitions_per_iteration`, the remainder going to the lowest slots. 0 when the run
+    /// takes the first transitions that come.
+    pub fn quota(&self, slot: u32) -> u64 {
+        let n = u64::from(self.lockstep_actors);
+        if n == 0 || u64::from(slot) >= n {
+            return 0;
+        }
+        let m = self.transitions_per_iteration;
+        m / n + u64::from(u64::from(slot) < m % n)
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -66,6 +82,8 @@ pub struct HubState {
     pub surplus_transitions: u64,
     pub lagged_transitions: u64,
     pub actors: BTreeMap<u32, ActorEntry>,
+    /// Transitions accepted this iteration per slot (a restarted actor keeps its slot's count).
+    pub slot_transitions: BTreeMap<u32, u64>,
     pub rejected: BTreeMap<Reject, u64>,
     pub last_update: StepStats,
     pub transitions_per_s: f64,
@@ -114,6 +132,7 @@ impl Hub {
                 surplus_transitions: 0,
                 lagged_transitions: 0,
                 actors: BTreeMap::new(),
+                slot_transitions: BTreeMap::new(),
                 rejected: BTreeMap::new(),
                 last_update: StepStats::default(),
                 transitions_per_s: 0.0,
@@ -165,6 +184,13 @@ impl Hub {
             return Err(format!(
                 "this run trains {} (obs {}, act {}); the actor has {} (obs {}, act {})",
                 f.env, f.obs_dim, f.act_dim, req.env, req.obs_dim, req.act_dim
+            ));
+        }
+        if f.lockstep_actors > 0 && req.slot >= f.lockstep_actors {
+            return Err(format!(
+                "this run collects in lockstep from slots 0..{} (learner.lockstep_actors); slot {} has no share",
+                f.lockstep_actors - 1,
+                req.slot
             ));
         }
         if req.transport != "grpc" && req.transport != "shm" {
@@ -229,7 +255,12 @@ impl Hub {
         let lagged = sub.version < s.state.version;
         let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
         a.last_seen = Instant::now();
-        if phase != Phase::Collecting {
+        let slot = a.slot;
+        let lockstep = f.lockstep_actors > 0;
+        let slot_done =
+            lockstep && s.slot_transitions.get(&slot).copied().unwrap_or(0) >= f.quota(slot);
+        let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
+        if phase != Phase::Collecting || slot_done {
             a.surplus_transitions += n;
             s.surplus_transitions += n;
             return Ok(Offer::Surplus);
@@ -242,8 +273,23 @@ impl Hub {
         }
         s.transitions_this_iteration += n;
         s.transitions_total += n;
+        *s.slot_transitions.entry(slot).or_default() += n;
         s.accepted.push(sub);
-        if s.transitions_this_iteration >= f.transitions_per_iteration {
+        let full = if lockstep {
+            (0..f.lockstep_actors)
+                .all(|k| s.slot_transitions.get(&k).copied().unwrap_or(0) >= f.quota(k))
+        } else {
+            s.transitions_this_iteration >= f.transitions_per_iteration
+        };
+        if full {
+            if lockstep {
+                // Slot order, each slot's in the order it sent them: the batch no longer
+                // depends on how the actors' messages interleaved.
+                let HubState {
+                    accepted, actors, ..
+                } = &mut *s;
+                accepted.sort_by_key(|x| actors.get(&x.actor_id).map_or(u32::MAX, |a| a.slot));
+            }
             s.state.phase = Phase::Updating;
             let el = s.collect_started.elapsed().as_secs_f64();
             s.last_collect_s = el;
@@ -267,6 +313,7 @@ impl Hub {
         };
         s.accepted.clear();
         s.transitions_this_iteration = 0;
+        s.slot_transitions.clear();
         for a in s.actors.values_mut() {
             a.transitions_this_iteration = 0;
         }
@@ -371,6 +418,7 @@ impl Hub {
                     last_seen_s: a.last_seen.elapsed().as_secs_f64(),
                     surplus_transitions: a.surplus_transitions,
                     stale_transitions: a.stale_transitions,
+                    quota: f.quota(a.slot),
                 })
                 .collect(),
             rejected,
@@ -390,6 +438,136 @@ impl Hub {
             }),
             updates_per_iteration: f.updates_per_iteration,
             warm_start: s.warm_start,
+            lockstep_actors: f.lockstep_actors,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn facts(lockstep_actors: u32, transitions_per_iteration: u64) -> RunFacts {
+        RunFacts {
+            run_id: "test".into(),
+            env: "maze2d-medium-v1".into(),
+            obs_dim: 4,
+            act_dim: 2,
+            seed: 0,
+            model_json: String::new(),
+            normalizer_json: String::new(),
+            max_subtrajectory_len: 4096,
+            shm_prefix: String::new(),
+            transitions_per_iteration,
+            updates_per_iteration: 1,
+            max_version_lag: 0,
+            lockstep_actors,
+        }
+    }
+
+    fn register(hub: &Hub, slot: u32) -> Result<u32, String> {
+        hub.register(&proto::RegisterRequest {
+            env: "maze2d-medium-v1".into(),
+            obs_dim: 4,
+            act_dim: 2,
+            transport: "grpc".into(),
+            num_envs: 1,
+            host: "here".into(),
+            pid: 1,
+            slot,
+        })
+    }
+
+    /// A subtrajectory of `t` transitions whose first state's x names it.
+    fn sub(actor_id: u32, t: usize, tag: f32) -> Subtrajectory {
+        let mut states = vec![0.0; t * 4];
+        states[0] = tag;
+        Subtrajectory {
+            actor_id,
+            version: 0,
+            seed: 0,
+            obs_dim: 4,
+            act_dim: 2,
+            states,
+            actions: vec![0.0; t * 2],
+            episode_starts: vec![],
+        }
+    }
+
+    fn collecting(f: RunFacts) -> Arc<Hub> {
+        let hub = Hub::new(
+            f,
+            LearnerState {
+                phase: Phase::Updating,
+                version: 0,
+                iteration: 0,
+                iterations: 1,
+            },
+        );
+        hub.publish(Snapshot {
+            version: 0,
+            bytes: vec![],
+        });
+        hub.begin_collection(0, 1);
+        hub
+    }
+
+    #[test]
+    fn quotas_split_the_iteration_evenly_and_sum_to_it() {
+        let f = facts(3, 1000);
+        assert_eq!((f.quota(0), f.quota(1), f.quota(2)), (334, 333, 333));
+        assert_eq!(f.quota(3), 0, "a slot beyond the lockstep set owes nothing");
+        assert_eq!(facts(0, 1000).quota(0), 0, "first come: no quotas");
+        for (n, m) in [(1, 7), (2, 3000), (4, 5001), (7, 7)] {
+            let f = facts(n, m);
+            assert_eq!((0..n).map(|k| f.quota(k)).sum::<u64>(), m, "{n} slots, {m}");
+        }
+    }
+
+    #[test]
+    fn lockstep_waits_for_every_slot_and_orders_the_batch_by_slot() {
+        let hub = collecting(facts(2, 100));
+        assert!(register(&hub, 2).unwrap_err().contains("slots 0..1"));
+        let b = register(&hub, 1).unwrap();
+        let a = register(&hub, 0).unwrap();
+        // Slot 1 runs ahead: once its 50 are in, more from it are surplus and the iteration
+        // stays open until slot 0 has sent its share.
+        assert_eq!(hub.offer(sub(b, 32, 10.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.offer(sub(b, 32, 11.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.offer(sub(b, 32, 12.0)), Ok(Offer::Surplus));
+        assert_eq!(hub.offer(sub(a, 32, 0.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.lock().state.phase, Phase::Collecting);
+        assert_eq!(hub.offer(sub(a, 32, 1.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.lock().state.phase, Phase::Updating);
+        let batch = hub.wait_full().unwrap();
+        let tags: Vec<f32> = batch.iter().map(|s| s.states[0]).collect();
+        assert_eq!(tags, [0.0, 1.0, 10.0, 11.0]);
+        assert_eq!(hub.lock().surplus_transitions, 32);
+        let st = hub.status();
+        assert_eq!(st.lockstep_actors, 2);
+        let shares: Vec<(u32, u64, u64)> = st
+            .actors
+            .iter()
+            .map(|a| (a.slot, a.quota, a.transitions_this_iteration))
+            .collect();
+        assert_eq!(shares, [(1, 50, 64), (0, 50, 64)]);
+    }
+
+    #[test]
+    fn first_come_takes_any_actor_until_the_iteration_is_full() {
+        let hub = collecting(facts(0, 64));
+        let b = register(&hub, 7).unwrap();
+        let a = register(&hub, 0).unwrap();
+        assert_eq!(hub.offer(sub(b, 32, 10.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.offer(sub(b, 32, 11.0)), Ok(Offer::Accepted));
+        assert_eq!(hub.lock().state.phase, Phase::Updating);
+        assert_eq!(hub.offer(sub(a, 32, 0.0)), Ok(Offer::Surplus));
+        let tags: Vec<f32> = hub
+            .wait_full()
+            .unwrap()
+            .iter()
+            .map(|s| s.states[0])
+            .collect();
+        assert_eq!(tags, [10.0, 11.0]);
     }
 }

@@ -277,6 +277,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         transitions_per_iteration: cfg.learner.transitions_per_iteration,
         updates_per_iteration: cfg.learner.updates_per_iteration,
         max_version_lag: cfg.learner.max_version_lag,
+        lockstep_actors: cfg.learner.lockstep_actors,
     };
     let state = LearnerState {
         phase: if warm_start_steps > 0 {

@@ -65,6 +65,7 @@ impl Learner for LearnerService {
             normalizer_json: f.normalizer_json.clone(),
             max_subtrajectory_len: f.max_subtrajectory_len as u32,
             shm_prefix: f.shm_prefix.clone(),
+            quota: f.quota(req.slot),
         }))
     }
 

@@ -58,6 +58,8 @@ pub struct Registration {
     pub normalizer: Normalizer,
     pub max_subtrajectory_len: usize,
     pub shm_prefix: String,
+    /// Transitions owed per snapshot version in a lockstep run (0: none, send freely).
+    pub quota: u64,
 }
 
 /// One actor's link to the learner.
@@ -180,6 +182,7 @@ impl GrpcLink {
             normalizer,
             max_subtrajectory_len: reply.max_subtrajectory_len as usize,
             shm_prefix: reply.shm_prefix,
+            quota: reply.quota,
         };
         let shared = Arc::new(Mutex::new(Shared::default()));
         let fail = |shared: &Arc<Mutex<Shared>>, why: String| {
