@@ -285,7 +285,14 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         o.split_once('=')
             .is_some_and(|(k, _)| k.trim() == "learner.lockstep_actors")
     });
-    if !lockstep_given {
+    if !lockstep_given && config.learner.max_version_lag > 0 {
+        // Lagged data means actors keep sending across snapshots: no per-version share.
+        tracing::info!(
+            "learner.max_version_lag = {}: collecting first come, not in lockstep",
+            config.learner.max_version_lag
+        );
+        config.learner.lockstep_actors = 0;
+    } else if !lockstep_given {
         config.learner.lockstep_actors = args.actors;
         config.validate()?;
     } else if config.learner.lockstep_actors != 0 && config.learner.lockstep_actors != args.actors {

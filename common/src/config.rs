@@ -86,7 +86,8 @@ pub struct LearnerConfig {
     /// the learner orders the iteration's data by slot. The data then no longer depends on
     /// which actor happens to be faster, so a run reproduces from its seed. 0: first come,
     /// first taken, from any number of actors (a deployment whose actors come and go).
-    /// `dpail train --actors N` sets it to N unless it is given with `--set`.
+    /// `dpail train --actors N` sets it to N unless it is given with `--set` (or
+    /// `max_version_lag` is above 0, which needs first come).
     pub lockstep_actors: u32,
     /// The longest subtrajectory one message may carry, in transitions.
     pub max_subtrajectory_len: usize,
