@@ -181,6 +181,7 @@ fn rollouts(
     // Transitions sent for `version`; in a lockstep run the actor stops at its quota, so the
     // environments' states at every snapshot depend on the seed alone.
     let mut sent_this_version = 0u64;
+    let owed = |sent: u64| reg.quota == 0 || sent < reg.quota;
     let mut rng = ChaCha8Rng::seed_from_u64(env_seed);
     loop {
         if stop.load(Ordering::SeqCst) {
@@ -213,8 +214,10 @@ fn rollouts(
             summary.finished = true;
             return Ok(());
         }
-        let share_sent = reg.quota > 0 && sent_this_version >= reg.quota;
-        if state.phase != Phase::Collecting || version != Some(state.version) || share_sent {
+        if state.phase != Phase::Collecting
+            || version != Some(state.version)
+            || !owed(sent_this_version)
+        {
             let t = Instant::now();
             nap(stop, Duration::from_millis(5));
             summary.wait_s += t.elapsed().as_secs_f64();
@@ -255,8 +258,7 @@ fn rollouts(
                 t.new_episode = true;
                 t.plan.clear();
             }
-            let owed = reg.quota == 0 || sent_this_version < reg.quota;
-            if owed && t.actions.len() / a >= sub_len {
+            if owed(sent_this_version) && t.actions.len() / a >= sub_len {
                 let sub = Subtrajectory {
                     actor_id: reg.actor_id,
                     version: v,

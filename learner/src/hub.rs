@@ -99,6 +99,13 @@ pub struct HubState {
     next_actor_id: u32,
 }
 
+impl HubState {
+    /// Whether `slot` has sent its lockstep share of this iteration.
+    fn has_share(&self, f: &RunFacts, slot: u32) -> bool {
+        self.slot_transitions.get(&slot).copied().unwrap_or(0) >= f.quota(slot)
+    }
+}
+
 /// How a subtrajectory fared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Offer {
@@ -253,13 +260,11 @@ impl Hub {
         let n = sub.len() as u64;
         let phase = s.state.phase;
         let lagged = sub.version < s.state.version;
+        let slot = s.actors[&sub.actor_id].slot;
+        let lockstep = f.lockstep_actors > 0;
+        let slot_done = lockstep && s.has_share(f, slot);
         let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
         a.last_seen = Instant::now();
-        let slot = a.slot;
-        let lockstep = f.lockstep_actors > 0;
-        let slot_done =
-            lockstep && s.slot_transitions.get(&slot).copied().unwrap_or(0) >= f.quota(slot);
-        let a = s.actors.get_mut(&sub.actor_id).expect("checked above");
         if phase != Phase::Collecting || slot_done {
             a.surplus_transitions += n;
             s.surplus_transitions += n;
@@ -276,8 +281,7 @@ impl Hub {
         *s.slot_transitions.entry(slot).or_default() += n;
         s.accepted.push(sub);
         let full = if lockstep {
-            (0..f.lockstep_actors)
-                .all(|k| s.slot_transitions.get(&k).copied().unwrap_or(0) >= f.quota(k))
+            (0..f.lockstep_actors).all(|k| s.has_share(f, k))
         } else {
             s.transitions_this_iteration >= f.transitions_per_iteration
         };
