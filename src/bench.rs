@@ -40,6 +40,20 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "peer")]
         models: Vec<String>,
     },
+    /// One SAC update (twin Q + targets, tanh-Gaussian actor, learned temperature, 256-256
+    /// MLPs, batch 256) on random replay rows of HalfCheetah, Walker2d and Ant sizes, as the
+    /// peer's sac_bench.py measures it.
+    Sac {
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        /// Threads per update (1 or 2: the twin critics side by side).
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        threads: Vec<usize>,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+    },
     /// Actor → learner transport: subtrajectories/s and MB/s from 1, 2, 4 actor processes over
     /// shared memory and gRPC, and snapshot publish → every actor holding it.
     Transport(crate::bench_transport::TransportArgs),
@@ -51,6 +65,12 @@ pub enum BenchCommand {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Env { seconds, runs } => bench_env(seconds, runs),
+        BenchCommand::Sac {
+            seconds,
+            runs,
+            threads,
+            batch,
+        } => bench_sac(seconds, runs, &threads, batch),
         BenchCommand::Transport(a) => crate::bench_transport::run(a),
         BenchCommand::TransportPeer(a) => crate::bench_transport::peer(a),
         BenchCommand::Model {
@@ -106,6 +126,59 @@ fn emit(
         r.extend(e.clone());
     }
     println!("{rec}");
+}
+
+fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyhow::Result<()> {
+    use dpail_sac::replay::{Replay, Sampled};
+    use dpail_sac::{Sac, SacConfig};
+    // The peer's sizes (its observations keep the x position the experts drop).
+    for (env, od, ad) in [("halfcheetah", 18, 6), ("walker2d", 18, 6), ("ant", 29, 8)] {
+        for &t in threads {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .start_handler(|_| dpail_common::model::backend::init_cpu_threads())
+                .build()?;
+            let rates = pool.install(|| {
+                let mut rng = ChaCha8Rng::seed_from_u64(0);
+                let config = SacConfig {
+                    batch_size: batch,
+                    threads: t,
+                    ..SacConfig::default()
+                };
+                let mut sac = Sac::new(config, od, ad, &mut rng);
+                let n = 100_000;
+                let mut replay = Replay::new(n, od, ad);
+                for _ in 0..n {
+                    let o: Vec<f32> = (0..od).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    let a: Vec<f32> = (0..ad).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    let o2: Vec<f32> = (0..od).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    replay.push(&o, &a, rng.random_range(-1.0..1.0), &o2, false);
+                }
+                let mut rows = Sampled::default();
+                let mut update = || {
+                    replay.sample(batch, &mut rng, &mut rows);
+                    sac.update(&rows.batch(), &mut rng);
+                    1
+                };
+                for _ in 0..20 {
+                    update();
+                }
+                windows(seconds, runs, update)
+            });
+            emit(
+                "sac_update",
+                env,
+                median(rates),
+                "updates/s",
+                serde_json::json!({
+                    "batch": batch, "obs_dim": od, "act_dim": ad, "hidden": [256, 256],
+                    "threads": t, "runs": runs,
+                    "blas": if dpail_common::model::blas::openblas() { "openblas" } else { "gemm" },
+                }),
+            );
+        }
+    }
+    Ok(())
 }
 
 fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {

@@ -7,7 +7,8 @@ use dpail_common::demos::{MazeDemoConfig, generate_maze_demos};
 
 #[derive(Subcommand)]
 pub enum DemosCommand {
-    /// Generate expert demonstrations with D4RL's waypoint controller (mazes).
+    /// Generate expert demonstrations: D4RL's waypoint controller (mazes), or trained SAC
+    /// experts (locomotion, `--expert`).
     Generate {
         /// TOML file whose [demos] section gives the settings; flags override it.
         #[arg(long)]
@@ -20,9 +21,17 @@ pub enum DemosCommand {
         episodes: Option<usize>,
         #[arg(long)]
         seed: Option<u64>,
-        /// Gaussian action-noise std (D4RL --noisy: 0.5).
+        /// Gaussian action-noise std (D4RL --noisy: 0.5; locomotion default: the authors' 0.01).
         #[arg(long)]
         action_noise: Option<f64>,
+        /// Locomotion: an expert (its run folder or policy file); repeat for each mode.
+        #[arg(long)]
+        expert: Vec<PathBuf>,
+        /// Locomotion: the modes to record (default: each expert's own). A mode no expert was
+        /// trained for is recorded by one whose orbit of the Ant's quarter-turn symmetry
+        /// contains it.
+        #[arg(long, value_delimiter = ',')]
+        modes: Vec<usize>,
         /// With --action-noise: record the controller's own action at each noisy state
         /// (DART-style) instead of the noisy one executed (D4RL).
         #[arg(long)]
@@ -32,6 +41,31 @@ pub enum DemosCommand {
     },
     /// Summarise a dataset file (JSON).
     Info { file: PathBuf },
+    /// One multi-mode dataset from several of one environment (e.g. one per mode).
+    Merge {
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Convert published buffers: the DPAIL authors' torch.save archives (one per mode, the
+    /// mode from the `mode<k>_` name unless --modes gives them).
+    Import {
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        env: String,
+        #[arg(long, value_delimiter = ',')]
+        modes: Vec<usize>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Replay each episode's actions from its first state in this project's environment and
+    /// report how far the states and returns drift from the recorded ones.
+    Replay {
+        file: PathBuf,
+        /// Episodes replayed (from the start of the file).
+        #[arg(long)]
+        episodes: Option<usize>,
+    },
 }
 
 pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
@@ -43,8 +77,22 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             seed,
             action_noise,
             record_expert_action,
+            expert,
+            modes,
             out,
         } => {
+            if !expert.is_empty() {
+                let env = env.ok_or_else(|| anyhow::anyhow!("--env is needed with --expert"))?;
+                return generate_locomotion(
+                    &env,
+                    &expert,
+                    &modes,
+                    episodes,
+                    seed,
+                    action_noise,
+                    &out,
+                );
+            }
             let mut cfg = match &config {
                 Some(path) => load_section::<MazeDemoConfig>(path, "demos")?,
                 None => MazeDemoConfig::default(),
@@ -79,7 +127,212 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary(&ds, &file))?);
             Ok(())
         }
+        DemosCommand::Merge { files, out } => {
+            let parts = files
+                .iter()
+                .map(|f| Ok((f.display().to_string(), Dataset::read(f)?)))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let ds = Dataset::merge(parts)?;
+            ds.write(&out)?;
+            println!("{}", serde_json::to_string(&summary(&ds, &out))?);
+            Ok(())
+        }
+        DemosCommand::Import {
+            files,
+            env,
+            modes,
+            out,
+        } => {
+            let modes = (!modes.is_empty()).then_some(modes.as_slice());
+            let ds = dpail_common::demos::import_dpail_buffers(&files, modes, &env)?;
+            ds.write(&out)?;
+            println!("{}", serde_json::to_string(&summary(&ds, &out))?);
+            Ok(())
+        }
+        DemosCommand::Replay { file, episodes } => replay(&file, episodes),
     }
+}
+
+fn generate_locomotion(
+    env: &str,
+    experts: &[PathBuf],
+    modes: &[usize],
+    episodes: Option<usize>,
+    seed: Option<u64>,
+    action_noise: Option<f64>,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    use dpail_sac::ExpertPolicy;
+    let mut loaded = Vec::new();
+    for path in experts {
+        let file = if path.is_dir() {
+            path.join(dpail_sac::train::EXPERT_FILE)
+        } else {
+            path.clone()
+        };
+        let (policy, meta) = ExpertPolicy::load(&file)?;
+        if policy.env != env {
+            anyhow::bail!(
+                "{}: an expert for {}, not {env}",
+                file.display(),
+                policy.env
+            );
+        }
+        loaded.push((file, policy, meta));
+    }
+    let wanted: Vec<usize> = if modes.is_empty() {
+        loaded.iter().map(|(_, p, _)| p.mode).collect()
+    } else {
+        modes.to_vec()
+    };
+    let mut policies = Vec::new();
+    let mut sources = Vec::new();
+    for &m in &wanted {
+        // The expert trained for this mode, else the first whose symmetry orbit holds it.
+        let chosen = loaded
+            .iter()
+            .find(|(_, p, _)| p.mode == m)
+            .or_else(|| {
+                loaded
+                    .iter()
+                    .find(|(_, p, _)| p.clone().for_mode(m).is_ok())
+            })
+            .ok_or_else(|| anyhow::anyhow!("no expert given can act for mode {m} of {env}"))?;
+        let (file, policy, meta) = chosen;
+        let policy = policy.clone().for_mode(m).map_err(anyhow::Error::msg)?;
+        sources.push(serde_json::json!({
+            "mode": m, "file": file, "trained_mode": meta.get("mode"), "turns": policy.turns,
+            "trained_step": meta.get("step"), "trained_eval": meta.get("eval"),
+        }));
+        policies.push(policy);
+    }
+    let mut cfg = dpail_sac::record::RecordConfig::default();
+    cfg.episodes_per_mode = episodes.unwrap_or(cfg.episodes_per_mode);
+    cfg.seed = seed.unwrap_or(cfg.seed);
+    cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
+    let bar = indicatif::ProgressBar::new((cfg.episodes_per_mode * policies.len()) as u64)
+        .with_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})",
+            )
+            .expect("valid template"),
+        );
+    bar.set_message(format!("demos {env}"));
+    let ds = dpail_sac::record::record(env, &mut policies, sources, &cfg, |k| bar.inc(k as u64))?;
+    bar.finish_and_clear();
+    ds.write(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("{}", serde_json::to_string(&summary(&ds, out))?);
+    Ok(())
+}
+
+/// `demos replay`: each episode's actions from its first recorded state, in this project's
+/// environment, against the recorded states and rewards.
+fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()> {
+    let ds = Dataset::read(file)?;
+    let spec = dpail_common::env::spec_of(&ds.meta.env)?;
+    let (o, a) = (ds.meta.obs_dim, ds.meta.act_dim);
+    // Ant's qpos has 15 entries (x, y, z, quaternion, 8 joints); the others 9.
+    let nq = match ds.meta.env.as_str() {
+        "ant-v3" | "antgoal-v3" => 15,
+        _ => 9,
+    };
+    let checkpoints = [1usize, 10, 100, 1000];
+    let mut rows = Vec::new();
+    for (k, ep) in ds
+        .episodes
+        .iter()
+        .take(episodes.unwrap_or(usize::MAX))
+        .enumerate()
+    {
+        let mut env = dpail_common::env::make(&ds.meta.env, Some(ep.mode))?;
+        let s0: Vec<f64> = ep.observations[..o].iter().map(|&v| v as f64).collect();
+        env.set_qpos_qvel(&s0[..nq], &s0[nq..])?;
+        let (mut ret, mut dev) = (0.0, Vec::new());
+        let mut steps = 0;
+        for t in 0..ep.len() {
+            let act: Vec<f64> = ep.actions[t * a..(t + 1) * a]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            let step = env.step(&act)?;
+            ret += step.reward;
+            steps += 1;
+            let rec = &ep.next_observations[t * o..(t + 1) * o];
+            // Position coordinates only (qpos): velocities amplify every difference.
+            let d = step.obs[..nq]
+                .iter()
+                .zip(rec)
+                .map(|(x, y)| (x - *y as f64).abs())
+                .fold(0.0, f64::max);
+            if checkpoints.contains(&(t + 1)) {
+                dev.push(serde_json::json!({"step": t + 1, "max_abs_qpos_diff": d}));
+            }
+            if step.done() {
+                break;
+            }
+        }
+        let recorded: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
+        // One step from every recorded state: whether the dynamics and the reward agree
+        // locally, apart from the open loop's divergence.
+        let (mut one_qpos, mut one_reward): (f64, f64) = (0.0, 0.0);
+        let (mut sum_qpos, mut sum_reward) = (0.0, 0.0);
+        for t in 0..ep.len() {
+            let s: Vec<f64> = ep.observations[t * o..(t + 1) * o]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            env.set_qpos_qvel(&s[..nq], &s[nq..])?;
+            let act: Vec<f64> = ep.actions[t * a..(t + 1) * a]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            let step = env.step(&act)?;
+            let rec = &ep.next_observations[t * o..(t + 1) * o];
+            let d = step.obs[..nq]
+                .iter()
+                .zip(rec)
+                .map(|(x, y)| (x - *y as f64).abs())
+                .fold(0.0, f64::max);
+            let dr = (step.reward - ep.rewards[t] as f64).abs();
+            one_qpos = one_qpos.max(d);
+            one_reward = one_reward.max(dr);
+            sum_qpos += d / ep.len() as f64;
+            sum_reward += dr / ep.len() as f64;
+        }
+        let row = serde_json::json!({
+            "episode": k, "mode": ep.mode, "recorded_steps": ep.len(), "replayed_steps": steps,
+            "recorded_return": recorded, "replayed_return": ret, "qpos_drift": dev,
+            "one_step_max_qpos_diff": one_qpos, "one_step_max_reward_diff": one_reward,
+            "one_step_mean_qpos_diff": sum_qpos, "one_step_mean_reward_diff": sum_reward,
+        });
+        println!("{row}");
+        rows.push((
+            recorded,
+            ret,
+            steps == ep.len(),
+            one_qpos,
+            one_reward,
+            sum_qpos,
+            sum_reward,
+        ));
+    }
+    let n = rows.len().max(1) as f64;
+    println!(
+        "{}",
+        serde_json::json!({
+            "file": file, "env": ds.meta.env, "episodes": rows.len(),
+            "mean_recorded_return": rows.iter().map(|r| r.0).sum::<f64>() / n,
+            "mean_replayed_return": rows.iter().map(|r| r.1).sum::<f64>() / n,
+            "same_length": rows.iter().filter(|r| r.2).count(),
+            "one_step_max_qpos_diff": rows.iter().map(|r| r.3).fold(0.0, f64::max),
+            "one_step_max_reward_diff": rows.iter().map(|r| r.4).fold(0.0, f64::max),
+            "one_step_mean_qpos_diff": rows.iter().map(|r| r.5).sum::<f64>() / n,
+            "one_step_mean_reward_diff": rows.iter().map(|r| r.6).sum::<f64>() / n,
+            "max_episode_steps": spec.max_episode_steps,
+        })
+    );
+    Ok(())
 }
 
 fn summary(ds: &Dataset, path: &std::path::Path) -> serde_json::Value {
@@ -97,6 +350,8 @@ fn summary(ds: &Dataset, path: &std::path::Path) -> serde_json::Value {
         "transitions": ds.num_transitions(),
         "episodes_per_mode": per_mode,
         "episode_lengths": lengths,
+        "expert_return": ds.meta.params.get("expert_return"),
+        "expert_progress": ds.meta.params.get("expert_progress"),
         "params": ds.meta.params,
     })
 }

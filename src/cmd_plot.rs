@@ -19,7 +19,7 @@ pub struct PlotArgs {
 
 const FONT: &[u8] = include_bytes!(env!("DPAIL_PLOT_FONT"));
 
-fn register_font() {
+pub(crate) fn register_font() {
     use std::sync::Once;
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
@@ -29,11 +29,11 @@ fn register_font() {
 
 type Err = Box<dyn std::error::Error + Send + Sync>;
 
-fn err(e: impl std::fmt::Display) -> anyhow::Error {
+pub(crate) fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
-const MODE_COLORS: [RGBColor; 8] = [
+pub(crate) const MODE_COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -44,7 +44,7 @@ const MODE_COLORS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
+pub(crate) fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
         .lines()
@@ -52,7 +52,7 @@ fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-fn series(rows: &[serde_json::Value], x: &str, y: &str) -> Vec<(f64, f64)> {
+pub(crate) fn series(rows: &[serde_json::Value], x: &str, y: &str) -> Vec<(f64, f64)> {
     rows.iter()
         .filter_map(|r| Some((r.get(x)?.as_f64()?, r.get(y)?.as_f64()?)))
         .collect()
@@ -77,7 +77,7 @@ fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
 /// One curve: its legend name, its points and its colour.
 type Curve<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
 
-fn panel(
+pub(crate) fn panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     title: &str,
     xlabel: &str,

@@ -7,6 +7,7 @@ mod cmd_bc;
 mod cmd_demos;
 mod cmd_env;
 mod cmd_eval;
+mod cmd_experts;
 mod cmd_plot;
 mod cmd_train;
 
@@ -28,6 +29,9 @@ enum Command {
     /// Inspect and replay environments.
     #[command(subcommand)]
     Env(cmd_env::EnvCommand),
+    /// Train and evaluate the SAC experts that record the locomotion demonstrations.
+    #[command(subcommand)]
+    Experts(cmd_experts::ExpertsCommand),
     /// Make and inspect expert demonstrations.
     #[command(subcommand)]
     Demos(cmd_demos::DemosCommand),
@@ -55,6 +59,7 @@ fn main() -> anyhow::Result<()> {
     dpail_common::model::backend::init_cpu_threads();
     match Cli::parse().command {
         Command::Env(c) => cmd_env::run(c),
+        Command::Experts(c) => cmd_experts::run(c),
         Command::Demos(c) => cmd_demos::run(c),
         Command::Bench(c) => bench::run(c),
         Command::Train(a) => cmd_train::train(a),

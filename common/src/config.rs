@@ -292,7 +292,9 @@ impl RunConfig {
     }
 }
 
-fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
+/// Applies one `section.key=value` override to a parsed TOML table (the value parsed as TOML,
+/// otherwise taken as a string): the `--set` of every command.
+pub fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
     let (key, value) = o
         .split_once('=')
         .ok_or_else(|| ConfigError::BadOverride(o.into()))?;

@@ -110,6 +110,62 @@ impl Dataset {
         self.episodes.iter().map(Episode::len).sum()
     }
 
+    /// One dataset from several of the same environment (e.g. one file per mode), episodes in
+    /// the order given. `params` keeps each part's metadata under `parts` and recomputes the
+    /// per-mode expert normalisers (`expert_return`, `expert_progress`) over all episodes.
+    pub fn merge(parts: Vec<(String, Dataset)>) -> Result<Dataset, DatasetError> {
+        let Some((first_path, first)) = parts.first() else {
+            return Err(DatasetError::Invalid {
+                path: "merge".into(),
+                reason: "no datasets to merge".into(),
+            });
+        };
+        let (env, o, a) = (
+            first.meta.env.clone(),
+            first.meta.obs_dim,
+            first.meta.act_dim,
+        );
+        let seed = first.meta.seed;
+        let spec = crate::env::spec_of(&env).map_err(|e| DatasetError::Invalid {
+            path: first_path.clone(),
+            reason: e.to_string(),
+        })?;
+        let mut episodes = Vec::new();
+        let mut infos = Vec::new();
+        for (path, ds) in &parts {
+            if (ds.meta.env.as_str(), ds.meta.obs_dim, ds.meta.act_dim) != (env.as_str(), o, a) {
+                return Err(DatasetError::Mismatch {
+                    path: path.clone(),
+                    expected: format!("{env} ({o}/{a})"),
+                    found: format!("{} ({}/{})", ds.meta.env, ds.meta.obs_dim, ds.meta.act_dim),
+                });
+            }
+            infos.push(serde_json::json!({
+                "file": path, "generator": ds.meta.generator, "seed": ds.meta.seed,
+                "episodes": ds.episodes.len(), "params": ds.meta.params,
+            }));
+        }
+        for (_, ds) in parts {
+            episodes.extend(ds.episodes);
+        }
+        let mut out = Dataset {
+            meta: DatasetMeta {
+                env,
+                obs_dim: o,
+                act_dim: a,
+                seed,
+                generator: "merge".into(),
+                dpail_version: env!("CARGO_PKG_VERSION").into(),
+                params: serde_json::json!({ "parts": infos }),
+            },
+            episodes,
+        };
+        let (ret, prog) = crate::demos::expert_scores(&out, spec.num_modes, spec.dt);
+        out.meta.params["expert_return"] = ret.into();
+        out.meta.params["expert_progress"] = prog.into();
+        Ok(out)
+    }
+
     /// Checks every array against the declared sizes and for non-finite values.
     pub fn validate(&self, path: &str) -> Result<(), DatasetError> {
         let bad = |reason: String| DatasetError::Invalid {

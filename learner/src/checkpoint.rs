@@ -22,55 +22,7 @@ pub enum CheckpointError {
     Io(#[from] std::io::Error),
 }
 
-/// A noise stream's exact position.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RngState {
-    pub seed: [u8; 32],
-    pub stream: u64,
-    pub word_pos: u128,
-}
-
-impl RngState {
-    pub fn of(rng: &rand_chacha::ChaCha8Rng) -> Self {
-        Self {
-            seed: rng.get_seed(),
-            stream: rng.get_stream(),
-            word_pos: rng.get_word_pos(),
-        }
-    }
-
-    pub fn rng(&self) -> rand_chacha::ChaCha8Rng {
-        use rand::SeedableRng;
-        let mut r = rand_chacha::ChaCha8Rng::from_seed(self.seed);
-        r.set_stream(self.stream);
-        r.set_word_pos(self.word_pos);
-        r
-    }
-
-    fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "seed": self.seed.iter().map(|b| format!("{b:02x}")).collect::<String>(),
-            "stream": self.stream,
-            "word_pos": self.word_pos.to_string(),
-        })
-    }
-
-    fn from_json(v: &serde_json::Value) -> Option<Self> {
-        let hex = v.get("seed")?.as_str()?;
-        if hex.len() != 64 {
-            return None;
-        }
-        let mut seed = [0u8; 32];
-        for (i, b) in seed.iter_mut().enumerate() {
-            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).ok()?;
-        }
-        Some(Self {
-            seed,
-            stream: v.get("stream")?.as_u64()?,
-            word_pos: v.get("word_pos")?.as_str()?.parse().ok()?,
-        })
-    }
-}
+pub use dpail_common::io::RngState;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Checkpoint {

@@ -1,5 +1,9 @@
-//! Expert demonstrations made by the project itself (nothing is downloaded from a hub).
+//! Expert demonstrations: made by the project itself (nothing is downloaded from a hub), or
+//! imported from files others published.
 
+pub mod import;
 pub mod maze;
+pub mod torch_zip;
 
+pub use import::{ImportError, expert_scores, import_dpail_buffers, progress_between};
 pub use maze::{MazeDemoConfig, WaypointController, generate_maze_demos};

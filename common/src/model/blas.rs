@@ -147,7 +147,7 @@ mod openblas {
     /// Products with fewer rows or a shorter inner dimension run on burn-flex's `gemm`.
     pub const MIN_DIM: usize = 16;
 
-    /// op(a)·op(b) into `c` (m × n, row-major), on this thread. Callers check
+    /// c ← op(a)·op(b) + beta·c (m × n, row-major), on this thread. Callers check
     /// [`available`] first.
     pub fn sgemm(
         a: &[f32],
@@ -156,6 +156,7 @@ mod openblas {
         trans_b: bool,
         c: &mut [f32],
         mkn: [usize; 3],
+        beta: f32,
     ) {
         let lib = LIB
             .get_or_init(load)
@@ -166,8 +167,8 @@ mod openblas {
         let lda = if trans_a { m } else { k };
         let ldb = if trans_b { k } else { n };
         // SAFETY: a holds op(a)'s m × k elements (k × m when stored transposed), b its k × n
-        // and c m × n, as asserted, all row-major with the leading dimensions passed; beta = 0
-        // makes sgemm write c without reading it.
+        // and c m × n, as asserted, all row-major with the leading dimensions passed; with
+        // beta = 0 sgemm writes c without reading it.
         unsafe {
             (lib.sgemm)(
                 ROW_MAJOR,
@@ -181,7 +182,7 @@ mod openblas {
                 int(lda),
                 b.as_ptr(),
                 int(ldb),
-                0.0,
+                beta,
                 c.as_mut_ptr(),
                 int(n),
             )
@@ -225,6 +226,7 @@ impl MatmulOps for Flex {
                 trans_b,
                 &mut out,
                 [m, k, n],
+                0.0,
             );
             return FlexTensor::from_data(TensorData::new(out, [m, n]));
         }
@@ -288,6 +290,73 @@ impl<B: Backend + MatmulOps, C: CheckpointStrategy> MatmulOps for Autodiff<B, C>
             ),
             OpsKind::UnTracked(prep) => prep.finish(B::matmul_t(a, b, trans_a, trans_b)),
         }
+    }
+}
+
+/// c ← op(a)·op(b) + beta·c on row-major slices, on the calling thread: OpenBLAS's `sgemm`
+/// where the library is loaded, else the `gemm` crate (single-threaded). For small networks
+/// trained without burn's graph (the SAC experts' MLPs), where each product is a few hundred
+/// microseconds and dispatch would dominate. `mkn` = (m, k, n) of op(a) (m × k) · op(b) (k × n).
+pub fn sgemm(
+    a: &[f32],
+    trans_a: bool,
+    b: &[f32],
+    trans_b: bool,
+    c: &mut [f32],
+    mkn: [usize; 3],
+    beta: f32,
+) {
+    let [m, k, n] = mkn;
+    assert!(
+        a.len() >= m * k && b.len() >= k * n && c.len() >= m * n,
+        "sgemm: slices shorter than (m, k, n) = {mkn:?} needs"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    #[cfg(feature = "openblas")]
+    if openblas() {
+        openblas::sgemm(a, trans_a, b, trans_b, c, mkn, beta);
+        return;
+    }
+    // Row-major strides of op(x): element (i, j) of a row-major r × c matrix is at i·c + j;
+    // transposed, at j·rows_stored + i.
+    let (a_rs, a_cs) = if trans_a {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (b_rs, b_cs) = if trans_b {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
+    // SAFETY: the asserts above bound every index the strides reach: op(a) spans m·k elements
+    // of `a`, op(b) k·n of `b` and the output m·n of `c`; `c` is borrowed mutably, so it
+    // aliases neither input. gemm computes dst ← alpha·dst + beta·lhs·rhs, reading dst only
+    // when read_dst is set.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            beta != 0.0,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            beta,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
     }
 }
 
