@@ -156,7 +156,7 @@ impl ExpertPolicy {
             .as_array()
             .and_then(|a| a.iter().map(|v| v.as_u64().map(|u| u as usize)).collect())
             .ok_or_else(|| bad("sizes is not a list of counts".into()))?;
-        if sizes.len() < 2 || sizes.contains(&0) || sizes[sizes.len() - 1] % 2 != 0 {
+        if sizes.len() < 2 || sizes.contains(&0) || !sizes[sizes.len() - 1].is_multiple_of(2) {
             return Err(bad(format!("sizes {sizes:?} are not an actor's")));
         }
         let (_, params) = f.f32("actor")?;

@@ -412,7 +412,7 @@ impl ExpertRun {
             if self.stats.1 == 1000 {
                 self.write_update_line()?;
             }
-            if self.step % self.config.expert.eval_every == 0 {
+            if self.step.is_multiple_of(self.config.expert.eval_every) {
                 progress.last_eval = Some(self.evaluate_and_save()?);
             }
             if step.done() {
@@ -430,7 +430,7 @@ impl ExpertRun {
             } else {
                 self.obs = step.obs;
             }
-            if self.step % 200 == 0 || self.step == total {
+            if self.step.is_multiple_of(200) || self.step == total {
                 let dt = rate_time.elapsed().as_secs_f64();
                 if dt > 2.0 {
                     progress.steps_per_s = (self.step - rate_step) as f64 / dt;

@@ -58,8 +58,8 @@ impl Env for Point {
         self.observation()
     }
     fn step(&mut self, a: &[f64]) -> Result<Step, EnvError> {
-        for k in 0..2 {
-            self.p[k] += 0.1 * a[k].clamp(-1.0, 1.0);
+        for (p, a) in self.p.iter_mut().zip(a) {
+            *p += 0.1 * a.clamp(-1.0, 1.0);
         }
         self.t += 1;
         let d = ((self.p[0] - self.g[0]).powi(2) + (self.p[1] - self.g[1]).powi(2)).sqrt();
