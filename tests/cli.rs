@@ -168,3 +168,102 @@ fn demos_generate_then_info() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("corrupt"));
 }
+
+/// An expert from `dpail experts train` (small networks, 2000 steps), lengthened with
+/// `--resume`, evaluated, and recorded into a two-episode dataset by `dpail demos generate`;
+/// the shipped HalfCheetah dataset reads back with both modes.
+#[test]
+fn experts_train_resume_and_record_demonstrations() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("expert");
+    let small = [
+        "--set",
+        "expert.random_steps=500",
+        "--set",
+        "sac.hidden=[32, 32]",
+        "--set",
+        "sac.batch_size=64",
+        "--set",
+        "expert.eval_every=1000",
+        "--set",
+        "expert.eval_episodes=1",
+    ];
+    let out = run_ok(
+        dpail()
+            .args([
+                "experts",
+                "train",
+                "--env",
+                "halfcheetah-v3",
+                "--mode",
+                "1",
+                "--steps",
+                "2000",
+            ])
+            .arg("--run-dir")
+            .arg(&run)
+            .args(small),
+    );
+    let last: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (last["step"].as_u64(), last["mode"].as_u64()),
+        (Some(2000), Some(1))
+    );
+    assert!(run.join("learning_curve.png").exists() && run.join("expert.safetensors").exists());
+    // Starting over an existing run is refused; --resume lengthens it.
+    let again = dpail()
+        .args(["experts", "train", "--env", "halfcheetah-v3", "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    let out = run_ok(
+        dpail()
+            .args([
+                "experts",
+                "train",
+                "--resume",
+                "--steps",
+                "3000",
+                "--run-dir",
+            ])
+            .arg(&run),
+    );
+    assert!(out.contains("\"step\":3000"), "{out}");
+    let eval: serde_json::Value = serde_json::from_str(&run_ok(
+        dpail()
+            .args(["experts", "eval", "--episodes", "1"])
+            .arg(&run),
+    ))
+    .unwrap();
+    assert_eq!(eval["mode"], 1);
+    let demos = dir.path().join("demos.safetensors");
+    let info: serde_json::Value = serde_json::from_str(&run_ok(
+        dpail()
+            .args([
+                "demos",
+                "generate",
+                "--env",
+                "halfcheetah-v3",
+                "--episodes",
+                "2",
+                "--expert",
+            ])
+            .arg(&run)
+            .arg("--out")
+            .arg(&demos),
+    ))
+    .unwrap();
+    assert_eq!(info["episodes"], 2);
+    assert_eq!(info["episodes_per_mode"]["1"], 2);
+    assert_eq!(info["transitions"], 2000);
+    // The dataset in the repository: both modes, 10 episodes each.
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data/demos/halfcheetah-v3.safetensors");
+    let info: serde_json::Value =
+        serde_json::from_str(&run_ok(dpail().args(["demos", "info"]).arg(&shipped))).unwrap();
+    assert_eq!(info["episodes_per_mode"]["0"], 10);
+    assert_eq!(info["episodes_per_mode"]["1"], 10);
+    assert!(info["expert_progress"][0].as_f64().unwrap() > 4200.0);
+}
