@@ -246,6 +246,15 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
         .enumerate()
     {
         let mut env = dpail_common::env::make(&ds.meta.env, Some(ep.mode))?;
+        // Largest qpos difference between a replayed observation and recorded next state t
+        // (positions only: velocities amplify every difference).
+        let qpos_diff = |obs: &[f64], t: usize| {
+            obs[..nq]
+                .iter()
+                .zip(&ep.next_observations[t * o..(t + 1) * o])
+                .map(|(x, y)| (x - *y as f64).abs())
+                .fold(0.0, f64::max)
+        };
         let s0: Vec<f64> = ep.observations[..o].iter().map(|&v| v as f64).collect();
         env.set_qpos_qvel(&s0[..nq], &s0[nq..])?;
         let (mut ret, mut dev) = (0.0, Vec::new());
@@ -258,13 +267,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
             let step = env.step(&act)?;
             ret += step.reward;
             steps += 1;
-            let rec = &ep.next_observations[t * o..(t + 1) * o];
-            // Position coordinates only (qpos): velocities amplify every difference.
-            let d = step.obs[..nq]
-                .iter()
-                .zip(rec)
-                .map(|(x, y)| (x - *y as f64).abs())
-                .fold(0.0, f64::max);
+            let d = qpos_diff(&step.obs, t);
             if checkpoints.contains(&(t + 1)) {
                 dev.push(serde_json::json!({"step": t + 1, "max_abs_qpos_diff": d}));
             }
@@ -288,12 +291,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
                 .map(|&v| v as f64)
                 .collect();
             let step = env.step(&act)?;
-            let rec = &ep.next_observations[t * o..(t + 1) * o];
-            let d = step.obs[..nq]
-                .iter()
-                .zip(rec)
-                .map(|(x, y)| (x - *y as f64).abs())
-                .fold(0.0, f64::max);
+            let d = qpos_diff(&step.obs, t);
             let dr = (step.reward - ep.rewards[t] as f64).abs();
             one_qpos = one_qpos.max(d);
             one_reward = one_reward.max(dr);

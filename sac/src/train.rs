@@ -120,6 +120,17 @@ impl ExpertRunConfig {
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
     }
+
+    /// Whether `self` continues the run `other` describes: equal but for how long it runs and
+    /// how often it saves and evaluates (the only fields a resumed run may change).
+    pub fn same_run_as(&self, other: &Self) -> bool {
+        let mut a = self.clone();
+        a.expert.steps = other.expert.steps;
+        a.expert.save_every = other.expert.save_every;
+        a.expert.eval_every = other.expert.eval_every;
+        a.expert.eval_episodes = other.expert.eval_episodes;
+        a == *other
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -316,12 +327,7 @@ impl ExpertRun {
         let text = std::fs::read_to_string(&cfg_path).map_err(io_err(&cfg_path))?;
         let stored = ExpertRunConfig::from_toml(&text, &[])?;
         let config = ExpertRunConfig::from_toml(&text, overrides)?;
-        let mut fixed = config.clone();
-        fixed.expert.steps = stored.expert.steps;
-        fixed.expert.save_every = stored.expert.save_every;
-        fixed.expert.eval_every = stored.expert.eval_every;
-        fixed.expert.eval_episodes = stored.expert.eval_episodes;
-        if fixed != stored {
+        if !config.same_run_as(&stored) {
             return Err(ExpertError::Config(
                 "a resumed run can change only expert.steps, save_every, eval_every and eval_episodes"
                     .into(),
@@ -615,12 +621,7 @@ impl ExpertRun {
             )));
         }
         let stored = ExpertRunConfig::from_toml(f.meta_str("config")?, &[])?;
-        let mut same = self.config.clone();
-        same.expert.steps = stored.expert.steps;
-        same.expert.save_every = stored.expert.save_every;
-        same.expert.eval_every = stored.expert.eval_every;
-        same.expert.eval_episodes = stored.expert.eval_episodes;
-        if same != stored {
+        if !self.config.same_run_as(&stored) {
             return Err(bad(
                 "the checkpoint was written by a run of another config".into()
             ));
