@@ -47,8 +47,9 @@ pub enum DemosCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Convert published buffers: the DPAIL authors' torch.save archives (one per mode, the
-    /// mode from the `mode<k>_` name unless --modes gives them).
+    /// Convert published demonstrations, one file per mode (the mode from the `mode<k>_` name
+    /// unless --modes gives them): the DPAIL authors' torch.save archives or D4RL-style HDF5
+    /// files, told apart by their first bytes.
     Import {
         files: Vec<PathBuf>,
         #[arg(long)]
@@ -144,7 +145,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             out,
         } => {
             let modes = (!modes.is_empty()).then_some(modes.as_slice());
-            let ds = dpail_common::demos::import_dpail_buffers(&files, modes, &env)?;
+            let ds = dpail_common::demos::import_demos(&files, modes, &env)?;
             ds.write(&out)?;
             println!("{}", serde_json::to_string(&summary(&ds, &out))?);
             Ok(())
