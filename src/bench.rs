@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use clap::Subcommand;
-use dpail_common::env::{self, ENV_NAMES};
+use dpail_env::{self as env, ENV_NAMES};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -136,7 +136,7 @@ fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyh
         for &t in threads {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(t)
-                .start_handler(|_| dpail_common::model::backend::init_cpu_threads())
+                .start_handler(|_| dpail_model::backend::init_cpu_threads())
                 .build()?;
             let rates = pool.install(|| {
                 let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -173,7 +173,7 @@ fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyh
                 serde_json::json!({
                     "batch": batch, "obs_dim": od, "act_dim": ad, "hidden": [256, 256],
                     "threads": t, "runs": runs,
-                    "blas": if dpail_common::model::blas::openblas() { "openblas" } else { "gemm" },
+                    "blas": if dpail_model::ops::blas::openblas() { "openblas" } else { "gemm" },
                 }),
             );
         }
@@ -280,10 +280,9 @@ fn bench_model(
     train_batches: &[usize],
     models: &[String],
 ) -> anyhow::Result<()> {
-    use dpail_common::model::objective::Windows;
-    use dpail_common::model::{
-        DiffusionPolicy, DpailConfig, ModelConfig, Normalizer, Trainer, backend as be,
-    };
+    use dpail_algo::objective::Windows;
+    use dpail_algo::{DpailConfig, Trainer};
+    use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, backend as be};
     let device = be::device(backend)?;
     device.seed(0);
     let threads = std::thread::available_parallelism()

@@ -9,11 +9,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
-use dpail_common::config::{RunConfig, TransportKind};
-use dpail_common::transport::link::ActorInfo;
-use dpail_common::transport::shm::{ShmLimits, prefix_for_run};
-use dpail_common::transport::{LearnerState, Phase, Snapshot, Subtrajectory, connect};
+use dpail_config::{RunConfig, TransportKind};
 use dpail_learner::{Hub, RunFacts};
+use dpail_transport::link::ActorInfo;
+use dpail_transport::shm::prefix_for_run;
+use dpail_transport::{LearnerState, Phase, Snapshot, Subtrajectory, connect};
 
 #[derive(clap::Args, Debug)]
 pub struct TransportArgs {
@@ -80,7 +80,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         transport: cfg.actor.transport,
         num_envs: 1,
         slot: a.slot,
-        shm_limits: ShmLimits::for_run(&cfg),
+        shm_limits: cfg.shm_limits(),
     };
     let mut link = connect(&a.addr, &info)?;
     let id = link.registration().actor_id;
@@ -143,9 +143,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 act_dim: 2,
                 seed: 0,
                 model_json: serde_json::to_string(&cfg.model)?,
-                normalizer_json: serde_json::to_string(
-                    &dpail_common::model::Normalizer::identity(6),
-                )?,
+                normalizer_json: serde_json::to_string(&dpail_model::Normalizer::identity(6))?,
                 max_subtrajectory_len: 4096,
                 shm_prefix: prefix_for_run(&run_id),
                 transitions_per_iteration: u64::MAX,
@@ -161,6 +159,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                     iteration: 0,
                     iterations: 1,
                 },
+                0,
             );
             hub.publish(Snapshot {
                 version: 0,
@@ -169,7 +168,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
             let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
             let addr = listener.local_addr()?.to_string();
             let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-            let shm = (cfg.actor.transport == TransportKind::Shm).then(|| ShmLimits::for_run(&cfg));
+            let shm = (cfg.actor.transport == TransportKind::Shm).then(|| cfg.shm_limits());
             let server = rt.spawn(dpail_learner::serve(
                 listener,
                 hub.clone(),
@@ -185,7 +184,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
             let d2 = draining.clone();
             let drain = std::thread::spawn(move || {
                 while d2.load(std::sync::atomic::Ordering::SeqCst) {
-                    drain_hub.lock().accepted.clear();
+                    drain_hub.discard_accepted();
                     std::thread::sleep(Duration::from_millis(20));
                 }
             });
@@ -219,11 +218,11 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 })
                 .collect::<anyhow::Result<_>>()?;
             // Everyone registered, then go.
-            while hub.lock().actors.len() < n {
+            while hub.actor_count() < n {
                 std::thread::sleep(Duration::from_millis(5));
             }
             std::thread::sleep(Duration::from_millis(200));
-            let before = hub.lock().transitions_total;
+            let before = hub.transitions_total();
             hub.begin_collection(0, 1);
             let mut readers: Vec<_> = peers
                 .iter_mut()
@@ -239,7 +238,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
             }
             // The last samples still in flight are counted once they land.
             std::thread::sleep(Duration::from_millis(300));
-            let got_transitions = hub.lock().transitions_total - before;
+            let got_transitions = hub.transitions_total() - before;
             let subs = got_transitions as f64 / a.len as f64;
             let bytes_per_sub = (a.len * 6 * 4 + 40) as f64;
             let rate = subs / secs;

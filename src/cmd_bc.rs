@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use dpail_common::config::RunConfig;
+use dpail_config::RunConfig;
 use dpail_learner::bc::{self, BcOptions};
 
 #[derive(clap::Args, Debug)]
@@ -16,7 +16,7 @@ pub struct BcArgs {
     overrides: Vec<String>,
     #[arg(long)]
     run_dir: PathBuf,
-    /// Gradient steps (default: the DPAIL run's budget, bc_warmup_steps +
+    /// Gradient steps (default: the DPAIL run's budget, warm_start_steps +
     /// iterations × updates_per_iteration).
     #[arg(long)]
     steps: Option<u64>,
@@ -35,7 +35,7 @@ pub fn run(args: BcArgs) -> anyhow::Result<()> {
     let l = &config.learner;
     let steps = args
         .steps
-        .unwrap_or(l.bc_warmup_steps + l.iterations * l.updates_per_iteration);
+        .unwrap_or(l.warm_start_steps + l.iterations * l.updates_per_iteration);
     tracing::info!(
         env = config.env(),
         steps,
@@ -51,7 +51,7 @@ pub fn run(args: BcArgs) -> anyhow::Result<()> {
         save_every: args.save_every,
         resume: args.resume,
     };
-    let stop = dpail_common::process::stop_on_signal();
+    let stop = dpail_io::process::stop_on_signal();
     let summary = bc::run(&opts, &stop)?;
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())

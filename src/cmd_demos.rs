@@ -2,8 +2,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Subcommand;
-use dpail_common::Dataset;
-use dpail_common::demos::{MazeDemoConfig, generate_maze_demos};
+use dpail_data::Dataset;
+use dpail_data::demos::{MazeDemoConfig, generate_maze_demos};
 
 #[derive(Subcommand)]
 pub enum DemosCommand {
@@ -145,7 +145,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             out,
         } => {
             let modes = (!modes.is_empty()).then_some(modes.as_slice());
-            let ds = dpail_common::demos::import_demos(&files, modes, &env)?;
+            let ds = dpail_data::demos::import_demos(&files, modes, &env)?;
             ds.write(&out)?;
             println!("{}", serde_json::to_string(&summary(&ds, &out))?);
             Ok(())
@@ -231,7 +231,7 @@ fn generate_locomotion(
 /// environment, against the recorded states and rewards.
 fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()> {
     let ds = Dataset::read(file)?;
-    let spec = dpail_common::env::spec_of(&ds.meta.env)?;
+    let spec = dpail_env::spec_of(&ds.meta.env)?;
     let (o, a) = (ds.meta.obs_dim, ds.meta.act_dim);
     // Ant's qpos has 15 entries (x, y, z, quaternion, 8 joints); the others 9.
     let nq = match ds.meta.env.as_str() {
@@ -246,7 +246,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
         .take(episodes.unwrap_or(usize::MAX))
         .enumerate()
     {
-        let mut env = dpail_common::env::make(&ds.meta.env, Some(ep.mode))?;
+        let mut env = dpail_env::make(&ds.meta.env, Some(ep.mode))?;
         // Largest qpos difference between a replayed observation and recorded next state t
         // (positions only: velocities amplify every difference).
         let qpos_diff = |obs: &[f64], t: usize| {

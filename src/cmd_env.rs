@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::Subcommand;
-use dpail_common::env::{self, ENV_NAMES};
+use dpail_env::{self as env, ENV_NAMES};
 
 #[derive(Subcommand)]
 pub enum EnvCommand {

@@ -5,11 +5,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use dpail_common::Dataset;
-use dpail_common::config::RunConfig;
-use dpail_common::eval::{self, EpisodeRecord, RolloutSpec};
-use dpail_common::model::{self, load_policy};
+use dpail_algo::eval::{self, EpisodeRecord, RolloutSpec};
+use dpail_config::RunConfig;
+use dpail_data::Dataset;
 use dpail_learner::checkpoint::{CHECKPOINT_FORMAT, Checkpoint};
+use dpail_model::load_policy;
 use rand::SeedableRng;
 
 #[derive(clap::Args, Debug)]
@@ -62,7 +62,7 @@ fn rows_of(eps: &[EpisodeRecord], o: usize, a: usize) -> Vec<f32> {
 }
 
 pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
-    let spec = dpail_common::env::spec_of(cfg.env())?;
+    let spec = dpail_env::spec_of(cfg.env())?;
     let path = if cfg.learner.dataset.is_empty() {
         run.join("expert.safetensors")
     } else {
@@ -79,8 +79,8 @@ fn policy_to_evaluate(
     run: &Path,
     cfg: &RunConfig,
     device: &burn::tensor::Device,
-) -> anyhow::Result<(model::DiffusionPolicy, dpail_common::io::Metadata)> {
-    let is_checkpoint = dpail_common::io::TensorFile::read(path)
+) -> anyhow::Result<(dpail_model::DiffusionPolicy, dpail_io::Metadata)> {
+    let is_checkpoint = dpail_io::TensorFile::read(path)
         .ok()
         .and_then(|f| f.meta_str("format").ok().map(|s| s == CHECKPOINT_FORMAT))
         .unwrap_or(false);
@@ -111,9 +111,9 @@ fn policy_to_evaluate(
                 .unwrap_or("?")
         );
     }
-    policy.net = model::checkpoint::net_from_bytes(&cfg.model, &ck.trainer.snapshot, device)
+    policy.net = dpail_model::checkpoint::net_from_bytes(&cfg.model, &ck.trainer.snapshot, device)
         .map_err(|e| anyhow::anyhow!("{}: θ_old: {e}", path.display()))?;
-    let mut meta = dpail_common::io::Metadata::new();
+    let mut meta = dpail_io::Metadata::new();
     meta.insert("version".into(), ck.version.into());
     meta.insert("iteration".into(), ck.iteration.into());
     meta.insert("run_id".into(), ck.run_id.into());
@@ -122,7 +122,7 @@ fn policy_to_evaluate(
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let cfg = RunConfig::load(&args.run.join("config.toml"), &args.overrides)?;
-    let device = model::backend::device(&args.backend)?;
+    let device = dpail_model::backend::device(&args.backend)?;
     let policy_path = args
         .checkpoint
         .clone()
@@ -133,7 +133,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let d = o + a;
     let maze = cfg.env().starts_with("maze2d");
     // Locomotion score: the best mode's return over that mode's mean expert return.
-    let spec = dpail_common::env::spec_of(cfg.env())?;
+    let spec = dpail_env::spec_of(cfg.env())?;
     let mut expert_return = vec![0.0; spec.num_modes.max(1)];
     let mut expert_count = vec![0usize; spec.num_modes.max(1)];
     for e in &expert.episodes {
@@ -234,8 +234,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| args.run.join("eval.json"));
-    dpail_common::io::atomic_write(&out, serde_json::to_string_pretty(&result)?.as_bytes())?;
-    dpail_common::io::atomic_write(
+    dpail_io::atomic_write(&out, serde_json::to_string_pretty(&result)?.as_bytes())?;
+    dpail_io::atomic_write(
         &out.with_file_name("eval_trajectories.json"),
         serde_json::to_string(&trajectories)?.as_bytes(),
     )?;
@@ -252,10 +252,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
         });
-        dpail_common::io::append_json_line(path, &line)?;
+        dpail_io::append_json_line(path, &line)?;
     }
     if let Some(addr) = &args.report {
-        let report = dpail_common::proto::Evaluation {
+        let report = dpail_proto::Evaluation {
             version: meta.get("version").and_then(|v| v.as_u64()).unwrap_or(0),
             score: score_m,
             entropy: entropy_m,
@@ -266,8 +266,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .enable_all()
             .build()?;
         let sent = rt.block_on(async {
-            let url = dpail_common::transport::link::endpoint(addr);
-            let mut c = dpail_common::proto::learner_client::LearnerClient::connect(url).await?;
+            let url = dpail_transport::link::endpoint(addr);
+            let mut c = dpail_proto::learner_client::LearnerClient::connect(url).await?;
             c.report_evaluation(report).await?;
             anyhow::Ok(())
         });

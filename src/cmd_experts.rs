@@ -95,7 +95,7 @@ fn train_expert(a: TrainArgs) -> anyhow::Result<()> {
     if run.config.sac.threads > 1 {
         rayon::ThreadPoolBuilder::new()
             .num_threads(run.config.sac.threads)
-            .start_handler(|_| dpail_common::model::backend::init_cpu_threads())
+            .start_handler(|_| dpail_model::backend::init_cpu_threads())
             .build_global()
             .ok();
     }
@@ -114,7 +114,7 @@ fn train_expert(a: TrainArgs) -> anyhow::Result<()> {
     bar.set_prefix(format!("{} mode {}", e.env, e.mode));
     bar.set_position(run.step);
     bar.enable_steady_tick(Duration::from_secs(1));
-    let stop = dpail_common::process::stop_on_signal();
+    let stop = dpail_io::process::stop_on_signal();
     let mut last_plot = run.step;
     let mut last_log = run.step;
     // Without a terminal the bar is hidden; a log line every 10 000 steps says the same.
@@ -167,7 +167,7 @@ fn eval_expert(a: EvalArgs) -> anyhow::Result<()> {
         a.expert.clone()
     };
     let (mut policy, meta) = ExpertPolicy::load(&path)?;
-    let mut env = dpail_common::env::make(&policy.env, Some(policy.mode))?;
+    let mut env = dpail_env::make(&policy.env, Some(policy.mode))?;
     let r = train::evaluate(&mut policy, env.as_mut(), a.episodes)?;
     println!(
         "{}",

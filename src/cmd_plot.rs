@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use dpail_common::config::RunConfig;
-use dpail_common::env::maze::MazeLayout;
+use dpail_config::RunConfig;
+use dpail_env::maze::MazeLayout;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 

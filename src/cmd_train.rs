@@ -9,9 +9,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use dpail_common::config::RunConfig;
-use dpail_common::proto::{self, learner_client::LearnerClient};
-use dpail_common::transport::link::endpoint;
+use dpail_config::RunConfig;
+use dpail_proto::{self as proto, learner_client::LearnerClient};
+use dpail_transport::link::endpoint;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -182,20 +182,20 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     }
     if s.lockstep_actors > 0 {
         println!(
-            "actors (lockstep over slots 0..{}, each owing its share of every iteration):",
+            "actors (lockstep over slots 0..{}, each owing its quota of every iteration):",
             s.lockstep_actors - 1
         );
     } else {
         println!("actors (first come, first taken):");
     }
     for a in &s.actors {
-        let share = if a.quota > 0 {
+        let quota = if a.quota > 0 {
             format!("/{}", a.quota)
         } else {
             String::new()
         };
         println!(
-            "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({}{share} this iteration), {} subtrajectories, seen {:.1} s ago",
+            "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({}{quota} this iteration), {} subtrajectories, seen {:.1} s ago",
             a.actor_id,
             a.slot,
             a.transport,
@@ -281,12 +281,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     };
     // The launcher knows its actors, so it collects from them in lockstep (a run reproduces
     // from its seed) unless told otherwise with --set.
-    let lockstep_given = args.overrides.iter().any(|o| {
-        o.split_once('=')
-            .is_some_and(|(k, _)| k.trim() == "learner.lockstep_actors")
-    });
+    let lockstep_given = dpail_config::overrides_set(&args.overrides, "learner", "lockstep_actors");
     if !lockstep_given && config.learner.max_version_lag > 0 {
-        // Lagged data means actors keep sending across snapshots: no per-version share.
+        // Lagged data means actors keep sending across snapshots: no per-version quota.
         tracing::info!(
             "learner.max_version_lag = {}: collecting first come, not in lockstep",
             config.learner.max_version_lag
@@ -303,10 +300,11 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         );
     }
     // A run stopped during its warm start has no checkpoint yet; the learner starts it over.
-    if args.resume && !run_dir.join("checkpoints").is_dir() && config.learner.bc_warmup_steps == 0 {
+    if args.resume && !run_dir.join("checkpoints").is_dir() && config.learner.warm_start_steps == 0
+    {
         bail!("{}: no checkpoints to resume from", run_dir.display());
     }
-    dpail_common::io::atomic_write(&saved, config.to_toml().as_bytes())?;
+    dpail_io::atomic_write(&saved, config.to_toml().as_bytes())?;
     let exe = std::env::current_exe()?;
     let _ = std::fs::remove_file(run_dir.join("learner.json"));
     let _ = std::fs::remove_file(run_dir.join("summary.json"));
@@ -318,7 +316,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         "transport": config.actor.transport.name(),
         "resume": args.resume,
     });
-    dpail_common::io::atomic_write(
+    dpail_io::atomic_write(
         &run_dir.join("launch.json"),
         serde_json::to_string_pretty(&record)?.as_bytes(),
     )?;
@@ -406,7 +404,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         })
         .collect::<anyhow::Result<_>>()?;
 
-    let interrupted = dpail_common::process::stop_on_signal();
+    let interrupted = dpail_io::process::stop_on_signal();
 
     // Without a terminal (a log file, CI) progress goes out as periodic log lines instead.
     let quiet = args.quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());

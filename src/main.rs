@@ -55,8 +55,9 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    dpail_common::process::init_logging();
-    dpail_common::model::backend::init_cpu_threads();
+    dpail_io::process::init_logging();
+    dpail_env::route_mujoco_logs();
+    dpail_model::backend::init_cpu_threads();
     match Cli::parse().command {
         Command::Env(c) => cmd_env::run(c),
         Command::Experts(c) => cmd_experts::run(c),

@@ -1,7 +1,8 @@
 //! Every shipped config parses into the components' structs, with no unknown keys.
 
-use dpail_common::demos::MazeDemoConfig;
-use dpail_common::model::{DpailConfig, ModelConfig};
+use dpail_algo::DpailConfig;
+use dpail_data::demos::MazeDemoConfig;
+use dpail_model::ModelConfig;
 
 #[test]
 fn shipped_configs_parse() {
@@ -23,9 +24,9 @@ fn shipped_configs_parse() {
         let model: ModelConfig = section("model").try_into().unwrap();
         let _: DpailConfig = section("dpail").try_into().unwrap();
         // The whole file as the launcher reads it, every section and field known.
-        dpail_common::config::RunConfig::load(&path, &[]).unwrap();
+        dpail_config::RunConfig::load(&path, &[]).unwrap();
         model.validate().unwrap();
-        let spec = dpail_common::env::spec_of(&demos.env).unwrap();
+        let spec = dpail_env::spec_of(&demos.env).unwrap();
         assert_eq!(
             (model.obs_dim, model.act_dim),
             (spec.obs_dim, spec.act_dim),

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use dpail_common::proto::{self, learner_client::LearnerClient};
+use dpail_proto::{self as proto, learner_client::LearnerClient};
 use serde_json::Value;
 
 mod support;
@@ -369,7 +369,7 @@ fn warm_start_is_served_with_progress_stops_promptly_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let mut args = tiny("shm", 2, 1000);
-    args.extend(["--set".into(), "learner.bc_warmup_steps=2000".into()]);
+    args.extend(["--set".into(), "learner.warm_start_steps=2000".into()]);
     let mut t = train(&run_dir, &args);
     let addr = wait_for_learner(&run_dir, &mut t);
     let s = wait_until(&addr, "warm-start progress", |s| {
@@ -543,14 +543,10 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
 
         // Over shared memory a bad sample is dropped and counted.
         let cfg =
-            dpail_common::config::RunConfig::load(Path::new(CONFIG), &args_without_flags(&args))
-                .unwrap();
-        let end = dpail_common::transport::shm::ShmActorEnd::open(
-            &reg.shm_prefix,
-            &dpail_common::transport::shm::ShmLimits::for_run(&cfg),
-        )
-        .unwrap();
-        let mut bad: dpail_common::transport::Subtrajectory = sub(id, 0, 16).into();
+            dpail_config::RunConfig::load(Path::new(CONFIG), &args_without_flags(&args)).unwrap();
+        let end =
+            dpail_transport::shm::ShmActorEnd::open(&reg.shm_prefix, &cfg.shm_limits()).unwrap();
+        let mut bad: dpail_transport::Subtrajectory = sub(id, 0, 16).into();
         bad.actions[3] = f32::INFINITY;
         end.send(&bad).unwrap();
         // Keep the publisher alive until the learner has read it.

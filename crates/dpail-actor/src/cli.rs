@@ -1,0 +1,55 @@
+//! The actor's command line, shared by `dpail-actor` and `dpail actor`.
+
+use std::path::PathBuf;
+
+use dpail_config::RunConfig;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ActorFlags {
+    /// The run's TOML config (the same file the learner was given).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config field: `--set section.key=value` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// The learner's gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub learner: String,
+    /// This actor's slot: its seeds derive from the run's seed and the slot.
+    #[arg(long, default_value_t = 0)]
+    pub slot: u32,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+#[derive(clap::Parser, Debug)]
+#[command(
+    name = "dpail-actor",
+    about = "DPAIL actor (Algorithm 2): rolls out θ_old for the learner"
+)]
+pub struct ActorArgs {
+    #[command(flatten)]
+    pub flags: ActorFlags,
+}
+
+pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
+    let config = RunConfig::load(&flags.config, &flags.overrides)?;
+    // Leaves between steps, with its shared-memory ports closed properly.
+    let stop = dpail_io::process::stop_on_signal();
+    let opts = crate::ActorOptions {
+        shm_limits: config.shm_limits(),
+        config,
+        learner: flags.learner,
+        slot: flags.slot,
+        backend: flags.backend,
+    };
+    let summary = crate::run(&opts, stop)?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
+
+pub fn main(args: ActorArgs) -> anyhow::Result<()> {
+    dpail_io::process::init_logging();
+    dpail_env::route_mujoco_logs();
+    run_flags(args.flags)
+}

@@ -1,0 +1,577 @@
+//! The diffusion policy and the DPAIL objective on the CPU backend (flex).
+
+use burn::prelude::*;
+use dpail_algo::objective::Windows;
+use dpail_algo::{DpailConfig, GeneratedOldError, Trainer};
+use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, load_policy, save_policy};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+fn small(obs: usize, act: usize, horizon: usize) -> ModelConfig {
+    ModelConfig {
+        obs_dim: obs,
+        act_dim: act,
+        horizon,
+        dim: 16,
+        dim_mults: vec![1, 2],
+        ..ModelConfig::default()
+    }
+}
+
+fn policy(cfg: &ModelConfig, seed: u64) -> DiffusionPolicy {
+    let device = Device::flex();
+    device.seed(seed);
+    DiffusionPolicy::new(
+        cfg.clone(),
+        Normalizer::identity(cfg.transition_dim()),
+        &device,
+    )
+}
+
+fn random_windows(n: usize, len: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n * len)
+        .map(|_| (rng.sample::<f64, _>(StandardNormal) * 0.5).clamp(-1.0, 1.0) as f32)
+        .collect()
+}
+
+#[test]
+fn peer_configuration_has_the_peers_parameter_count() {
+    // The PyTorch peer's U-Net: dim 32, dim_mults (1,4,8), maze2d shape, ≈ 3.68 M parameters.
+    let cfg = ModelConfig::default();
+    let n = policy(&cfg, 0).num_params();
+    assert!((3_600_000..3_760_000).contains(&n), "{n} parameters");
+    assert!(
+        ModelConfig {
+            horizon: 6,
+            ..cfg.clone()
+        }
+        .validate()
+        .is_err()
+    );
+    assert!(ModelConfig { horizon: 4, ..cfg }.validate().is_ok());
+}
+
+#[test]
+fn surrogate_is_two_log_sigmoid_zero_when_theta_is_the_snapshot() {
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 1);
+    let d = cfg.transition_dim();
+    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
+    let dcfg = DpailConfig {
+        generated_old_error: GeneratedOldError::Raw,
+        ..DpailConfig::default()
+    };
+    let mut t = Trainer::new(&p, dcfg, &Device::flex());
+    let s = t.evaluate(
+        Windows {
+            data: &ex,
+            count: 16,
+        },
+        Windows {
+            data: &gen_,
+            count: 16,
+        },
+        9,
+    );
+    let want = 2.0 * (0.5f64).ln();
+    assert!((s.l_expert + s.l_generated - want).abs() < 1e-6, "{s:?}");
+    assert!((s.loss + want).abs() < 1e-6);
+    let step = t.dpail_step(
+        Windows {
+            data: &ex,
+            count: 16,
+        },
+        Windows {
+            data: &gen_,
+            count: 16,
+        },
+    );
+    assert!(
+        step.grad_norm.is_finite() && step.grad_norm > 0.0,
+        "{step:?}"
+    );
+}
+
+#[test]
+fn a_step_raises_the_surrogate_on_a_fixed_batch() {
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 4);
+    let d = cfg.transition_dim();
+    let (ex, gen_) = (random_windows(32, 8 * d, 5), random_windows(32, 8 * d, 6));
+    let mut t = Trainer::new(&p, DpailConfig::default(), &Device::flex());
+    let w = || {
+        (
+            Windows {
+                data: &ex,
+                count: 32,
+            },
+            Windows {
+                data: &gen_,
+                count: 32,
+            },
+        )
+    };
+    let before = {
+        let (a, b) = w();
+        t.evaluate(a, b, 11)
+    };
+    // The same noise for the step and the evaluation: the batch is fixed, noise included.
+    t.reseed(11);
+    let (a, b) = w();
+    t.dpail_step(a, b);
+    let (a, b) = w();
+    let after = t.evaluate(a, b, 11);
+    let obj = |s: &dpail_algo::StepStats| s.l_expert + s.l_generated;
+    assert!(
+        obj(&after) > obj(&before),
+        "surrogate {} → {}",
+        obj(&before),
+        obj(&after)
+    );
+    assert!(
+        after.gap_expert > before.gap_expert,
+        "θ should denoise expert windows better than θ_old"
+    );
+}
+
+#[test]
+fn sampling_overwrites_the_first_state_and_stays_finite() {
+    let cfg = ModelConfig {
+        steps: 50,
+        ..small(4, 2, 16)
+    };
+    let mut p = policy(&cfg, 7);
+    p.normalizer = Normalizer {
+        mins: vec![0.0, 0.0, -5.0, -5.0, -1.0, -1.0],
+        maxs: vec![7.0, 11.0, 5.0, 5.0, 1.0, 1.0],
+    };
+    let states: Vec<f32> = vec![
+        1.03, 1.2, 0.1, -0.2, 5.5, 9.0, -3.0, 4.0, 3.3, 3.3, 0.0, 0.0,
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let w = p.sample_windows(&states, 1.0, &mut rng);
+    assert_eq!(w.len(), 3 * 16 * 6);
+    assert!(w.iter().all(|v| v.is_finite()));
+    for b in 0..3 {
+        assert_eq!(
+            &w[b * 96..b * 96 + 4],
+            &states[b * 4..b * 4 + 4],
+            "window {b}"
+        );
+    }
+    let a = p.sample_actions(&states, 0.5, &mut ChaCha8Rng::seed_from_u64(1));
+    assert_eq!(a.len(), 3 * 16 * 2);
+    assert!(a.iter().all(|v| v.abs() <= 1.0 + 1e-6));
+    // Same seed, same samples.
+    assert_eq!(
+        w,
+        p.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(1))
+    );
+}
+
+#[test]
+fn save_then_load_gives_identical_outputs_and_refuses_other_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.safetensors");
+    let cfg = small(4, 2, 8);
+    let mut p = policy(&cfg, 8);
+    p.normalizer = Normalizer::fit(&random_windows(20, 6, 1), 6, 4, false);
+    save_policy(&path, &p, Default::default()).unwrap();
+    let device = Device::flex();
+    let (q, _) = load_policy(&path, Some(&cfg), &device).unwrap();
+    assert_eq!(q.normalizer, p.normalizer);
+    let states = vec![0.1, 0.2, 0.3, 0.4];
+    let a = p.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(3));
+    let b = q.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(3));
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+        "outputs differ after load"
+    );
+    let other = ModelConfig { dim: 32, ..cfg };
+    let err = load_policy(&path, Some(&other), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("another shape"), "{err}");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let n = bytes.len();
+    bytes[n - 100] ^= 1;
+    std::fs::write(&path, &bytes).unwrap();
+    assert!(
+        load_policy(&path, None, &device)
+            .unwrap_err()
+            .to_string()
+            .contains("corrupt")
+    );
+}
+
+/// Windows whose every step is (state 0, the same 2-D action point).
+fn point_windows(points: &[[f32; 2]], h: usize) -> Vec<f32> {
+    points
+        .iter()
+        .flat_map(|p| (0..h).flat_map(move |_| [0.0, p[0], p[1]]))
+        .collect()
+}
+
+fn modes_of(actions: &[f32], h: usize, modes: &[[f32; 2]]) -> Vec<usize> {
+    let mut counts = vec![0; modes.len()];
+    for w in actions.chunks_exact(h * 2) {
+        let (x, y) = (w[0], w[1]);
+        let k = (0..modes.len())
+            .min_by(|&a, &b| {
+                let da = (x - modes[a][0]).powi(2) + (y - modes[a][1]).powi(2);
+                let db = (x - modes[b][0]).powi(2) + (y - modes[b][1]).powi(2);
+                da.total_cmp(&db)
+            })
+            .unwrap();
+        counts[k] += 1;
+    }
+    counts
+}
+
+fn mode_samples(rng: &mut ChaCha8Rng, modes: &[[f32; 2]], n: usize, std: f64) -> Vec<[f32; 2]> {
+    (0..n)
+        .map(|_| {
+            let m = modes[rng.random_range(0..modes.len())];
+            let nx: f64 = rng.sample(StandardNormal);
+            let ny: f64 = rng.sample(StandardNormal);
+            [m[0] + (nx * std) as f32, m[1] + (ny * std) as f32]
+        })
+        .collect()
+}
+
+#[test]
+fn diffusion_bc_covers_four_separated_modes() {
+    let h = 4;
+    let cfg = ModelConfig {
+        steps: 50,
+        ..small(1, 2, h)
+    };
+    let p = policy(&cfg, 12);
+    let modes = [[0.6, 0.6], [-0.6, 0.6], [-0.6, -0.6], [0.6, -0.6]];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut t = Trainer::new(
+        &p,
+        DpailConfig {
+            lr: 2e-3,
+            ..DpailConfig::default()
+        },
+        &Device::flex(),
+    );
+    for _ in 0..2500 {
+        let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
+        t.bc_step(Windows {
+            data: &batch,
+            count: 64,
+        });
+    }
+    let mut trained = p.clone();
+    trained.net = t.theta_plain();
+    let actions = trained.sample_actions(&vec![0.0; 1000], 1.0, &mut ChaCha8Rng::seed_from_u64(5));
+    let first: Vec<[f32; 2]> = actions.chunks_exact(h * 2).map(|w| [w[0], w[1]]).collect();
+    let counts = near_mode_counts(&first, &modes, 0.25);
+    assert!(
+        counts.iter().all(|&c| c >= 150),
+        "samples within 0.25 of each mode, of 1000: {counts:?}"
+    );
+    // A Gaussian fitted to the same data (mean 0, per-axis std ≈ 0.6) puts its mass between
+    // the modes: under 15 % near each.
+    let data = mode_samples(&mut rng, &modes, 5000, 0.05);
+    let mean = |k: usize| data.iter().map(|p| p[k] as f64).sum::<f64>() / data.len() as f64;
+    let std = |k: usize, m: f64| {
+        (data.iter().map(|p| (p[k] as f64 - m).powi(2)).sum::<f64>() / data.len() as f64).sqrt()
+    };
+    let (mx, my) = (mean(0), mean(1));
+    let (sx, sy) = (std(0, mx), std(1, my));
+    let gauss: Vec<[f32; 2]> = (0..1000)
+        .map(|_| {
+            let (a, b): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
+            [(mx + sx * a) as f32, (my + sy * b) as f32]
+        })
+        .collect();
+    let g = near_mode_counts(&gauss, &modes, 0.25);
+    assert!(
+        g.iter().all(|&c| c < 150),
+        "the Gaussian baseline unexpectedly covers the modes: {g:?}"
+    );
+}
+
+fn near_mode_counts(points: &[[f32; 2]], modes: &[[f32; 2]], r: f32) -> Vec<usize> {
+    modes
+        .iter()
+        .map(|m| {
+            points
+                .iter()
+                .filter(|p| (p[0] - m[0]).powi(2) + (p[1] - m[1]).powi(2) < r * r)
+                .count()
+        })
+        .collect()
+}
+
+#[test]
+fn dpail_iterations_move_samples_toward_two_expert_modes() {
+    // A one-step task: the "environment" returns the sampled action, so generated windows are
+    // the policy's own samples.
+    let h = 4;
+    let cfg = ModelConfig {
+        steps: 20,
+        ..small(1, 2, h)
+    };
+    let p = policy(&cfg, 21);
+    let modes = [[0.5, 0.5], [-0.5, -0.5]];
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let dcfg = DpailConfig {
+        lr: 1e-3,
+        ..DpailConfig::default()
+    };
+    let mut t = Trainer::new(&p, dcfg, &Device::flex());
+    let mut current = p.clone();
+    let dist = |a: &[f32]| -> f64 {
+        a.chunks_exact(h * 2)
+            .map(|w| {
+                modes
+                    .iter()
+                    .map(|m| (((w[0] - m[0]).powi(2) + (w[1] - m[1]).powi(2)) as f64).sqrt())
+                    .fold(f64::MAX, f64::min)
+            })
+            .sum::<f64>()
+            / (a.len() / (h * 2)) as f64
+    };
+    let states = vec![0.0f32; 200];
+    let first = current.sample_actions(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(2));
+    let d0 = dist(&first);
+    for iteration in 0..14 {
+        let gen_actions = current.sample_actions(
+            &vec![0.0; 128],
+            1.0,
+            &mut ChaCha8Rng::seed_from_u64(100 + iteration),
+        );
+        let generated: Vec<[f32; 2]> = gen_actions
+            .chunks_exact(h * 2)
+            .map(|w| [w[0], w[1]])
+            .collect();
+        let generated = point_windows(&generated, h);
+        for _ in 0..100 {
+            let expert = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
+            let k = rng.random_range(0..64);
+            let g = &generated[k * h * 3..(k + 64) * h * 3];
+            t.dpail_step(
+                Windows {
+                    data: &expert,
+                    count: 64,
+                },
+                Windows { data: g, count: 64 },
+            );
+        }
+        t.update_snapshot();
+        current.net = t.snapshot.clone();
+    }
+    let last = current.sample_actions(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(2));
+    let d1 = dist(&last);
+    let counts = modes_of(&last, h, &modes);
+    assert!(
+        d1 < 0.5 * d0,
+        "mean distance to the nearest mode {d0:.3} → {d1:.3}"
+    );
+    assert!(
+        counts.iter().all(|&c| c >= 40),
+        "both modes kept: {counts:?}"
+    );
+}
+
+#[test]
+fn restored_trainer_continues_exactly_like_the_original() {
+    // What `--resume` relies on: θ, θ_old, Adam's moments and the noise stream all come back.
+    let cfg = small(3, 2, 8);
+    let d = cfg.transition_dim() * cfg.horizon;
+    let device = Device::flex();
+    let mut a = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device);
+    let (x, g) = (random_windows(8, d, 2), random_windows(8, d, 3));
+    fn batch(v: &[f32]) -> Windows<'_> {
+        Windows {
+            data: v,
+            count: v.len() / (5 * 8),
+        }
+    }
+    assert_eq!(d, 5 * 8);
+    for _ in 0..3 {
+        a.dpail_step(batch(&x), batch(&g));
+    }
+    a.update_snapshot();
+    a.dpail_step(batch(&x), batch(&g));
+    let saved = a.state();
+    // Another init, another seed: everything must come from the saved state.
+    let mut b = Trainer::new(
+        &policy(&cfg, 7),
+        DpailConfig {
+            seed: 99,
+            ..DpailConfig::default()
+        },
+        &device,
+    );
+    b.restore(&saved).unwrap();
+    // Adam's record lists parameters in hash order, so compare what it does, not its bytes.
+    let again = b.state();
+    assert!(again.theta == saved.theta && again.snapshot == saved.snapshot);
+    assert_eq!(
+        (again.rng_word_pos, again.steps_done),
+        (saved.rng_word_pos, saved.steps_done)
+    );
+    for _ in 0..2 {
+        let (sa, sb) = (
+            a.dpail_step(batch(&x), batch(&g)),
+            b.dpail_step(batch(&x), batch(&g)),
+        );
+        assert_eq!(sa, sb);
+    }
+    let (sa, sb) = (a.state(), b.state());
+    assert!(
+        sa.theta == sb.theta && sa.snapshot == sb.snapshot,
+        "weights diverged"
+    );
+    // A fresh optimiser instead of the saved one gives a different step (the test can fail).
+    let mut c = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device);
+    let mut no_adam = saved.clone();
+    no_adam.optimizer = Trainer::new(&policy(&cfg, 1), DpailConfig::default(), &device)
+        .state()
+        .optimizer;
+    c.restore(&no_adam).unwrap();
+    c.dpail_step(batch(&x), batch(&g));
+    c.dpail_step(batch(&x), batch(&g));
+    assert!(c.state().theta != a.state().theta);
+}
+
+/// Every float parameter of a net, flattened in visiting order.
+fn flat_params(net: &dpail_model::TemporalUnet) -> Vec<f32> {
+    struct Flat(Vec<f32>);
+    impl burn::module::ModuleVisitor for Flat {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0
+                .extend(param.val().into_data().try_to_vec::<f32>().expect("f32"));
+        }
+    }
+    let mut flat = Flat(Vec::new());
+    net.visit(&mut flat);
+    flat.0
+}
+
+#[test]
+fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
+    let cfg = small(3, 2, 8);
+    let mut t = Trainer::new(&policy(&cfg, 4), DpailConfig::default(), &Device::flex());
+    let batch = random_windows(16, 8 * 5, 9);
+    for _ in 0..3 {
+        t.bc_step(Windows {
+            data: &batch,
+            count: 16,
+        });
+    }
+    let (old, theta) = (flat_params(&t.snapshot), flat_params(&t.theta_plain()));
+    assert_ne!(
+        old, theta,
+        "three BC steps must move θ away from the snapshot"
+    );
+    t.average_into_snapshot(0.75);
+    let avg = flat_params(&t.snapshot);
+    for ((a, o), th) in avg.iter().zip(&old).zip(&theta) {
+        assert!((a - (0.75 * o + 0.25 * th)).abs() <= 1e-6 * (1.0 + o.abs() + th.abs()));
+    }
+    assert_eq!(
+        flat_params(&t.theta_plain()),
+        theta,
+        "θ itself is untouched"
+    );
+    t.theta_from_snapshot();
+    assert_eq!(flat_params(&t.theta_plain()), avg);
+    // Adam keeps working on the handed-back weights.
+    t.bc_step(Windows {
+        data: &batch,
+        count: 16,
+    });
+    assert_ne!(flat_params(&t.theta_plain()), avg);
+}
+
+#[test]
+fn an_update_split_over_threads_matches_one_graph() {
+    // Two shares of uneven size (7 = 3 + 4 rows): the split must weight them by the batch.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 21);
+    let w = 8 * 5;
+    let (expert, generated) = (random_windows(4, w, 1), random_windows(3, w, 2));
+    let run = |threads: usize| {
+        let mut t = Trainer::new(
+            &p,
+            DpailConfig {
+                threads,
+                ..DpailConfig::default()
+            },
+            &Device::flex(),
+        );
+        // A first step so θ ≠ θ_old and both terms have gradients.
+        let mut stats = Vec::new();
+        for _ in 0..2 {
+            stats.push(t.dpail_step(
+                Windows {
+                    data: &expert,
+                    count: 4,
+                },
+                Windows {
+                    data: &generated,
+                    count: 3,
+                },
+            ));
+            t.update_snapshot();
+        }
+        let (bc, _) = t.bc_step(Windows {
+            data: &generated,
+            count: 3,
+        });
+        (stats, bc, flat_params(&t.theta_plain()))
+    };
+    let (s1, bc1, p1) = run(1);
+    let (s2, bc2, p2) = run(2);
+    for (a, b) in s1.iter().zip(&s2) {
+        for (x, y) in [
+            (a.loss, b.loss),
+            (a.l_expert, b.l_expert),
+            (a.l_generated, b.l_generated),
+            (a.gap_expert, b.gap_expert),
+            (a.grad_norm, b.grad_norm),
+        ] {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + x.abs()), "{a:?} vs {b:?}");
+        }
+    }
+    assert!(
+        (bc1 - bc2).abs() <= 1e-5 * (1.0 + bc1.abs()),
+        "{bc1} vs {bc2}"
+    );
+    let max_diff = dpail_model::max_abs_diff(&p1, &p2);
+    assert!(
+        max_diff < 1e-4,
+        "θ after the same steps differs by {max_diff}"
+    );
+    assert_ne!(p1, flat_params(&p.net), "the steps moved θ");
+}
+
+#[test]
+fn sampling_split_over_threads_matches_one_batch() {
+    let cfg = small(3, 2, 8);
+    let mut p = policy(&cfg, 8);
+    let states: Vec<f32> = random_windows(5, 3, 4);
+    let one = {
+        p.sample_threads = 1;
+        p.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(6))
+    };
+    p.sample_threads = 2;
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let two = p.sample_windows(&states, 1.0, &mut rng);
+    assert_eq!(one.len(), two.len());
+    let diff = dpail_model::max_abs_diff(&one, &two);
+    assert!(diff < 1e-4, "windows differ by {diff}");
+    // Both consumed the same noise: the streams continue alike.
+    let mut again = ChaCha8Rng::seed_from_u64(6);
+    p.sample_threads = 1;
+    p.sample_windows(&states, 1.0, &mut again);
+    assert_eq!(rng.random::<u64>(), again.random::<u64>());
+}

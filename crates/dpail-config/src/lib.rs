@@ -1,0 +1,389 @@
+//! A run's configuration: one serde struct per component, read from a TOML file (one per paper
+//! task in `configs/`) with `section.key=value` overrides from the command line.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use dpail_algo::DpailConfig;
+use dpail_data::demos::MazeDemoConfig;
+use dpail_model::ModelConfig;
+pub use dpail_transport::TransportKind;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("override '{0}': expected section.key=value")]
+    BadOverride(String),
+    #[error("override '{key}': {message}")]
+    Override { key: String, message: String },
+    #[error("config: {0}")]
+    Invalid(String),
+}
+
+/// How an actor reaches the learner for subtrajectories and snapshots (registration and status
+/// always use gRPC).
+/// Algorithm 1's loop: iterations, rollout budget, update steps, checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Expert dataset; empty: generate one from `[demos]` into the run folder.
+    pub dataset: String,
+    /// K, iterations (paper Table 2: 200).
+    pub iterations: u64,
+    /// m, transitions collected with each snapshot (paper Table 2: 5000 mazes, 10000 MuJoCo).
+    pub transitions_per_iteration: u64,
+    /// DPAIL update steps per iteration (authors' code: 1000).
+    pub updates_per_iteration: u64,
+    /// Expert windows per update step, and as many generated windows (authors' code: 1000).
+    pub batch_size: usize,
+    /// Diffusion-BC steps on the expert data before the first snapshot (0: start from random
+    /// weights as the paper does).
+    #[serde(alias = "bc_warmup_steps")] // its name in runs made before 2026-12-16
+    pub warm_start_steps: u64,
+    /// Learning rate of Diffusion-BC, the warm start and `dpail bc` alike (0: `dpail.lr`);
+    /// BC tolerates a larger one than the DPAIL surrogate.
+    pub bc_lr: f64,
+    /// Diffusion-BC keeps an exponential moving average of θ with this decay, updated every
+    /// 10 steps and a plain copy for the first 2000 (Diffuser's EMA: 0.995); `dpail bc`
+    /// saves the average as its policy and the warm start hands it to DPAIL. 0: no average,
+    /// the last θ is the policy.
+    pub bc_ema: f64,
+    /// Start θ = θ_old from this policy file (e.g. a `dpail bc` run's policy.safetensors,
+    /// with the same [model]) instead of random weights; its normaliser is kept. Empty: the
+    /// paper's random initialisation (then `warm_start_steps` may warm-start it).
+    pub init_policy: String,
+    /// Write a checkpoint every this many iterations (and at the end).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept on disk (oldest removed first).
+    pub keep_checkpoints: usize,
+    /// Accept subtrajectories this many versions behind the current snapshot (0: only the
+    /// current one, as Algorithm 1 has it); lagged ones are counted.
+    pub max_version_lag: u64,
+    /// Collect each iteration in lockstep from this many actor slots (0..N-1): every slot
+    /// owes an equal share of `transitions_per_iteration` and stops once it has sent it, and
+    /// the learner orders the iteration's data by slot. The data then no longer depends on
+    /// which actor happens to be faster, so a run reproduces from its seed. 0: first come,
+    /// first taken, from any number of actors (a deployment whose actors come and go).
+    /// `dpail train --actors N` sets it to N unless it is given with `--set` (or
+    /// `max_version_lag` is above 0, which needs first come).
+    pub lockstep_actors: u32,
+    /// The longest subtrajectory one message may carry, in transitions.
+    pub max_subtrajectory_len: usize,
+    /// Snapshot chunk size over gRPC, bytes.
+    pub snapshot_chunk_bytes: usize,
+    /// Serve the shared-memory transport for actors on this host.
+    pub shm: bool,
+    /// Seed of the run: initial weights, batch sampling, diffusion noise, actors' seeds.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            dataset: String::new(),
+            iterations: 200,
+            transitions_per_iteration: 5000,
+            updates_per_iteration: 1000,
+            batch_size: 128,
+            warm_start_steps: 0,
+            bc_lr: 0.0,
+            bc_ema: 0.0,
+            init_policy: String::new(),
+            checkpoint_every: 5,
+            keep_checkpoints: 3,
+            max_version_lag: 0,
+            lockstep_actors: 0,
+            max_subtrajectory_len: 4096,
+            snapshot_chunk_bytes: 1 << 20,
+            shm: true,
+            seed: 0,
+        }
+    }
+}
+
+/// Algorithm 2's rollouts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    pub transport: TransportKind,
+    /// Environments stepped together by one actor (one batch of windows per plan).
+    pub num_envs: usize,
+    /// Actions executed from each sampled window before re-planning (paper: all H; authors'
+    /// code: 4 of 8).
+    pub execute: usize,
+    /// Scale of the sampling noise (authors' code: 0.5).
+    pub temperature: f64,
+    /// Transitions per environment in one subtrajectory message.
+    pub subtrajectory_len: usize,
+    /// Reconnect backoff, first and longest wait (seconds).
+    pub backoff_initial_s: f64,
+    pub backoff_max_s: f64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            transport: TransportKind::Shm,
+            num_envs: 8,
+            execute: 16,
+            temperature: 1.0,
+            subtrajectory_len: 64,
+            backoff_initial_s: 0.2,
+            backoff_max_s: 5.0,
+        }
+    }
+}
+
+/// Evaluation during training: a separate `dpail eval` process on the newest checkpoint's
+/// policy, never blocking the learner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate after at least this many iterations since the last evaluation (0: never
+    /// during training); it runs when a checkpoint's policy file appears.
+    pub every: u64,
+    pub episodes: usize,
+    pub seeds: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            episodes: 20,
+            seeds: 1,
+        }
+    }
+}
+
+/// The whole run: what `configs/*.toml` hold.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub demos: MazeDemoConfig,
+    pub model: ModelConfig,
+    pub dpail: DpailConfig,
+    pub learner: LearnerConfig,
+    pub actor: ActorConfig,
+    pub eval: EvalConfig,
+}
+
+impl RunConfig {
+    /// The shared-memory sizes for this run's subtrajectories (the learner and its actors
+    /// compute the same).
+    pub fn shm_limits(&self) -> dpail_transport::shm::ShmLimits {
+        dpail_transport::shm::ShmLimits::new(
+            self.model.obs_dim + self.model.act_dim,
+            self.actor.subtrajectory_len,
+        )
+    }
+
+    /// The environment the run trains on.
+    pub fn env(&self) -> &str {
+        &self.demos.env
+    }
+
+    /// Reads a TOML file and applies `section.key=value` overrides (values parsed as TOML,
+    /// otherwise taken as strings).
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text, overrides, &path.display().to_string())
+    }
+
+    pub fn from_toml(text: &str, overrides: &[String], origin: &str) -> Result<Self, ConfigError> {
+        let mut table: toml::Table =
+            text.parse()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    path: origin.into(),
+                    message: e.to_string(),
+                })?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let cfg: Self = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse {
+                path: origin.into(),
+                message: e.to_string(),
+            })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        self.model
+            .validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        let spec =
+            dpail_env::spec_of(self.env()).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if (self.model.obs_dim, self.model.act_dim) != (spec.obs_dim, spec.act_dim) {
+            return bad(format!(
+                "[model] obs_dim/act_dim {}/{} do not match {} ({}/{})",
+                self.model.obs_dim, self.model.act_dim, spec.name, spec.obs_dim, spec.act_dim
+            ));
+        }
+        let l = &self.learner;
+        if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
+            return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());
+        }
+        if !(0.0..1.0).contains(&l.bc_ema) {
+            return bad(format!(
+                "[learner] bc_ema {} must be within [0, 1) (0: no average)",
+                l.bc_ema
+            ));
+        }
+        if l.lockstep_actors > 0 && l.max_version_lag > 0 {
+            return bad(format!(
+                "[learner] lockstep_actors {} and max_version_lag {}: actors in lockstep only send for the current snapshot (set one of them to 0)",
+                l.lockstep_actors, l.max_version_lag
+            ));
+        }
+        if u64::from(l.lockstep_actors) > l.transitions_per_iteration {
+            return bad(format!(
+                "[learner] lockstep_actors {} exceeds transitions_per_iteration {}",
+                l.lockstep_actors, l.transitions_per_iteration
+            ));
+        }
+        if self.dpail.threads == 0 {
+            return bad("[dpail] threads must be at least 1".into());
+        }
+        if l.max_subtrajectory_len < self.model.horizon {
+            return bad(format!(
+                "[learner] max_subtrajectory_len {} is shorter than the horizon {}",
+                l.max_subtrajectory_len, self.model.horizon
+            ));
+        }
+        let a = &self.actor;
+        if a.num_envs == 0 || a.execute == 0 || a.execute > self.model.horizon {
+            return bad(format!(
+                "[actor] num_envs must be positive and execute within 1..={} (the horizon)",
+                self.model.horizon
+            ));
+        }
+        if a.subtrajectory_len < self.model.horizon || a.subtrajectory_len > l.max_subtrajectory_len
+        {
+            return bad(format!(
+                "[actor] subtrajectory_len {} must be within the horizon {} and [learner] max_subtrajectory_len {}",
+                a.subtrajectory_len, self.model.horizon, l.max_subtrajectory_len
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+/// Applies one `section.key=value` override to a parsed TOML table (the value parsed as TOML,
+/// otherwise taken as a string): the `--set` of every command.
+/// The dotted key an override sets (`learner.iterations` of `learner.iterations = 10`), as
+/// [`apply_override`] reads it.
+pub fn override_key(o: &str) -> Result<Vec<&str>, ConfigError> {
+    let (key, _) = o
+        .split_once('=')
+        .ok_or_else(|| ConfigError::BadOverride(o.into()))?;
+    let parts: Vec<&str> = key.trim().split('.').map(str::trim).collect();
+    if parts.len() < 2 || parts.iter().any(|p| p.is_empty()) {
+        return Err(ConfigError::BadOverride(o.into()));
+    }
+    Ok(parts)
+}
+
+/// Whether `overrides` set `section.field` (so a launcher's own choice for it gives way).
+pub fn overrides_set(overrides: &[String], section: &str, field: &str) -> bool {
+    overrides
+        .iter()
+        .any(|o| override_key(o).is_ok_and(|k| k == [section, field]))
+}
+
+pub fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
+    let parts = override_key(o)?;
+    let key = parts.join(".");
+    let value = o.split_once('=').map_or("", |(_, v)| v);
+    let value = value.trim();
+    // A bare word that is not TOML (e.g. grpc) is meant as a string.
+    let parsed = format!("v = {value}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.into()));
+    let mut node = table;
+    for p in &parts[..parts.len() - 1] {
+        node = node
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .ok_or_else(|| ConfigError::Override {
+                key: key.clone(),
+                message: format!("'{p}' is not a section"),
+            })?;
+    }
+    node.insert(parts[parts.len() - 1].to_string(), parsed);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_warm_start_reads_its_old_name_from_earlier_runs() {
+        let old = RunConfig::from_toml("[learner]\nbc_warmup_steps = 5\n", &[], "t").unwrap();
+        assert_eq!(old.learner.warm_start_steps, 5);
+        assert!(old.to_toml().contains("warm_start_steps = 5"));
+    }
+
+    #[test]
+    fn overrides_set_reads_keys_as_overrides_apply_them() {
+        let o = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let set = |v: &[&str]| overrides_set(&o(v), "learner", "lockstep_actors");
+        assert!(set(&["learner.lockstep_actors=3"]));
+        assert!(set(&["dpail.lr=1e-3", " learner.lockstep_actors = 0"]));
+        assert!(!set(&["learner.lockstep=1", "dpail.lockstep_actors=1"]));
+        assert!(
+            !set(&["learner.lockstep_actors"]),
+            "no '=': not an override"
+        );
+    }
+
+    #[test]
+    fn overrides_reach_every_section_and_bad_ones_fail() {
+        let cfg = RunConfig::from_toml(
+            "[learner]\niterations = 3\n",
+            &[
+                "learner.iterations=7".into(),
+                "actor.transport=grpc".into(),
+                "dpail.generated_old_error={ kind = \"zero\" }".into(),
+                "model.dim_mults=[1,2]".into(),
+            ],
+            "t",
+        )
+        .unwrap();
+        assert_eq!(cfg.learner.iterations, 7);
+        assert_eq!(cfg.actor.transport, TransportKind::Grpc);
+        assert_eq!(
+            cfg.dpail.generated_old_error,
+            dpail_algo::GeneratedOldError::Zero
+        );
+        assert_eq!(cfg.model.dim_mults, vec![1, 2]);
+        assert!(RunConfig::from_toml("", &["learner.nope=1".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["iterations=1".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["actor.execute=99".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["learner.bc_ema=1.0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
+        let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
+        assert_eq!(round, cfg);
+    }
+}

@@ -1,0 +1,168 @@
+//! Learner checkpoints: θ, θ_old, Adam, both noise streams, the iteration and snapshot version
+//! and the run's config, in one checksummed file written atomically. `--resume` continues from
+//! the newest one.
+
+use std::path::{Path, PathBuf};
+
+use dpail_algo::TrainerState;
+use dpail_io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
+
+pub const CHECKPOINT_FORMAT: &str = "dpail-checkpoint";
+pub const CHECKPOINT_VERSION: u64 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error(transparent)]
+    File(#[from] TensorFileError),
+    #[error("{path}: {reason}")]
+    Invalid { path: String, reason: String },
+    #[error("{0}: no checkpoint to resume from")]
+    None(String),
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+pub use dpail_io::RngState;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    /// Iterations completed.
+    pub iteration: u64,
+    /// The newest published snapshot version.
+    pub version: u64,
+    pub trainer: TrainerState,
+    /// The learner's batch-sampling stream.
+    pub batch_rng: RngState,
+    pub transitions_total: u64,
+    pub run_id: String,
+    /// The run's config as TOML.
+    pub config: String,
+    /// Seconds of training wall-clock before this checkpoint.
+    pub elapsed_s: f64,
+}
+
+pub fn path_for(dir: &Path, iteration: u64) -> PathBuf {
+    dir.join(format!("iter-{iteration:06}.ckpt"))
+}
+
+impl Checkpoint {
+    pub fn write(&self, path: &Path) -> Result<(), CheckpointError> {
+        let mut meta = Metadata::new();
+        meta.insert("format".into(), CHECKPOINT_FORMAT.into());
+        meta.insert("format_version".into(), CHECKPOINT_VERSION.into());
+        meta.insert("iteration".into(), self.iteration.into());
+        meta.insert("version".into(), self.version.into());
+        meta.insert("steps_done".into(), self.trainer.steps_done.into());
+        meta.insert(
+            "trainer_rng".into(),
+            RngState {
+                seed: self.trainer.rng_seed,
+                stream: self.trainer.rng_stream,
+                word_pos: self.trainer.rng_word_pos,
+            }
+            .to_json(),
+        );
+        meta.insert("batch_rng".into(), self.batch_rng.to_json());
+        meta.insert("transitions_total".into(), self.transitions_total.into());
+        meta.insert("run_id".into(), self.run_id.clone().into());
+        meta.insert("config".into(), self.config.clone().into());
+        meta.insert("elapsed_s".into(), self.elapsed_s.into());
+        let t = &self.trainer;
+        write_tensor_file(
+            path,
+            meta,
+            &[
+                ("theta", vec![t.theta.len()], TensorData::U8(&t.theta)),
+                (
+                    "snapshot",
+                    vec![t.snapshot.len()],
+                    TensorData::U8(&t.snapshot),
+                ),
+                (
+                    "optimizer",
+                    vec![t.optimizer.len()],
+                    TensorData::U8(&t.optimizer),
+                ),
+            ],
+        )?;
+        Ok(())
+    }
+
+    pub fn read(path: &Path) -> Result<Self, CheckpointError> {
+        let f = TensorFile::read(path)?;
+        let bad = |reason: &str| CheckpointError::Invalid {
+            path: f.path.clone(),
+            reason: reason.into(),
+        };
+        if f.meta_str("format")? != CHECKPOINT_FORMAT {
+            return Err(bad("not a dpail learner checkpoint"));
+        }
+        if f.meta_u64("format_version")? != CHECKPOINT_VERSION {
+            return Err(bad("checkpoint format version this build does not read"));
+        }
+        let trainer_rng =
+            RngState::from_json(f.meta("trainer_rng")?).ok_or_else(|| bad("trainer_rng"))?;
+        let batch_rng =
+            RngState::from_json(f.meta("batch_rng")?).ok_or_else(|| bad("batch_rng"))?;
+        Ok(Self {
+            iteration: f.meta_u64("iteration")?,
+            version: f.meta_u64("version")?,
+            trainer: TrainerState {
+                theta: f.u8("theta")?.1,
+                snapshot: f.u8("snapshot")?.1,
+                optimizer: f.u8("optimizer")?.1,
+                rng_seed: trainer_rng.seed,
+                rng_stream: trainer_rng.stream,
+                rng_word_pos: trainer_rng.word_pos,
+                steps_done: f.meta_u64("steps_done")?,
+            },
+            batch_rng,
+            transitions_total: f.meta_u64("transitions_total")?,
+            run_id: f.meta_str("run_id")?.to_string(),
+            config: f.meta_str("config")?.to_string(),
+            elapsed_s: f
+                .meta("elapsed_s")?
+                .as_f64()
+                .ok_or_else(|| bad("elapsed_s"))?,
+        })
+    }
+
+    /// The newest checkpoint in `dir` (by iteration in the name). A damaged newest file is an
+    /// error, not silently skipped: the user decides whether to fall back.
+    pub fn newest(dir: &Path) -> Result<Option<(PathBuf, Self)>, CheckpointError> {
+        let mut found: Vec<PathBuf> = match std::fs::read_dir(dir) {
+            Ok(rd) => rd
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("iter-") && n.ends_with(".ckpt"))
+                })
+                .collect(),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e.into()),
+        };
+        found.sort();
+        match found.pop() {
+            Some(p) => {
+                let c = Self::read(&p)?;
+                Ok(Some((p, c)))
+            }
+            None => Ok(None),
+        }
+    }
+}
+
+/// Removes all but the newest `keep` checkpoints.
+pub fn prune(dir: &Path, keep: usize) -> std::io::Result<()> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "ckpt"))
+        .collect();
+    found.sort();
+    let n = found.len().saturating_sub(keep.max(1));
+    for p in &found[..n] {
+        std::fs::remove_file(p)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,105 @@
+//! The learner's command line, shared by `dpail-learner` and `dpail learner`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use dpail_config::RunConfig;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct LearnerFlags {
+    /// The run's TOML config.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config field: `--set section.key=value` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Where the run is written (config, checkpoints, metrics).
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Address to serve gRPC on.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// Allow listening on an address other than loopback.
+    #[arg(long)]
+    pub allow_remote: bool,
+    /// Continue from the newest checkpoint in RUN_DIR/checkpoints.
+    #[arg(long)]
+    pub resume: bool,
+    /// burn backend: flex (CPU), or wgpu when built with that feature.
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+    /// Seconds to keep serving after the run ends (final status, actors flushing).
+    #[arg(long, default_value_t = 1.0)]
+    pub linger_s: f64,
+}
+
+#[derive(clap::Parser, Debug)]
+#[command(
+    name = "dpail-learner",
+    about = "DPAIL learner (Algorithm 1) with its gRPC service"
+)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub flags: LearnerFlags,
+}
+
+/// Refuses a non-loopback address unless explicitly allowed.
+pub fn check_listen(addr: &SocketAddr, allow_remote: bool) -> anyhow::Result<()> {
+    if !addr.ip().is_loopback() && !allow_remote {
+        anyhow::bail!(
+            "refusing to listen on {addr}: not a loopback address; pass --allow-remote to serve other hosts"
+        );
+    }
+    Ok(())
+}
+
+/// Resolves after Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term => {}
+    }
+}
+
+pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
+    dpail_model::backend::init_cpu_threads();
+    check_listen(&flags.listen, flags.allow_remote)?;
+    let config = RunConfig::load(&flags.config, &flags.overrides)?;
+    let opts = crate::LearnerOptions {
+        config,
+        run_dir: flags.run_dir.clone(),
+        resume: flags.resume,
+        backend: flags.backend.clone(),
+        linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let summary = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(flags.listen)
+            .await
+            .with_context(|| format!("binding {}", flags.listen))?;
+        tracing::info!(addr = %listener.local_addr()?, run_dir = %flags.run_dir.display(), "learner listening");
+        crate::run(listener, opts, shutdown_signal())
+            .await
+            .map_err(anyhow::Error::from)
+    })?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
+
+pub fn main(args: LearnerArgs) -> anyhow::Result<()> {
+    dpail_io::process::init_logging();
+    dpail_env::route_mujoco_logs();
+    run_flags(args.flags)
+}

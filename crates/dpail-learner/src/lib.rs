@@ -1,0 +1,528 @@
+//! The DPAIL learner: Algorithm 1 ([`train`]) behind a gRPC service ([`service`]) with
+//! health and reflection, plus the shared-memory ingest for actors on this host.
+//!
+//! [`run`] takes a bound listener and a shutdown future, so tests bind `127.0.0.1:0` and stop
+//! it when they like; the `dpail-learner` binary (and `dpail learner`) is a thin front-end.
+
+pub mod bc;
+pub mod checkpoint;
+pub mod cli;
+pub mod hub;
+pub mod service;
+pub mod train;
+pub mod windows;
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use dpail_algo::Trainer;
+use dpail_config::RunConfig;
+use dpail_data::Dataset;
+use dpail_data::demos::generate_maze_demos;
+use dpail_model::{DiffusionPolicy, Normalizer};
+use dpail_proto::{self as proto, learner_server::LearnerServer};
+use dpail_transport::shm::{ShmLearnerEnd, ShmLimits, prefix_for_run};
+use dpail_transport::{LearnerState, Phase, Reject, Subtrajectory};
+use rand::SeedableRng;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+
+pub use checkpoint::Checkpoint;
+pub use hub::{Hub, RunFacts};
+pub use train::Summary;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Config(#[from] dpail_config::ConfigError),
+    #[error(transparent)]
+    Dataset(#[from] dpail_data::DatasetError),
+    #[error(transparent)]
+    Env(#[from] dpail_env::EnvError),
+    #[error("generating demonstrations: {0}")]
+    Demos(#[from] dpail_data::demos::maze::DemoError),
+    #[error("no expert episode is as long as the horizon {horizon}")]
+    EpisodesTooShort { horizon: usize },
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    #[error(transparent)]
+    Policy(#[from] dpail_model::CheckpointError),
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("resume: {0}")]
+    Resume(String),
+    #[error(transparent)]
+    Backend(#[from] dpail_model::backend::BackendError),
+    #[error(transparent)]
+    Shm(#[from] dpail_transport::shm::ShmError),
+    #[error("gRPC server: {0}")]
+    Server(#[from] tonic::transport::Error),
+    #[error("the training thread panicked")]
+    Panicked,
+}
+
+/// What the learner is told to do.
+#[derive(Clone, Debug)]
+pub struct LearnerOptions {
+    pub config: RunConfig,
+    pub run_dir: PathBuf,
+    /// Continue from the newest checkpoint in `run_dir/checkpoints`.
+    pub resume: bool,
+    /// burn backend name (`flex`, or `wgpu` with that feature).
+    pub backend: String,
+    /// Keep serving (status, late subtrajectories counted as surplus) this long after the
+    /// run ends, so actors can flush and tools can read the final state.
+    pub linger: Duration,
+}
+
+/// The expert data: the configured file, or demonstrations generated into the run folder
+/// (kept there, so a resumed run reads the same ones).
+fn expert_dataset(cfg: &RunConfig, run_dir: &Path) -> Result<Dataset, LearnerError> {
+    let spec = dpail_env::spec_of(cfg.env())?;
+    if !cfg.learner.dataset.is_empty() {
+        return Ok(Dataset::read_for_env(
+            Path::new(&cfg.learner.dataset),
+            &spec,
+        )?);
+    }
+    let path = run_dir.join("expert.safetensors");
+    if path.is_file() {
+        return Ok(Dataset::read_for_env(&path, &spec)?);
+    }
+    tracing::info!(
+        env = cfg.env(),
+        episodes = cfg.demos.episodes,
+        "generating demonstrations"
+    );
+    let ds = generate_maze_demos(&cfg.demos, |_, _| {})?;
+    ds.write(&path)?;
+    Ok(ds)
+}
+
+pub(crate) fn new_run_id(seed: u64) -> String {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    format!(
+        "{:x}{:05x}s{seed}",
+        t.as_secs(),
+        std::process::id() & 0xfffff
+    )
+}
+
+/// Keeps metrics lines only up to `iteration` (a crash may have left lines of iterations the
+/// checkpoint does not hold).
+fn truncate_metrics(run_dir: &Path, iteration: u64) -> Result<(), LearnerError> {
+    truncate_metrics_by(run_dir, "iteration", iteration)
+}
+
+/// Keeps the lines of RUN/metrics.jsonl whose `key` is at most `upto`.
+pub(crate) fn truncate_metrics_by(
+    run_dir: &Path,
+    key: &str,
+    upto: u64,
+) -> Result<(), LearnerError> {
+    let path = run_dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get(key).and_then(|i| i.as_u64()))
+                .is_some_and(|i| i <= upto)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    dpail_io::atomic_write(&path, kept.as_bytes())?;
+    Ok(())
+}
+
+/// What a fresh run starts from: θ = θ_old at initialisation, the expert windows and the
+/// batch stream. Shared by DPAIL ([`prepare`]) and the Diffusion-BC baseline ([`bc`]).
+pub struct Setup {
+    pub policy: DiffusionPolicy,
+    pub normalizer: Normalizer,
+    pub trainer: Trainer,
+    pub expert: windows::WindowBank,
+    pub batch_rng: rand_chacha::ChaCha8Rng,
+}
+
+/// Validates the config, makes the run folder, reads (or generates) the expert data and
+/// initialises the model from the seeds.
+pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, LearnerError> {
+    cfg.validate()?;
+    std::fs::create_dir_all(run_dir)?;
+    let device = dpail_model::backend::device(backend)?;
+    let dataset = expert_dataset(cfg, run_dir)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    device.seed(cfg.learner.seed);
+    let policy = if cfg.learner.init_policy.is_empty() {
+        let rows = dataset.transition_rows();
+        let normalizer = Normalizer::fit(&rows, o + a, o, false);
+        DiffusionPolicy::new(cfg.model.clone(), normalizer, &device)
+    } else {
+        let path = Path::new(&cfg.learner.init_policy);
+        let (policy, _) = dpail_model::load_policy(path, Some(&cfg.model), &device)?;
+        tracing::info!(path = %path.display(), "θ and θ_old start from this policy");
+        policy
+    };
+    let normalizer = policy.normalizer.clone();
+    let mut dcfg = cfg.dpail.clone();
+    dcfg.seed = cfg
+        .learner
+        .seed
+        .wrapping_mul(0x9E37_79B9)
+        .wrapping_add(dcfg.seed);
+    let trainer = Trainer::new(&policy, dcfg, &device);
+    let mut expert = windows::WindowBank::new(cfg.model.horizon, o, a);
+    for e in &dataset.episodes {
+        expert.add_piece(&e.observations, &e.actions, &normalizer);
+    }
+    if expert.num_windows() == 0 {
+        return Err(LearnerError::EpisodesTooShort {
+            horizon: cfg.model.horizon,
+        });
+    }
+    let batch_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    Ok(Setup {
+        policy,
+        normalizer,
+        trainer,
+        expert,
+        batch_rng,
+    })
+}
+
+/// Puts a checkpoint's θ, θ_old, Adam and both random streams back, after checking it was
+/// written with the [model] given now (DPAIL and Diffusion-BC resume alike).
+pub(crate) fn restore(
+    path: &Path,
+    ck: &Checkpoint,
+    cfg: &RunConfig,
+    trainer: &mut Trainer,
+    batch_rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(), LearnerError> {
+    let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+    if saved.model != cfg.model {
+        return Err(LearnerError::Resume(format!(
+            "{} was written with another [model] than the config given now",
+            path.display()
+        )));
+    }
+    trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
+    *batch_rng = ck.batch_rng.rng();
+    Ok(())
+}
+
+/// Builds the training state: a fresh run, or the newest checkpoint's.
+pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
+    let cfg = &opts.config;
+    let Setup {
+        policy,
+        normalizer,
+        mut trainer,
+        expert,
+        mut batch_rng,
+    } = setup(cfg, &opts.run_dir, &opts.backend)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    let (mut iteration, mut version, mut elapsed, mut run_id) =
+        (0, 0, 0.0, new_run_id(cfg.learner.seed));
+    let mut transitions_total = 0;
+    let dir = opts.run_dir.join("checkpoints");
+    let newest = if opts.resume {
+        Checkpoint::newest(&dir)?
+    } else {
+        None
+    };
+    let warm_start_steps = match newest {
+        Some((path, ck)) => {
+            restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
+            (iteration, version, elapsed, run_id) =
+                (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
+            transitions_total = ck.transitions_total;
+            truncate_metrics(&opts.run_dir, iteration)?;
+            tracing::info!(path = %path.display(), iteration, version, "resuming");
+            0
+        }
+        None if opts.resume && cfg.learner.warm_start_steps == 0 => {
+            return Err(checkpoint::CheckpointError::None(dir.display().to_string()).into());
+        }
+        None => {
+            // Stopped during the warm start, before iteration 0 was saved: nothing to
+            // resume, so the warm start runs again (deterministic: the same steps and result).
+            if opts.resume {
+                tracing::info!("no checkpoint yet: the warm start starts over");
+            }
+            cfg.learner.warm_start_steps
+        }
+    };
+    let facts = RunFacts {
+        shm_prefix: if cfg.learner.shm {
+            prefix_for_run(&run_id)
+        } else {
+            String::new()
+        },
+        run_id,
+        env: cfg.env().to_string(),
+        obs_dim: o,
+        act_dim: a,
+        seed: cfg.learner.seed,
+        model_json: serde_json::to_string(&cfg.model).expect("serialises"),
+        normalizer_json: serde_json::to_string(&normalizer).expect("serialises"),
+        max_subtrajectory_len: cfg.learner.max_subtrajectory_len,
+        transitions_per_iteration: cfg.learner.transitions_per_iteration,
+        updates_per_iteration: cfg.learner.updates_per_iteration,
+        max_version_lag: cfg.learner.max_version_lag,
+        lockstep_actors: cfg.learner.lockstep_actors,
+    };
+    let state = LearnerState {
+        phase: if warm_start_steps > 0 {
+            Phase::WarmStart
+        } else {
+            Phase::Updating
+        },
+        version,
+        iteration,
+        iterations: cfg.learner.iterations,
+    };
+    let hub = Hub::new(facts.clone(), state, transitions_total);
+    Ok((
+        train::Training {
+            hub,
+            trainer,
+            policy,
+            expert,
+            config: cfg.clone(),
+            run_dir: opts.run_dir.clone(),
+            iteration,
+            version,
+            batch_rng,
+            elapsed_before_s: elapsed,
+            warm_start_steps,
+        },
+        facts,
+    ))
+}
+
+/// Moves subtrajectories from shared memory into the hub and snapshots the other way, until
+/// the hub stops. iceoryx2 ports are polled: a 1 ms nap when idle costs nothing measurable.
+fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::AtomicBool>) {
+    let snaps = hub.subscribe_snapshots();
+    let mut published: Option<u64> = None;
+    let mut idle = 0u32;
+    while !done.load(std::sync::atomic::Ordering::SeqCst) {
+        let mut got = false;
+        let newest = snaps.borrow().clone();
+        if let Some(s) = newest
+            && published != Some(s.version)
+        {
+            published = Some(s.version);
+            if let Err(e) = end.publish_snapshot(&s) {
+                tracing::error!("publishing snapshot to shared memory: {e}");
+            }
+        }
+        if let Err(e) = end.serve_late_subscribers() {
+            tracing::warn!("{e}");
+        }
+        loop {
+            match end.receive() {
+                Ok(Some(data)) => {
+                    got = true;
+                    match Subtrajectory::decode(&data) {
+                        Ok(sub) => {
+                            if let Err(r) = hub.offer(sub)
+                                && r != Reject::StaleVersion
+                            {
+                                tracing::warn!(
+                                    reason = r.name(),
+                                    "shared-memory subtrajectory dropped"
+                                );
+                            }
+                        }
+                        Err(r) => {
+                            hub.count_reject(r);
+                            tracing::warn!(
+                                reason = r.name(),
+                                "undecodable shared-memory sample dropped"
+                            );
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::error!("shared-memory receive: {e}");
+                    break;
+                }
+            }
+        }
+        idle = if got { 0 } else { idle.saturating_add(1) };
+        // Short naps while data flows, longer ones once actors have gone quiet (updates).
+        if idle > 0 {
+            std::thread::sleep(Duration::from_micros(if idle > 2000 { 2000 } else { 50 }));
+        }
+    }
+}
+
+/// Serves a hub until `stop` resolves: the learner service, grpc.health.v1 (NOT_SERVING until
+/// the first snapshot and again once the run ends), reflection v1 and v1alpha, and, with
+/// `shm`, the shared-memory ingest.
+pub async fn serve(
+    listener: TcpListener,
+    hub: Arc<Hub>,
+    shm: Option<ShmLimits>,
+    chunk_bytes: usize,
+    stop: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), LearnerError> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(
+            proto::LEARNER_SERVICE,
+            tonic_health::ServingStatus::NotServing,
+        )
+        .await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    {
+        // SERVING once a snapshot exists, NOT_SERVING again when the run ends or stops.
+        let hub = hub.clone();
+        let mut snaps = hub.subscribe_snapshots();
+        let mut states = hub.subscribe_state();
+        tokio::spawn(async move {
+            loop {
+                let serving = snaps.borrow_and_update().is_some()
+                    && states.borrow_and_update().phase != Phase::Finished
+                    && !hub.stopping();
+                let st = if serving {
+                    tonic_health::ServingStatus::Serving
+                } else {
+                    tonic_health::ServingStatus::NotServing
+                };
+                health.set_service_status(proto::LEARNER_SERVICE, st).await;
+                health.set_service_status("", st).await;
+                tokio::select! {
+                    r = snaps.changed() => if r.is_err() { return },
+                    r = states.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
+
+    let facts = hub.facts.clone();
+    let pump_done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let pump = match shm {
+        Some(limits) => {
+            let end = ShmLearnerEnd::open(&facts.shm_prefix, &limits)?;
+            let (h, d) = (hub.clone(), pump_done.clone());
+            Some(std::thread::spawn(move || shm_pump(h, end, d)))
+        }
+        None => None,
+    };
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("descriptor set is valid");
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("descriptor set is valid");
+    // The decoder limit: the longest allowed subtrajectory plus room for the framing.
+    let d = facts.obs_dim + facts.act_dim;
+    let max_msg = 64 * 1024 + facts.max_subtrajectory_len * (d + 1) * 5;
+    let learner = LearnerServer::new(service::LearnerService {
+        hub: hub.clone(),
+        chunk_bytes,
+    })
+    .max_decoding_message_size(max_msg)
+    .max_encoding_message_size(chunk_bytes + 64 * 1024);
+
+    let served = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(learner)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
+        .await;
+    pump_done.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(p) = pump {
+        let _ = p.join();
+    }
+    Ok(served?)
+}
+
+/// Runs the learner until the configured iterations are done or `shutdown` resolves.
+pub async fn run(
+    listener: TcpListener,
+    opts: LearnerOptions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<Summary, LearnerError> {
+    let o2 = opts.clone();
+    let (training, facts) = tokio::task::spawn_blocking(move || prepare(&o2))
+        .await
+        .map_err(|_| LearnerError::Panicked)??;
+    let hub = training.hub.clone();
+    let record = serde_json::json!({
+        "run_id": facts.run_id,
+        "env": facts.env,
+        "seed": facts.seed,
+        "resumed": opts.resume,
+        "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        "shm_prefix": facts.shm_prefix,
+        "backend": opts.backend,
+        "dpail_version": env!("CARGO_PKG_VERSION"),
+    });
+    dpail_io::atomic_write(
+        &opts.run_dir.join("learner.json"),
+        serde_json::to_string_pretty(&record).unwrap().as_bytes(),
+    )?;
+
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+    let trainer_thread = std::thread::Builder::new()
+        .name("dpail-train".into())
+        .spawn(move || {
+            dpail_model::backend::init_cpu_threads();
+            let r = training.run();
+            let _ = done_tx.send(());
+            r
+        })?;
+    let stop_hub = hub.clone();
+    let linger = opts.linger;
+    let stop = async move {
+        tokio::select! {
+            _ = shutdown => {
+                tracing::info!("shutting down");
+                stop_hub.request_stop();
+            }
+            _ = done_rx => {}
+        }
+        stop_hub.finish();
+        // Let watchers see the final state (and actors flush) before connections close.
+        tokio::time::sleep(linger).await;
+    };
+    let shm = opts.config.learner.shm.then(|| opts.config.shm_limits());
+    serve(
+        listener,
+        hub.clone(),
+        shm,
+        opts.config.learner.snapshot_chunk_bytes,
+        stop,
+    )
+    .await?;
+    let result = tokio::task::spawn_blocking(move || trainer_thread.join())
+        .await
+        .map_err(|_| LearnerError::Panicked)?
+        .map_err(|_| LearnerError::Panicked)?;
+    let summary = result?;
+    dpail_io::atomic_write(
+        &opts.run_dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
+    )?;
+    Ok(summary)
+}

@@ -1,0 +1,109 @@
+//! Windows of H consecutive transitions inside one episode piece, normalised, ready to batch.
+
+use dpail_model::Normalizer;
+use rand::Rng;
+
+/// Transitions stored once; a window is a start row whose next H rows lie in the same piece.
+pub struct WindowBank {
+    horizon: usize,
+    obs_dim: usize,
+    width: usize,
+    rows: Vec<f32>,
+    starts: Vec<u32>,
+    transitions: usize,
+}
+
+impl WindowBank {
+    pub fn new(horizon: usize, obs_dim: usize, act_dim: usize) -> Self {
+        Self {
+            horizon,
+            obs_dim,
+            width: obs_dim + act_dim,
+            rows: Vec::new(),
+            starts: Vec::new(),
+            transitions: 0,
+        }
+    }
+
+    /// Adds one episode piece (raw states T × obs_dim, actions T × act_dim); pieces shorter
+    /// than H give no window but still count as transitions.
+    pub fn add_piece(&mut self, states: &[f32], actions: &[f32], normalizer: &Normalizer) {
+        let (d, obs) = (self.width, self.obs_dim);
+        let act = d - obs;
+        let t = states.len() / obs;
+        debug_assert_eq!(t * act, actions.len());
+        if t == 0 {
+            return;
+        }
+        let base = self.rows.len() / d;
+        self.rows.reserve(t * d);
+        for i in 0..t {
+            self.rows.extend_from_slice(&states[i * obs..(i + 1) * obs]);
+            self.rows
+                .extend_from_slice(&actions[i * act..(i + 1) * act]);
+        }
+        normalizer.normalize(&mut self.rows[base * d..], d);
+        self.transitions += t;
+        if t >= self.horizon {
+            self.starts
+                .extend((0..=t - self.horizon).map(|k| (base + k) as u32));
+        }
+    }
+
+    pub fn num_windows(&self) -> usize {
+        self.starts.len()
+    }
+
+    pub fn num_transitions(&self) -> usize {
+        self.transitions
+    }
+
+    pub fn clear(&mut self) {
+        self.rows.clear();
+        self.starts.clear();
+        self.transitions = 0;
+    }
+
+    /// `n` windows drawn uniformly with replacement, B × H × D row-major, into `out`.
+    pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Vec<f32>) {
+        out.clear();
+        if self.starts.is_empty() {
+            return;
+        }
+        let len = self.horizon * self.width;
+        out.reserve(n * len);
+        for _ in 0..n {
+            let s = self.starts[rng.random_range(0..self.starts.len())] as usize * self.width;
+            out.extend_from_slice(&self.rows[s..s + len]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn windows_stay_inside_pieces() {
+        let norm = Normalizer::identity(3);
+        let mut bank = WindowBank::new(4, 2, 1);
+        // Piece A: 6 transitions (3 windows), piece B: 3 transitions (none).
+        let sa: Vec<f32> = (0..12).map(|v| v as f32 * 0.01).collect();
+        let aa: Vec<f32> = (0..6).map(|v| v as f32 * 0.1).collect();
+        bank.add_piece(&sa, &aa, &norm);
+        bank.add_piece(&[0.5; 6], &[0.9; 3], &norm);
+        assert_eq!((bank.num_windows(), bank.num_transitions()), (3, 9));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut out = Vec::new();
+        bank.sample(50, &mut rng, &mut out);
+        assert_eq!(out.len(), 50 * 4 * 3);
+        for w in out.chunks(12) {
+            // Every window is 4 consecutive rows of piece A (actions step by 0.1).
+            assert!(w[2] < 0.25, "window starts too late: {w:?}");
+            for r in 1..4 {
+                assert!((w[r * 3 + 2] - w[(r - 1) * 3 + 2] - 0.1).abs() < 1e-6);
+            }
+        }
+    }
+}

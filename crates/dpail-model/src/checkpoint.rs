@@ -1,0 +1,130 @@
+//! A policy on disk: weights, model config and normaliser in one versioned safetensors file
+//! (the weights as burn's burnpack bytes in the `weights` tensor, the rest in the JSON header),
+//! written atomically and checked on read.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device};
+
+use super::{DiffusionPolicy, ModelConfig, Normalizer, TemporalUnet};
+use dpail_io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
+
+pub const POLICY_FORMAT: &str = "dpail-policy";
+pub const POLICY_VERSION: u64 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error(transparent)]
+    File(#[from] TensorFileError),
+    #[error("{path}: {reason}")]
+    Invalid { path: String, reason: String },
+    #[error("{path}: the file holds a model of another shape: {found}; expected {expected}")]
+    ShapeMismatch {
+        path: String,
+        found: String,
+        expected: String,
+    },
+}
+
+/// The weights of a net as bytes (burnpack), as snapshots travel.
+pub fn weights_to_bytes(net: &TemporalUnet) -> Vec<u8> {
+    net.clone()
+        .into_record()
+        .into_bytes()
+        .expect("a module record serialises")
+        .to_vec()
+}
+
+/// Loads weights bytes into a net built from `config`; a record of another shape is refused.
+pub fn net_from_bytes(
+    config: &ModelConfig,
+    bytes: &[u8],
+    device: &Device,
+) -> Result<TemporalUnet, String> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
+        .map_err(|e| e.to_string())?;
+    TemporalUnet::new(config, device)
+        .try_load_record(record)
+        .map_err(|e| e.to_string())
+}
+
+/// Writes a policy plus any `extra` header entries (e.g. version, iteration) atomically.
+pub fn save_policy(
+    path: &Path,
+    policy: &DiffusionPolicy,
+    extra: Metadata,
+) -> Result<(), CheckpointError> {
+    let bytes = weights_to_bytes(&policy.net);
+    let mut meta = extra;
+    meta.insert("format".into(), POLICY_FORMAT.into());
+    meta.insert("format_version".into(), POLICY_VERSION.into());
+    meta.insert(
+        "model".into(),
+        serde_json::to_value(&policy.config).expect("config serialises"),
+    );
+    meta.insert(
+        "normalizer".into(),
+        serde_json::to_value(&policy.normalizer).expect("normaliser serialises"),
+    );
+    meta.insert("num_params".into(), policy.num_params().into());
+    write_tensor_file(
+        path,
+        meta,
+        &[("weights", vec![bytes.len()], TensorData::U8(&bytes))],
+    )?;
+    Ok(())
+}
+
+/// Reads a policy. With `expect`, a file of another model shape is refused (clearly) instead
+/// of being loaded.
+pub fn load_policy(
+    path: &Path,
+    expect: Option<&ModelConfig>,
+    device: &Device,
+) -> Result<(DiffusionPolicy, Metadata), CheckpointError> {
+    let f = TensorFile::read(path)?;
+    let bad = |reason: String| CheckpointError::Invalid {
+        path: f.path.clone(),
+        reason,
+    };
+    if f.meta_str("format")? != POLICY_FORMAT {
+        return Err(bad(format!(
+            "not a dpail policy (format '{}')",
+            f.meta_str("format")?
+        )));
+    }
+    let version = f.meta_u64("format_version")?;
+    if version != POLICY_VERSION {
+        return Err(bad(format!(
+            "policy format version {version}, this build reads {POLICY_VERSION}"
+        )));
+    }
+    let config: ModelConfig = serde_json::from_value(f.meta("model")?.clone())
+        .map_err(|e| bad(format!("model config: {e}")))?;
+    config.validate().map_err(|e| bad(e.to_string()))?;
+    if let Some(want) = expect
+        && *want != config
+    {
+        return Err(CheckpointError::ShapeMismatch {
+            path: f.path.clone(),
+            found: serde_json::to_string(&config).unwrap_or_default(),
+            expected: serde_json::to_string(want).unwrap_or_default(),
+        });
+    }
+    let normalizer: Normalizer = serde_json::from_value(f.meta("normalizer")?.clone())
+        .map_err(|e| bad(format!("normaliser: {e}")))?;
+    if normalizer.dim() != config.transition_dim() {
+        return Err(bad(format!(
+            "normaliser has {} dimensions, the model {}",
+            normalizer.dim(),
+            config.transition_dim()
+        )));
+    }
+    let (_, bytes) = f.u8("weights")?;
+    let net = net_from_bytes(&config, &bytes, device).map_err(|e| bad(format!("weights: {e}")))?;
+    let mut policy = DiffusionPolicy::new(config, normalizer, device);
+    policy.net = net;
+    Ok((policy, f.metadata.clone()))
+}

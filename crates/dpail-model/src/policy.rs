@@ -1,0 +1,168 @@
+//! The diffusion policy as actors use it: Algorithm 3's inpainted sampling of a batch of
+//! windows, one per environment, returning the H actions of each.
+
+use burn::prelude::*;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use super::{ModelConfig, Normalizer, Schedule, TemporalUnet};
+
+/// Draws `n` standard normal f32 values scaled by `scale` (host-side, so a seed fixes the noise
+/// whatever the backend).
+pub fn normal_vec(rng: &mut impl Rng, n: usize, scale: f64) -> Vec<f32> {
+    (0..n)
+        .map(|_| (rng.sample::<f64, _>(StandardNormal) * scale) as f32)
+        .collect()
+}
+
+#[derive(Clone, Debug)]
+pub struct DiffusionPolicy {
+    pub config: ModelConfig,
+    pub net: TemporalUnet,
+    pub schedule: Schedule,
+    pub normalizer: Normalizer,
+    /// Threads a batch of windows is sampled on, each denoising its share of the windows
+    /// (every window's chain is independent, and all noise is drawn before the split, so the
+    /// samples do not depend on it beyond float rounding). 1: one batch.
+    pub sample_threads: usize,
+}
+
+impl DiffusionPolicy {
+    pub fn new(config: ModelConfig, normalizer: Normalizer, device: &Device) -> Self {
+        config.validate().expect("valid model config");
+        Self {
+            net: TemporalUnet::new(&config, device),
+            schedule: Schedule::new(config.schedule, config.steps),
+            normalizer,
+            config,
+            sample_threads: 2,
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.net
+            .devices()
+            .first()
+            .cloned()
+            .unwrap_or_else(Device::flex)
+    }
+
+    pub fn num_params(&self) -> usize {
+        self.net.num_params()
+    }
+
+    /// Samples one window per state (`states`: B × obs_dim, raw), conditioned on that state by
+    /// overwriting it after every step. `temperature` scales the start noise and each step's
+    /// noise (1 = DDPM; the authors use 0.5). Returns raw (unnormalised) windows, B × H × D.
+    pub fn sample_windows(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        let cfg = &self.config;
+        let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
+        let b = states.len() / o;
+        assert_eq!(b * o, states.len(), "states must be B × obs_dim");
+        // Normalised states padded to a transition so the normaliser sees full rows.
+        let mut cond = vec![0f32; b * d];
+        for i in 0..b {
+            cond[i * d..i * d + o].copy_from_slice(&states[i * o..(i + 1) * o]);
+        }
+        self.normalizer.normalize(&mut cond, d);
+        let cond: Vec<f32> = (0..b)
+            .flat_map(|i| cond[i * d..i * d + o].to_vec())
+            .collect();
+        // The start noise, then each step's, in the order one batch draws them.
+        let s = &self.schedule;
+        let start = normal_vec(rng, b * h * d, temperature);
+        let steps: Vec<Vec<f32>> = (1..s.len())
+            .rev()
+            .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
+            .collect();
+        let w = h * d;
+        let mut out: Vec<f32> = crate::backend::run_shares(b, self.sample_threads, |r| {
+            let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
+            self.denoise(&cond[r.start * o..r.end * o], part(&start), |k| {
+                part(&steps[k])
+            })
+        })
+        .concat();
+        self.normalizer.unnormalize(&mut out, d);
+        // The conditioned entries come back exactly as given, not through the normaliser's
+        // round trip.
+        for i in 0..b {
+            out[i * h * d..i * h * d + o].copy_from_slice(&states[i * o..(i + 1) * o]);
+        }
+        out
+    }
+
+    /// Algorithm 3 on one batch: from `start` noise (normalised, n × H × D), conditioned on
+    /// `cond` (n × obs_dim, normalised), adding `noise(k)` after the k-th step but the last.
+    /// Returns the normalised windows.
+    fn denoise(
+        &self,
+        cond: &[f32],
+        start: Vec<f32>,
+        noise: impl Fn(usize) -> Vec<f32>,
+    ) -> Vec<f32> {
+        let cfg = &self.config;
+        let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
+        let b = cond.len() / o;
+        let device = self.device();
+        let net = self.net.valid();
+        let cond = Tensor::<3>::from_data(TensorData::new(cond.to_vec(), [b, 1, o]), &device);
+        let inpaint = |x: Tensor<3>| x.slice_assign([0..b, 0..1, 0..o], cond.clone());
+        let mut x = inpaint(Tensor::<3>::from_data(
+            TensorData::new(start, [b, h, d]),
+            &device,
+        ));
+        let s = &self.schedule;
+        for (k, i) in (0..s.len()).rev().enumerate() {
+            let t = Tensor::<1>::full([b], i as f32, &device);
+            let eps = net.forward(x.clone(), t);
+            let mut x0 = x.clone() * s.recip[i] - eps * s.recipm1[i];
+            if cfg.clip_denoised {
+                x0 = x0.clamp(-1.0, 1.0);
+            }
+            x = x0 * s.c1[i] + x * s.c2[i];
+            if i > 0 {
+                let z = noise(k);
+                x = x + Tensor::<3>::from_data(TensorData::new(z, [b, h, d]), &device);
+            }
+            x = inpaint(x);
+        }
+        x.into_data().try_to_vec::<f32>().expect("f32 data")
+    }
+
+    /// Plans for the environments `need` (indices into `obs`, raw observations): one batch of
+    /// windows conditioned on their states, and the first `execute` actions of each, in order.
+    pub fn plan(
+        &self,
+        obs: &[Vec<f64>],
+        need: &[usize],
+        execute: usize,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<std::collections::VecDeque<Vec<f64>>> {
+        let (a, h) = (self.config.act_dim, self.config.horizon);
+        let states: Vec<f32> = need
+            .iter()
+            .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
+            .collect();
+        let acts = self.sample_actions(&states, temperature, rng);
+        acts.chunks_exact(h * a)
+            .map(|w| {
+                w.chunks_exact(a)
+                    .take(execute.clamp(1, h))
+                    .map(|r| r.iter().map(|&x| x as f64).collect())
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The H actions of each sampled window: B × H × act_dim, raw.
+    pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        let cfg = &self.config;
+        let (o, d) = (cfg.obs_dim, cfg.transition_dim());
+        self.sample_windows(states, temperature, rng)
+            .chunks_exact(d)
+            .flat_map(|row| row[o..].to_vec())
+            .collect()
+    }
+}

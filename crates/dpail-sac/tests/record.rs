@@ -1,0 +1,109 @@
+//! Recording demonstrations from experts, and merging per-mode files into one dataset.
+
+use dpail_data::Dataset;
+use dpail_sac::mlp::Mlp;
+use dpail_sac::record::{RecordConfig, record};
+use dpail_sac::{ExpertPolicy, InputMap};
+use rand::SeedableRng;
+
+fn expert(env: &str, obs_dim: usize, act_dim: usize, mode: usize, seed: u64) -> ExpertPolicy {
+    let input = InputMap::for_env(env, obs_dim);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let actor = Mlp::new(&[input.dim(), 16, 2 * act_dim], &mut rng);
+    ExpertPolicy::new(actor, input, env.into(), mode)
+}
+
+#[test]
+fn recorder_writes_the_requested_episodes_and_their_returns() {
+    let cfg = RecordConfig {
+        episodes_per_mode: 2,
+        action_noise: 0.01,
+        seed: 3,
+    };
+    let mut experts = vec![
+        expert("halfcheetah-v3", 18, 6, 0, 1),
+        expert("halfcheetah-v3", 18, 6, 1, 2),
+    ];
+    let mut done = 0;
+    let ds = record("halfcheetah-v3", &mut experts, vec![], &cfg, |k| done += k).unwrap();
+    assert_eq!(done, 4);
+    assert_eq!(ds.episodes.len(), 4);
+    assert_eq!(
+        ds.episodes.iter().map(|e| e.mode).collect::<Vec<_>>(),
+        vec![0, 0, 1, 1]
+    );
+    assert!(
+        ds.episodes
+            .iter()
+            .all(|e| e.len() == 1000 && e.truncated && !e.terminated)
+    );
+    assert!(
+        ds.episodes
+            .iter()
+            .all(|e| e.actions.iter().all(|a| a.abs() <= 1.0))
+    );
+    // The stored expert return of each mode is the mean of its episodes' reward sums.
+    for m in 0..2 {
+        let sums: Vec<f64> = ds
+            .episodes
+            .iter()
+            .filter(|e| e.mode == m)
+            .map(|e| e.rewards.iter().map(|&r| r as f64).sum())
+            .collect();
+        let mean = sums.iter().sum::<f64>() / sums.len() as f64;
+        let stored = ds.meta.params["expert_return"][m].as_f64().unwrap();
+        assert!((stored - mean).abs() < 1e-6, "mode {m}: {stored} vs {mean}");
+    }
+    // The same seed records the same data; another seed other resets.
+    let again = record("halfcheetah-v3", &mut experts, vec![], &cfg, |_| {}).unwrap();
+    assert_eq!(again.episodes, ds.episodes);
+    let other = RecordConfig { seed: 4, ..cfg };
+    let moved = record("halfcheetah-v3", &mut experts, vec![], &other, |_| {}).unwrap();
+    assert_ne!(moved.episodes[0].observations, ds.episodes[0].observations);
+
+    // One file per mode, merged, is the two-mode dataset again.
+    let dir = tempfile::tempdir().unwrap();
+    let mut parts = Vec::new();
+    for (m, e) in experts.iter().enumerate() {
+        let one = record("halfcheetah-v3", &mut [e.clone()], vec![], &cfg, |_| {}).unwrap();
+        let path = dir.path().join(format!("mode{m}.safetensors"));
+        one.write(&path).unwrap();
+        parts.push((path.display().to_string(), Dataset::read(&path).unwrap()));
+    }
+    let merged = Dataset::merge(parts).unwrap();
+    assert_eq!(merged.episodes, ds.episodes);
+    assert_eq!(
+        merged.meta.params["expert_return"],
+        ds.meta.params["expert_return"]
+    );
+    // Datasets of different environments do not merge.
+    let ant = record(
+        "ant-v3",
+        &mut [expert("ant-v3", 29, 8, 0, 5)],
+        vec![],
+        &RecordConfig {
+            episodes_per_mode: 1,
+            ..cfg
+        },
+        |_| {},
+    )
+    .unwrap();
+    let err = Dataset::merge(vec![("a".into(), ds), ("b".into(), ant)]).unwrap_err();
+    assert!(err.to_string().contains("halfcheetah-v3"), "{err}");
+}
+
+/// An Ant expert acting for another direction through the quarter turn keeps its turns.
+#[test]
+fn an_ant_expert_serves_every_direction() {
+    let e = expert("ant-v3", 29, 8, 0, 9);
+    let turned: Vec<usize> = (0..4)
+        .map(|m| e.clone().for_mode(m).unwrap().turns)
+        .collect();
+    assert_eq!(turned, vec![0, 2, 1, 3]);
+    // From +y's expert (one turn), −y is two more turns away.
+    let y = e.clone().for_mode(2).unwrap();
+    assert_eq!(y.for_mode(3).unwrap().turns, 3);
+    assert!(expert("halfcheetah-v3", 18, 6, 0, 1).for_mode(1).is_err());
+    let g = expert("antgoal-v3", 29, 8, 0, 1);
+    assert!(g.clone().for_mode(2).is_ok() && g.for_mode(5).is_err());
+}

@@ -1,0 +1,39 @@
+//! What travels between actors and the learner, independent of the wire: subtrajectories (with
+//! the checks that keep bad input out of a training batch), their flat `f32` encoding for
+//! shared-memory slices, weight snapshots cut into checksummed chunks, and the learner's state.
+//!
+//! Both transports carry these same values: [`shm`] (iceoryx2, one host) and gRPC
+//! ([`dpail_proto`], anywhere); [`link`] puts them behind one interface for actors.
+
+pub mod convert;
+pub mod link;
+pub mod shm;
+mod snapshot;
+mod state;
+mod subtrajectory;
+
+pub use link::{ActorInfo, ActorLink, LinkError, Registration, connect};
+pub use snapshot::{Snapshot, SnapshotAssembler, SnapshotChunk, SnapshotError, chunk_snapshot};
+pub use state::{LearnerState, Phase};
+pub use subtrajectory::{Reject, Subtrajectory};
+
+use serde::{Deserialize, Serialize};
+
+/// How actors reach the learner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransportKind {
+    /// iceoryx2 shared memory: actors on the learner's host.
+    Shm,
+    /// gRPC: actors anywhere.
+    Grpc,
+}
+
+impl TransportKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Shm => "shm",
+            Self::Grpc => "grpc",
+        }
+    }
+}

@@ -1,0 +1,388 @@
+//! An actor's connection to the learner, one interface over both transports: registration
+//! and the learner's state always go over gRPC; subtrajectories and snapshots over gRPC or
+//! shared memory as the run's config says.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::runtime::Runtime;
+use tokio::sync::mpsc;
+use tonic::transport::{Channel, Endpoint};
+
+use super::shm::{ShmActorEnd, ShmError, ShmLimits};
+use super::{LearnerState, Snapshot, SnapshotAssembler, Subtrajectory};
+use crate::TransportKind;
+use dpail_model::{ModelConfig, Normalizer};
+use dpail_proto::{self as proto, learner_client::LearnerClient, watch_event::Event};
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("cannot reach the learner at {addr}: {detail}")]
+    Connect { addr: String, detail: String },
+    /// The learner refused this actor (e.g. another environment): retrying will not help.
+    #[error("the learner refused registration: {0}")]
+    Refused(String),
+    #[error("lost the learner: {0}")]
+    Disconnected(String),
+    #[error(transparent)]
+    Shm(#[from] ShmError),
+}
+
+impl LinkError {
+    /// Whether reconnecting may help.
+    pub fn is_retryable(&self) -> bool {
+        !matches!(self, Self::Refused(_))
+    }
+}
+
+/// What an actor tells the learner about itself.
+#[derive(Clone, Debug)]
+pub struct ActorInfo {
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub transport: TransportKind,
+    pub num_envs: usize,
+    pub slot: u32,
+    /// Shared-memory sizes (only used with [`TransportKind::Shm`]).
+    pub shm_limits: ShmLimits,
+}
+
+/// What the learner answered.
+#[derive(Clone, Debug)]
+pub struct Registration {
+    pub actor_id: u32,
+    pub run_id: String,
+    pub seed: u64,
+    pub model: ModelConfig,
+    pub normalizer: Normalizer,
+    pub max_subtrajectory_len: usize,
+    pub shm_prefix: String,
+    /// Transitions owed per snapshot version in a lockstep run (0: none, send freely).
+    pub quota: u64,
+}
+
+/// One actor's link to the learner.
+pub trait ActorLink: Send {
+    fn registration(&self) -> &Registration;
+    /// Sends one subtrajectory; blocks while the learner is behind (back-pressure).
+    fn send(&mut self, sub: &Subtrajectory) -> Result<(), LinkError>;
+    /// The learner's newest known state (`None` before the first one arrives).
+    fn state(&mut self) -> Result<Option<LearnerState>, LinkError>;
+    /// A snapshot newer than any this link returned before, if one was published.
+    fn newest_snapshot(&mut self) -> Result<Option<Snapshot>, LinkError>;
+    /// Subtrajectories the learner acknowledged as not taken (stale version), so far.
+    fn not_taken(&self) -> u64;
+    /// Waits (briefly) until what was sent has reached the learner, before the actor leaves.
+    fn close(&mut self);
+}
+
+/// What the background tasks of a gRPC link learn.
+#[derive(Default)]
+struct Shared {
+    state: Option<LearnerState>,
+    snapshot: Option<Snapshot>,
+    error: Option<String>,
+    not_taken: u64,
+}
+
+/// Registers over gRPC and opens the configured transport.
+pub fn connect(addr: &str, info: &ActorInfo) -> Result<Box<dyn ActorLink>, LinkError> {
+    let link = GrpcLink::connect(addr, info)?;
+    Ok(match info.transport {
+        TransportKind::Grpc => Box::new(link),
+        TransportKind::Shm => {
+            if link.reg.shm_prefix.is_empty() {
+                return Err(LinkError::Refused(
+                    "the learner serves no shared memory (learner.shm = false); use actor.transport = \"grpc\"".into(),
+                ));
+            }
+            let shm = ShmActorEnd::open(&link.reg.shm_prefix, &info.shm_limits)?;
+            Box::new(ShmLink {
+                grpc: link,
+                shm,
+                have: None,
+            })
+        }
+    })
+}
+
+/// Both directions over gRPC: a bidirectional push stream and a watch stream, each driven by
+/// a task on the link's own small runtime so the actor's rollout code stays synchronous.
+pub struct GrpcLink {
+    rt: Runtime,
+    reg: Registration,
+    tx: Option<mpsc::Sender<proto::SubtrajectoryMessage>>,
+    acks: Option<tokio::task::JoinHandle<()>>,
+    shared: Arc<Mutex<Shared>>,
+    have: Option<u64>,
+}
+
+/// A gRPC URL for `host:port` (an address that already has a scheme is kept).
+pub fn endpoint(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+impl GrpcLink {
+    pub fn connect(addr: &str, info: &ActorInfo) -> Result<Self, LinkError> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .map_err(|e| LinkError::Connect {
+                addr: addr.into(),
+                detail: e.to_string(),
+            })?;
+        let connect_err = |e: &dyn std::fmt::Display| LinkError::Connect {
+            addr: addr.into(),
+            detail: e.to_string(),
+        };
+        let channel: Channel = rt
+            .block_on(
+                Endpoint::from_shared(endpoint(addr))
+                    .map_err(|e| connect_err(&e))?
+                    .connect_timeout(Duration::from_secs(3))
+                    .connect(),
+            )
+            .map_err(|e| connect_err(&e))?;
+        let mut client = LearnerClient::new(channel)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let reply = rt
+            .block_on(client.register(proto::RegisterRequest {
+                env: info.env.clone(),
+                obs_dim: info.obs_dim as u32,
+                act_dim: info.act_dim as u32,
+                transport: info.transport.name().into(),
+                num_envs: info.num_envs as u32,
+                host: hostname(),
+                pid: std::process::id(),
+                slot: info.slot,
+            }))
+            .map_err(|s| match s.code() {
+                tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument => {
+                    LinkError::Refused(s.message().to_string())
+                }
+                _ => connect_err(&s.message()),
+            })?
+            .into_inner();
+        let model: ModelConfig = serde_json::from_str(&reply.model_json)
+            .map_err(|e| LinkError::Refused(format!("model config from the learner: {e}")))?;
+        let normalizer: Normalizer = serde_json::from_str(&reply.normalizer_json)
+            .map_err(|e| LinkError::Refused(format!("normaliser from the learner: {e}")))?;
+        let reg = Registration {
+            actor_id: reply.actor_id,
+            run_id: reply.run_id,
+            seed: reply.seed,
+            model,
+            normalizer,
+            max_subtrajectory_len: reply.max_subtrajectory_len as usize,
+            shm_prefix: reply.shm_prefix,
+            quota: reply.quota,
+        };
+        let shared = Arc::new(Mutex::new(Shared::default()));
+        let fail = |shared: &Arc<Mutex<Shared>>, why: String| {
+            let mut s = shared.lock().unwrap();
+            s.error.get_or_insert(why);
+        };
+
+        // Push stream: bounded, so a learner that reads slowly holds `send` back.
+        let (tx, rx) = mpsc::channel::<proto::SubtrajectoryMessage>(4);
+        let mut push_client = client.clone();
+        let sh = shared.clone();
+        let acks = rt.spawn(async move {
+            let acks = push_client
+                .push_subtrajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await;
+            let mut acks = match acks {
+                Ok(r) => r.into_inner(),
+                Err(s) => return fail(&sh, format!("push stream: {}", s.message())),
+            };
+            loop {
+                match acks.message().await {
+                    Ok(Some(ack)) => {
+                        let mut s = sh.lock().unwrap();
+                        if !ack.accepted {
+                            s.not_taken += 1;
+                        }
+                        if let Some(st) = ack.state.as_ref().and_then(crate::convert::to_state) {
+                            s.state = Some(st);
+                        }
+                    }
+                    Ok(None) => return fail(&sh, "the learner closed the push stream".into()),
+                    Err(s) => {
+                        return fail(
+                            &sh,
+                            format!("push stream ended: {:?}: {}", s.code(), s.message()),
+                        );
+                    }
+                }
+            }
+        });
+
+        // Watch stream: the learner's state, plus snapshots when they come over gRPC.
+        let snapshots = info.transport == TransportKind::Grpc;
+        let sh = shared.clone();
+        let actor_id = reg.actor_id;
+        rt.spawn(async move {
+            let events = client
+                .watch(proto::WatchRequest {
+                    actor_id,
+                    have_version: None,
+                    snapshots,
+                })
+                .await;
+            let mut events = match events {
+                Ok(r) => r.into_inner(),
+                Err(s) => return fail(&sh, format!("watch stream: {}", s.message())),
+            };
+            let mut assembler = SnapshotAssembler::new();
+            loop {
+                match events.message().await {
+                    Ok(Some(ev)) => match ev.event {
+                        Some(Event::State(st)) => {
+                            if let Some(st) = crate::convert::to_state(&st) {
+                                sh.lock().unwrap().state = Some(st);
+                            }
+                        }
+                        Some(Event::Chunk(c)) => match assembler.push(c.into()) {
+                            Ok(Some(snap)) => sh.lock().unwrap().snapshot = Some(snap),
+                            Ok(None) => {}
+                            Err(e) => tracing::warn!("snapshot chunk refused: {e}"),
+                        },
+                        None => {}
+                    },
+                    Ok(None) => return fail(&sh, "the learner closed the watch stream".into()),
+                    Err(s) => {
+                        return fail(
+                            &sh,
+                            format!("watch stream ended: {:?}: {}", s.code(), s.message()),
+                        );
+                    }
+                }
+            }
+        });
+        Ok(Self {
+            rt,
+            reg,
+            tx: Some(tx),
+            acks: Some(acks),
+            shared,
+            have: None,
+        })
+    }
+
+    fn check(&self) -> Result<(), LinkError> {
+        let s = self.shared.lock().unwrap();
+        // A finished run closes its streams; that is the news, not an error.
+        if s.state.is_some_and(|st| st.phase == super::Phase::Finished) {
+            return Ok(());
+        }
+        match &s.error {
+            Some(e) => Err(LinkError::Disconnected(e.clone())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl ActorLink for GrpcLink {
+    fn registration(&self) -> &Registration {
+        &self.reg
+    }
+
+    fn send(&mut self, sub: &Subtrajectory) -> Result<(), LinkError> {
+        self.check()?;
+        let msg = proto::SubtrajectoryMessage::from(sub);
+        let tx = self
+            .tx
+            .clone()
+            .ok_or_else(|| LinkError::Disconnected("link closed".into()))?;
+        self.rt
+            .block_on(tx.send(msg))
+            .map_err(|_| LinkError::Disconnected("push stream closed".into()))?;
+        Ok(())
+    }
+
+    fn state(&mut self) -> Result<Option<LearnerState>, LinkError> {
+        self.check()?;
+        Ok(self.shared.lock().unwrap().state)
+    }
+
+    fn newest_snapshot(&mut self) -> Result<Option<Snapshot>, LinkError> {
+        self.check()?;
+        let snap = self.shared.lock().unwrap().snapshot.take();
+        Ok(match snap {
+            Some(s) if self.have.is_none_or(|h| s.version > h) => {
+                self.have = Some(s.version);
+                Some(s)
+            }
+            _ => None,
+        })
+    }
+
+    fn not_taken(&self) -> u64 {
+        self.shared.lock().unwrap().not_taken
+    }
+
+    fn close(&mut self) {
+        // Ending the push stream lets the learner answer the rest; the ack task ends with it.
+        self.tx = None;
+        if let Some(acks) = self.acks.take() {
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(3), acks).await });
+        }
+    }
+}
+
+/// Subtrajectories and snapshots over shared memory; registration and state over gRPC.
+pub struct ShmLink {
+    grpc: GrpcLink,
+    shm: ShmActorEnd,
+    have: Option<u64>,
+}
+
+impl ActorLink for ShmLink {
+    fn registration(&self) -> &Registration {
+        &self.grpc.reg
+    }
+
+    fn send(&mut self, sub: &Subtrajectory) -> Result<(), LinkError> {
+        self.grpc.check()?;
+        Ok(self.shm.send(sub)?)
+    }
+
+    fn state(&mut self) -> Result<Option<LearnerState>, LinkError> {
+        self.grpc.state()
+    }
+
+    fn newest_snapshot(&mut self) -> Result<Option<Snapshot>, LinkError> {
+        self.grpc.check()?;
+        let snap = self.shm.newest_snapshot(self.have)?;
+        if let Some(s) = &snap {
+            self.have = Some(s.version);
+        }
+        Ok(snap)
+    }
+
+    fn not_taken(&self) -> u64 {
+        0
+    }
+
+    fn close(&mut self) {
+        // iceoryx2 drops samples still queued when their publisher goes: give the learner's
+        // pump (which polls every few ms) time to drain them.
+        std::thread::sleep(Duration::from_millis(300));
+        self.grpc.close();
+    }
+}
+
+pub fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| "unknown".into())
+}
