@@ -59,6 +59,15 @@ pub enum DemosCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// A locomotion dataset's picture: per episode, coloured by mode, the root's travel and
+    /// the torso's pitch and height over time (HalfCheetah, Walker2d), or the x–y paths and
+    /// the torso height (Ant, AntGoal, with the goals marked). A cheetah on its back shows as
+    /// a pitch near ±π.
+    Plot {
+        file: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Replay each episode's actions from its first state in this project's environment and
     /// report how far the states and returns drift from the recorded ones.
     Replay {
@@ -151,6 +160,15 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             Ok(())
         }
         DemosCommand::Replay { file, episodes } => replay(&file, episodes),
+        DemosCommand::Plot { file, out } => {
+            let ds = Dataset::read(&file)?;
+            crate::cmd_plot::dataset_picture(&ds, &out)?;
+            println!(
+                "{}",
+                serde_json::json!({ "pictures": [out.display().to_string()] })
+            );
+            Ok(())
+        }
     }
 }
 

@@ -77,35 +77,33 @@ fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
 /// One curve: its legend name, its points and its colour.
 type Curve<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
 
-pub(crate) fn panel(
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// A titled chart over `x` × `y` with its mesh, what `draw` puts on it, then the legend.
+fn chart_panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     title: &str,
-    xlabel: &str,
-    lines: &[Curve<'_>],
+    (xlabel, ylabel): (&str, &str),
+    (x, y): ((f64, f64), (f64, f64)),
+    draw: impl FnOnce(&mut Chart<'_, '_>) -> Result<(), Err>,
 ) -> Result<(), Err> {
-    let (x0, x1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.0)));
-    let (y0, y1) = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));
     let mut chart = ChartBuilder::on(area)
-        .caption(title, ("sans-serif", 22))
+        .caption(title, ("sans-serif", 20))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(x0..x1, y0..y1)?;
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)?;
     chart
         .configure_mesh()
         .x_desc(xlabel)
+        .y_desc(ylabel)
         .label_style(("sans-serif", 14))
         .draw()?;
-    for (name, pts, color) in lines {
-        let c = *color;
-        chart
-            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
-            .label(*name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-        if pts.len() <= 40 {
-            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
-        }
-    }
+    draw(&mut chart)?;
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -113,6 +111,31 @@ pub(crate) fn panel(
         .label_font(("sans-serif", 14))
         .draw()?;
     Ok(())
+}
+
+pub(crate) fn panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    xlabel: &str,
+    lines: &[Curve<'_>],
+) -> Result<(), Err> {
+    let xr = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.0)));
+    let yr = range(lines.iter().flat_map(|l| l.1.iter().map(|p| p.1)));
+    chart_panel(area, title, (xlabel, ""), (xr, yr), |chart| {
+        for (name, pts, color) in lines {
+            let c = *color;
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
+                .label(*name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
+                });
+            if pts.len() <= 40 {
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+            }
+        }
+        Ok(())
+    })
 }
 
 /// Learning curves from metrics.jsonl (and evals.jsonl, when present).
@@ -355,5 +378,160 @@ pub fn plot(args: PlotArgs) -> anyhow::Result<()> {
         "{}",
         serde_json::json!({ "pictures": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>() })
     );
+    Ok(())
+}
+
+/// One panel of per-episode curves, coloured by mode, with one legend entry per mode.
+fn episodes_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    labels: (&str, &str),
+    curves: &[(usize, Vec<(f64, f64)>)],
+    marks: &[(f64, f64)],
+) -> Result<(), Err> {
+    let points = || {
+        curves
+            .iter()
+            .flat_map(|c| c.1.iter().copied())
+            .chain(marks.iter().copied())
+    };
+    let xr = range(points().map(|p| p.0));
+    let yr = range(points().map(|p| p.1));
+    chart_panel(area, title, labels, (xr, yr), |chart| {
+        let mut labelled = std::collections::BTreeSet::new();
+        for (mode, pts) in curves {
+            let c = MODE_COLORS[mode % MODE_COLORS.len()];
+            let series = chart.draw_series(LineSeries::new(
+                pts.iter().copied(),
+                c.mix(0.7).stroke_width(1),
+            ))?;
+            if labelled.insert(*mode) {
+                series.label(format!("mode {mode}")).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
+                });
+            }
+        }
+        for (g, &m) in marks.iter().enumerate() {
+            chart.draw_series(std::iter::once(star(
+                m,
+                0.6,
+                MODE_COLORS[g % MODE_COLORS.len()],
+            )))?;
+        }
+        Ok(())
+    })
+}
+
+/// `dpail demos plot`: a locomotion dataset's episodes over time (see the subcommand's help).
+pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<()> {
+    register_font();
+    let o = ds.meta.obs_dim;
+    let ant = matches!(ds.meta.env.as_str(), "ant-v3" | "antgoal-v3");
+    if ds.meta.env.starts_with("maze2d") {
+        anyhow::bail!("{}: a maze dataset; `dpail plot` draws mazes", ds.meta.env);
+    }
+    let dt = dpail_env::spec_of(&ds.meta.env)?.dt;
+    let per_step = |f: &dyn Fn(&[f32]) -> f64| -> Vec<(usize, Vec<(f64, f64)>)> {
+        ds.episodes
+            .iter()
+            .map(|e| {
+                let pts = (0..e.len())
+                    .map(|t| (t as f64 * dt, f(&e.observations[t * o..(t + 1) * o])))
+                    .collect();
+                (e.mode, pts)
+            })
+            .collect()
+    };
+    let root = BitMapBackend::new(out, (1500, 460)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let panels = root.split_evenly((1, 3));
+    let title = |what: &str| format!("{}: {what}", ds.meta.env);
+    if ant {
+        // qpos = x, y, z, quaternion (w, x, y, z), 8 joints.
+        let paths: Vec<(usize, Vec<(f64, f64)>)> = ds
+            .episodes
+            .iter()
+            .map(|e| {
+                let pts = (0..e.len())
+                    .map(|t| {
+                        (
+                            e.observations[t * o] as f64,
+                            e.observations[t * o + 1] as f64,
+                        )
+                    })
+                    .collect();
+                (e.mode, pts)
+            })
+            .collect();
+        let goals: Vec<(f64, f64)> = if ds.meta.env == "antgoal-v3" {
+            dpail_env::antgoal_goals()
+                .iter()
+                .map(|g| (g[0], g[1]))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        episodes_panel(
+            &panels[0],
+            &title("x–y paths"),
+            ("x (m)", "y (m)"),
+            &paths,
+            &goals,
+        )
+        .map_err(err)?;
+        episodes_panel(
+            &panels[1],
+            &title("torso height"),
+            ("time (s)", "z (m)"),
+            &per_step(&|s| s[2] as f64),
+            &[],
+        )
+        .map_err(err)?;
+        // The torso's tilt from upright: the angle between its z axis and the world's.
+        let tilt = |s: &[f32]| {
+            let (w, x, y) = (s[3] as f64, s[4] as f64, s[5] as f64);
+            let z = s[6] as f64;
+            let n = (w * w + x * x + y * y + z * z).sqrt().max(1e-12);
+            (1.0 - 2.0 * (x * x + y * y) / (n * n))
+                .clamp(-1.0, 1.0)
+                .acos()
+        };
+        episodes_panel(
+            &panels[2],
+            &title("torso tilt"),
+            ("time (s)", "rad"),
+            &per_step(&tilt),
+            &[],
+        )
+        .map_err(err)?;
+    } else {
+        // qpos = rootx, rootz, rooty (the pitch), then the joints.
+        episodes_panel(
+            &panels[0],
+            &title("root x"),
+            ("time (s)", "x (m)"),
+            &per_step(&|s| s[0] as f64),
+            &[],
+        )
+        .map_err(err)?;
+        episodes_panel(
+            &panels[1],
+            &title("torso pitch"),
+            ("time (s)", "rad"),
+            &per_step(&|s| s[2] as f64),
+            &[],
+        )
+        .map_err(err)?;
+        episodes_panel(
+            &panels[2],
+            &title("torso height"),
+            ("time (s)", "z (m)"),
+            &per_step(&|s| s[1] as f64),
+            &[],
+        )
+        .map_err(err)?;
+    }
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }

@@ -266,4 +266,20 @@ fn experts_train_resume_and_record_demonstrations() {
     assert_eq!(info["episodes_per_mode"]["0"], 10);
     assert_eq!(info["episodes_per_mode"]["1"], 10);
     assert!(info["expert_progress"][0].as_f64().unwrap() > 4200.0);
+    // Its picture: a PNG of 1500 × 460 pixels.
+    let png = dir.path().join("halfcheetah.png");
+    run_ok(
+        dpail()
+            .args(["demos", "plot"])
+            .arg(&shipped)
+            .arg("--out")
+            .arg(&png),
+    );
+    let head = std::fs::read(&png).unwrap();
+    assert_eq!(&head[1..4], b"PNG");
+    let (w, h) = (
+        u32::from_be_bytes(head[16..20].try_into().unwrap()),
+        u32::from_be_bytes(head[20..24].try_into().unwrap()),
+    );
+    assert_eq!((w, h), (1500, 460));
 }

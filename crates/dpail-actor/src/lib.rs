@@ -26,8 +26,11 @@ pub enum ActorError {
     Link(#[from] LinkError),
     #[error(transparent)]
     Env(#[from] dpail_env::EnvError),
-    #[error("snapshot {version}: {reason}")]
-    BadSnapshot { version: u64, reason: String },
+    #[error("snapshot {version}: {source}")]
+    BadSnapshot {
+        version: u64,
+        source: burn::store::RecordError,
+    },
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
 }
@@ -187,10 +190,10 @@ fn rollouts(
             return Ok(());
         }
         if let Some(snap) = link.newest_snapshot()? {
-            policy.net = net_from_bytes(&reg.model, &snap.bytes, &device).map_err(|reason| {
+            policy.net = net_from_bytes(&reg.model, &snap.bytes, &device).map_err(|source| {
                 ActorError::BadSnapshot {
                     version: snap.version,
-                    reason,
+                    source,
                 }
             })?;
             version = Some(snap.version);

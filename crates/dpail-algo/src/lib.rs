@@ -6,5 +6,5 @@ pub mod eval;
 pub mod objective;
 
 pub use objective::{
-    DpailConfig, GeneratedOldError, SnapshotUpdate, StepStats, Trainer, TrainerState,
+    DpailConfig, GeneratedOldError, RestoreError, SnapshotUpdate, StepStats, Trainer, TrainerState,
 };

@@ -456,15 +456,18 @@ impl Trainer {
     }
 
     /// Restores what [`Trainer::state`] saved (the model shape must match).
-    pub fn restore(&mut self, state: &TrainerState) -> Result<(), String> {
+    pub fn restore(&mut self, state: &TrainerState) -> Result<(), RestoreError> {
         use dpail_model::checkpoint::net_from_bytes;
-        let theta = net_from_bytes(&self.model, &state.theta, &self.device)?;
-        self.snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)?.valid();
+        let theta =
+            net_from_bytes(&self.model, &state.theta, &self.device).map_err(RestoreError::Theta)?;
+        self.snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
+            .map_err(RestoreError::Snapshot)?
+            .valid();
         self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
         self.optim = optim
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone()))
-            .map_err(|e| format!("optimiser state: {e}"))?;
+            .map_err(RestoreError::Optimizer)?;
         let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
         rng.set_stream(state.rng_stream);
         rng.set_word_pos(state.rng_word_pos);
@@ -608,4 +611,15 @@ impl<I: Iterator<Item = Tensor<1>>> ModuleMapper for Average<I> {
             old * keep + theta.reshape(shape) * (1.0 - keep)
         })
     }
+}
+
+/// Why a [`TrainerState`] could not be restored: which part, and burn's reason.
+#[derive(Debug, thiserror::Error)]
+pub enum RestoreError {
+    #[error("trainer state, θ: {0}")]
+    Theta(#[source] burn::store::RecordError),
+    #[error("trainer state, θ_old: {0}")]
+    Snapshot(#[source] burn::store::RecordError),
+    #[error("trainer state, optimiser: {0}")]
+    Optimizer(#[source] burn::store::RecordError),
 }

@@ -519,6 +519,18 @@ impl Hub {
     }
 }
 
+/// The status message's copy of the last update's statistics.
+fn step_stats_message(s: &StepStats) -> proto::StepStats {
+    proto::StepStats {
+        loss: s.loss,
+        l_expert: s.l_expert,
+        l_generated: s.l_generated,
+        gap_expert: s.gap_expert,
+        gap_generated: s.gap_generated,
+        grad_norm: s.grad_norm,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -646,17 +658,5 @@ mod tests {
             .map(|s| s.states[0])
             .collect();
         assert_eq!(tags, [10.0, 11.0]);
-    }
-}
-
-/// The status message's copy of the last update's statistics.
-fn step_stats_message(s: &StepStats) -> proto::StepStats {
-    proto::StepStats {
-        loss: s.loss,
-        l_expert: s.l_expert,
-        l_generated: s.l_generated,
-        gap_expert: s.gap_expert,
-        gap_generated: s.gap_generated,
-        grad_norm: s.grad_norm,
     }
 }

@@ -53,6 +53,8 @@ pub enum LearnerError {
     Io(#[from] std::io::Error),
     #[error("resume: {0}")]
     Resume(String),
+    #[error("resume: {0}")]
+    Restore(#[from] dpail_algo::RestoreError),
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
     #[error(transparent)]
@@ -214,7 +216,7 @@ pub(crate) fn restore(
             path.display()
         )));
     }
-    trainer.restore(&ck.trainer).map_err(LearnerError::Resume)?;
+    trainer.restore(&ck.trainer)?;
     *batch_rng = ck.batch_rng.rng();
     Ok(())
 }

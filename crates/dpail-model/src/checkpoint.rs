@@ -42,12 +42,9 @@ pub fn net_from_bytes(
     config: &ModelConfig,
     bytes: &[u8],
     device: &Device,
-) -> Result<TemporalUnet, String> {
-    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
-        .map_err(|e| e.to_string())?;
-    TemporalUnet::new(config, device)
-        .try_load_record(record)
-        .map_err(|e| e.to_string())
+) -> Result<TemporalUnet, burn::store::RecordError> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))?;
+    TemporalUnet::new(config, device).try_load_record(record)
 }
 
 /// Writes a policy plus any `extra` header entries (e.g. version, iteration) atomically.
