@@ -158,7 +158,7 @@ pub fn read_episodes(
 
     // The project's observation rows: the file's own where they are as wide, else qpos ‖ qvel.
     let (states, from) = if obs.width == o {
-        (obs.data.clone(), "observations")
+        (obs.data, "observations")
     } else if r.has("infos/qpos") && r.has("infos/qvel") {
         let (qpos, qvel) = (r.table("infos/qpos")?, r.table("infos/qvel")?);
         let (nq, nv) = (qpos.width, qvel.width);
