@@ -2,14 +2,17 @@
 //! actors that die, and a clean stop on Ctrl-C or at the end; `dpail status`: the learner's
 //! state over gRPC.
 
-use std::fs::File;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use dpail_config::RunConfig;
+use dpail_launch::{
+    ActorPool, EvalSchedule, PoolEvent, ProcessSpec, log_tail, terminate, wait_or_kill,
+    wait_until_serving,
+};
 use dpail_proto::{self as proto, learner_client::LearnerClient};
 use dpail_transport::link::endpoint;
 
@@ -221,44 +224,10 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn term(child: &Child) {
-    // SAFETY: sends SIGTERM to a child process this launcher started and has not reaped.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
-}
-
-fn wait_or_kill(child: &mut Child, grace: Duration) {
-    let end = Instant::now() + grace;
-    while Instant::now() < end {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-}
-
-fn log_file(dir: &Path, name: &str) -> anyhow::Result<(File, File)> {
-    let p = dir.join(name);
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&p)
-        .with_context(|| format!("opening {}", p.display()))?;
-    Ok((f.try_clone()?, f))
-}
-
-fn tail(path: &Path, lines: usize) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let v: Vec<&str> = text.lines().collect();
-    v[v.len().saturating_sub(lines)..].join("\n")
-}
-
-struct Slot {
-    child: Option<Child>,
-    restarts: u32,
+fn policy_mtime(run_dir: &Path) -> Option<std::time::SystemTime> {
+    std::fs::metadata(run_dir.join("policy.safetensors"))
+        .and_then(|m| m.modified())
+        .ok()
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
@@ -272,7 +241,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             PathBuf::from("runs").join(format!("train-{t}"))
         }
     };
-    std::fs::create_dir_all(run_dir.join("logs"))?;
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
     let saved = run_dir.join("config.toml");
     let mut config = match (&args.config, args.resume) {
         (None, true) => RunConfig::load(&saved, &args.overrides)?,
@@ -321,28 +291,25 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         serde_json::to_string_pretty(&record)?.as_bytes(),
     )?;
 
-    let (out, err) = log_file(&run_dir.join("logs"), "learner.log")?;
-    let mut learner_cmd = Command::new(&exe);
-    learner_cmd
+    let mut learner_spec = ProcessSpec::new("learner", &exe, logs.join("learner.log"))
         .arg("learner")
         .arg("--config")
         .arg(&saved)
         .arg("--run-dir")
         .arg(&run_dir)
-        .arg("--listen")
-        .arg(args.listen.to_string())
-        .arg("--backend")
-        .arg(&args.backend)
-        .stdin(Stdio::null())
-        .stdout(out)
-        .stderr(err);
+        .args([
+            "--listen",
+            &args.listen.to_string(),
+            "--backend",
+            &args.backend,
+        ]);
     if args.resume {
-        learner_cmd.arg("--resume");
+        learner_spec = learner_spec.arg("--resume");
     }
     if args.allow_remote {
-        learner_cmd.arg("--allow-remote");
+        learner_spec = learner_spec.arg("--allow-remote");
     }
-    let mut learner = learner_cmd.spawn().context("starting the learner")?;
+    let mut learner = learner_spec.spawn()?;
     tracing::info!(run_dir = %run_dir.display(), pid = learner.id(), "learner started");
 
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -351,58 +318,49 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     // The learner writes learner.json once its listener is bound (it holds the real port).
     // It serves from then on, a Diffusion-BC warm start included (actors wait for its
     // snapshot), so only the data set-up comes before: a fixed limit is enough.
-    let started = Instant::now();
-    let addr = loop {
-        if let Some(status) = learner.try_wait()? {
-            bail!(
-                "the learner exited ({status}) before serving; {}:\n{}",
-                run_dir.join("logs/learner.log").display(),
-                tail(&run_dir.join("logs/learner.log"), 20)
-            );
-        }
-        if let Ok(text) = std::fs::read_to_string(run_dir.join("learner.json"))
-            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
-            && let Some(a) = v.get("listen").and_then(|a| a.as_str())
-        {
-            let a = a.to_string();
-            if rt.block_on(fetch_status(&a)).is_ok() {
-                break a;
-            }
-        }
-        if started.elapsed() > Duration::from_secs(600) {
-            term(&learner);
-            bail!("the learner did not start serving within 10 minutes");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let addr = wait_until_serving(
+        &learner_spec,
+        &mut learner,
+        Duration::from_secs(600),
+        || {
+            let text = std::fs::read_to_string(run_dir.join("learner.json")).ok()?;
+            let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+            let a = v.get("listen")?.as_str()?.to_string();
+            rt.block_on(fetch_status(&a)).is_ok().then_some(a)
+        },
+    )?;
     tracing::info!(%addr, "learner serving");
 
-    let spawn_actor = |slot: u32| -> anyhow::Result<Child> {
-        let (out, err) = log_file(&run_dir.join("logs"), &format!("actor-{slot}.log"))?;
-        Command::new(&exe)
+    let actor_specs = (0..args.actors)
+        .map(|slot| {
+            ProcessSpec::new(
+                format!("actor {slot}"),
+                &exe,
+                logs.join(format!("actor-{slot}.log")),
+            )
             .arg("actor")
             .arg("--config")
             .arg(&saved)
-            .arg("--learner")
-            .arg(&addr)
-            .arg("--slot")
-            .arg(slot.to_string())
-            .arg("--backend")
-            .arg(&args.backend)
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .spawn()
-            .context("starting an actor")
-    };
-    let mut slots: Vec<Slot> = (0..args.actors)
-        .map(|i| {
-            spawn_actor(i).map(|c| Slot {
-                child: Some(c),
-                restarts: 0,
-            })
+            .args(["--learner", &addr, "--slot", &slot.to_string()])
+            .args(["--backend", &args.backend])
         })
-        .collect::<anyhow::Result<_>>()?;
+        .collect();
+    let mut actors = ActorPool::start(actor_specs, args.max_restarts)?;
+    // Evaluation during training: a separate, lower-priority process on each new policy.
+    let eval_spec = ProcessSpec::new("eval", &exe, logs.join("eval.log"))
+        .arg("eval")
+        .arg("--run")
+        .arg(&run_dir)
+        .args(["--episodes", &config.eval.episodes.to_string()])
+        .args(["--seeds", &config.eval.seeds.to_string()])
+        .arg("--out")
+        .arg(run_dir.join("eval-latest.json"))
+        .arg("--append")
+        .arg(run_dir.join("evals.jsonl"))
+        .args(["--report", &addr, "--backend", &args.backend])
+        .nice(10);
+    let mut schedule = EvalSchedule::new(config.eval.every);
+    let mut evaluating: Option<Child> = None;
 
     let interrupted = dpail_io::process::stop_on_signal();
 
@@ -421,66 +379,31 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     bar.set_prefix("train");
     let mut last_log = Instant::now();
     let mut sent_term = false;
-    // Evaluation during training: a separate, lower-priority process on each new checkpoint.
-    let mut evaluating: Option<Child> = None;
-    let mut last_eval: Option<u64> = None;
-    let mut seen_policy: Option<std::time::SystemTime> = None;
     let mut iteration = 0u64;
-    let spawn_eval = || -> anyhow::Result<Child> {
-        use std::os::unix::process::CommandExt;
-        let (out, err) = log_file(&run_dir.join("logs"), "eval.log")?;
-        let mut c = Command::new(&exe);
-        c.arg("eval")
-            .arg("--run")
-            .arg(&run_dir)
-            .args(["--episodes", &config.eval.episodes.to_string()])
-            .args(["--seeds", &config.eval.seeds.to_string()])
-            .arg("--out")
-            .arg(run_dir.join("eval-latest.json"))
-            .arg("--append")
-            .arg(run_dir.join("evals.jsonl"))
-            .args(["--report", &addr, "--backend", &args.backend])
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err);
-        // SAFETY: nice(2) in the child before exec; it touches no memory of the parent.
-        unsafe {
-            c.pre_exec(|| {
-                libc::nice(10);
-                Ok(())
-            });
-        }
-        c.spawn().context("starting an evaluation")
-    };
     let learner_status = loop {
         if let Some(st) = learner.try_wait()? {
             break st;
         }
         if interrupted.load(std::sync::atomic::Ordering::SeqCst) && !sent_term {
             bar.println("stopping: the learner checkpoints and exits");
-            term(&learner);
+            terminate(&learner);
+            actors.stop();
             sent_term = true;
         }
-        for (i, slot) in slots.iter_mut().enumerate() {
-            let Some(child) = slot.child.as_mut() else {
-                continue;
-            };
-            if let Some(st) = child.try_wait()? {
-                slot.child = None;
-                // A clean exit means the actor saw the run finish.
-                if sent_term || st.success() {
-                    continue;
-                }
-                if slot.restarts >= args.max_restarts {
-                    bar.println(format!("actor {i} exited ({st}); restart limit reached"));
-                    continue;
-                }
-                slot.restarts += 1;
-                bar.println(format!(
-                    "actor {i} exited ({st}); restarting ({} so far)",
-                    slot.restarts
-                ));
-                slot.child = Some(spawn_actor(i as u32)?);
+        for event in actors.poll()? {
+            match event {
+                PoolEvent::Finished { .. } => {}
+                PoolEvent::Restarted {
+                    slot,
+                    status,
+                    restarts,
+                } => bar.println(format!(
+                    "actor {slot} exited ({status}); restarting ({restarts} so far)"
+                )),
+                PoolEvent::GaveUp { slot, status } if !sent_term => bar.println(format!(
+                    "actor {slot} exited ({status}); restart limit reached"
+                )),
+                PoolEvent::GaveUp { .. } => {}
             }
         }
         if let Some(c) = evaluating.as_mut()
@@ -488,16 +411,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         {
             evaluating = None;
         }
-        if config.eval.every > 0 && evaluating.is_none() && !sent_term {
-            let policy = std::fs::metadata(run_dir.join("policy.safetensors"))
-                .and_then(|m| m.modified())
-                .ok();
-            let due = iteration >= last_eval.map_or(config.eval.every, |l| l + config.eval.every);
-            if policy.is_some() && policy != seen_policy && due {
-                seen_policy = policy;
-                last_eval = Some(iteration);
-                evaluating = Some(spawn_eval()?);
-            }
+        if !sent_term && schedule.take(iteration, policy_mtime(&run_dir), evaluating.is_some()) {
+            evaluating = Some(eval_spec.spawn()?);
         }
         if let Ok(s) = rt.block_on(async {
             tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr)).await
@@ -537,49 +452,30 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(250));
     };
     bar.finish_and_clear();
+    actors.stop();
     if let Some(c) = evaluating.as_mut() {
         // Let a running evaluation finish (its line goes to evals.jsonl).
         wait_or_kill(c, Duration::from_secs(300));
     }
     // The final snapshot is always evaluated once when evaluation is on.
-    let final_policy = std::fs::metadata(run_dir.join("policy.safetensors"))
-        .and_then(|m| m.modified())
-        .ok();
-    if config.eval.every > 0
-        && learner_status.success()
-        && !sent_term
-        && final_policy.is_some()
-        && final_policy != seen_policy
-    {
-        let mut c = spawn_eval()?;
+    if learner_status.success() && !sent_term && schedule.final_due(policy_mtime(&run_dir)) {
+        let mut c = eval_spec.spawn()?;
         wait_or_kill(&mut c, Duration::from_secs(600));
     }
     // Actors leave by themselves once they see the run finished; stragglers are stopped.
-    for slot in &mut slots {
-        if let Some(c) = slot.child.as_mut() {
-            wait_or_kill(c, Duration::from_secs(5));
-            if matches!(c.try_wait(), Ok(None)) {
-                term(c);
-            }
-        }
-    }
-    for slot in &mut slots {
-        if let Some(c) = slot.child.as_mut() {
-            wait_or_kill(c, Duration::from_secs(5));
-        }
-    }
+    actors.shutdown(Duration::from_secs(5));
     if !learner_status.success() {
         bail!(
             "the learner failed ({learner_status}); {}:\n{}",
-            run_dir.join("logs/learner.log").display(),
-            tail(&run_dir.join("logs/learner.log"), 20)
+            learner_spec.log.display(),
+            log_tail(&learner_spec.log, 20)
         );
     }
     let summary = std::fs::read_to_string(run_dir.join("summary.json"))
         .context("the learner left no summary.json")?;
     let mut v: serde_json::Value = serde_json::from_str(&summary)?;
     v["run_dir"] = run_dir.display().to_string().into();
-    v["actor_restarts"] = slots.iter().map(|s| s.restarts).sum::<u32>().into();
+    v["actor_restarts"] = actors.restarts().into();
     println!("{}", serde_json::to_string(&v)?);
     Ok(())
 }
