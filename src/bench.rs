@@ -129,8 +129,8 @@ fn emit(
 }
 
 fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyhow::Result<()> {
-    use dpail_sac::replay::{Replay, Sampled};
-    use dpail_sac::{Sac, SacConfig};
+    use dpail_experts::sac::replay::{Replay, Sampled};
+    use dpail_experts::{Sac, SacConfig};
     // The peer's sizes (its observations keep the x position the experts drop).
     for (env, od, ad) in [("halfcheetah", 18, 6), ("walker2d", 18, 6), ("ant", 29, 8)] {
         for &t in threads {

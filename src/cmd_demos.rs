@@ -1,4 +1,4 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Subcommand;
@@ -27,6 +27,13 @@ pub enum DemosCommand {
         /// Locomotion: an expert (its run folder or policy file); repeat for each mode.
         #[arg(long)]
         expert: Vec<PathBuf>,
+        /// Locomotion: the MPPI planner on the simulator acts instead of trained experts
+        /// (settings: the [mpc] section of --config, then --set mpc.KEY=VALUE).
+        #[arg(long, conflicts_with = "expert")]
+        mpc: bool,
+        /// Override a planner setting: `--set mpc.horizon=80` (repeatable; with --mpc).
+        #[arg(long = "set", value_name = "mpc.KEY=VALUE", requires = "mpc")]
+        overrides: Vec<String>,
         /// Locomotion: the modes to record (default: each expert's own). A mode no expert was
         /// trained for is recorded by one whose orbit of the Ant's quarter-turn symmetry
         /// contains it.
@@ -88,20 +95,32 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             action_noise,
             record_expert_action,
             expert,
+            mpc,
+            overrides,
             modes,
             out,
         } => {
-            if !expert.is_empty() {
-                let env = env.ok_or_else(|| anyhow::anyhow!("--env is needed with --expert"))?;
-                return generate_locomotion(
+            let record_cfg = || {
+                let mut cfg = dpail_experts::RecordConfig::default();
+                cfg.episodes_per_mode = episodes.unwrap_or(cfg.episodes_per_mode);
+                cfg.seed = seed.unwrap_or(cfg.seed);
+                cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
+                cfg
+            };
+            if mpc {
+                let env = env.ok_or_else(|| anyhow::anyhow!("--env is needed with --mpc"))?;
+                return generate_mpc(
                     &env,
-                    &expert,
+                    config.as_deref(),
+                    &overrides,
                     &modes,
-                    episodes,
-                    seed,
-                    action_noise,
+                    record_cfg(),
                     &out,
                 );
+            }
+            if !expert.is_empty() {
+                let env = env.ok_or_else(|| anyhow::anyhow!("--env is needed with --expert"))?;
+                return generate_locomotion(&env, &expert, &modes, record_cfg(), &out);
             }
             let mut cfg = match &config {
                 Some(path) => load_section::<MazeDemoConfig>(path, "demos")?,
@@ -176,16 +195,14 @@ fn generate_locomotion(
     env: &str,
     experts: &[PathBuf],
     modes: &[usize],
-    episodes: Option<usize>,
-    seed: Option<u64>,
-    action_noise: Option<f64>,
-    out: &std::path::Path,
+    cfg: dpail_experts::RecordConfig,
+    out: &Path,
 ) -> anyhow::Result<()> {
-    use dpail_sac::ExpertPolicy;
+    use dpail_experts::ExpertPolicy;
     let mut loaded = Vec::new();
     for path in experts {
         let file = if path.is_dir() {
-            path.join(dpail_sac::train::EXPERT_FILE)
+            path.join(dpail_experts::sac::train::EXPERT_FILE)
         } else {
             path.clone()
         };
@@ -225,22 +242,160 @@ fn generate_locomotion(
         }));
         policies.push(policy);
     }
-    let mut cfg = dpail_sac::record::RecordConfig::default();
-    cfg.episodes_per_mode = episodes.unwrap_or(cfg.episodes_per_mode);
-    cfg.seed = seed.unwrap_or(cfg.seed);
-    cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
-    let bar = indicatif::ProgressBar::new((cfg.episodes_per_mode * policies.len()) as u64)
-        .with_style(
-            indicatif::ProgressStyle::with_template(
-                "{msg} [{bar:30}] {pos}/{len} episodes ({elapsed}, eta {eta})",
-            )
-            .expect("valid template"),
+    record_to(env, &mut policies, "sac-experts", sources, &cfg, out)
+}
+
+/// `demos generate --mpc`: the MPPI planner records every requested mode (default: all).
+fn generate_mpc(
+    env: &str,
+    config: Option<&Path>,
+    overrides: &[String],
+    modes: &[usize],
+    cfg: dpail_experts::RecordConfig,
+    out: &Path,
+) -> anyhow::Result<()> {
+    use dpail_experts::{Mpc, MpcConfig};
+    let spec = dpail_env::spec_of(env)?;
+    // The env's measured defaults, then the file's [mpc] section, then --set.
+    let mut table = toml::Table::new();
+    table.insert(
+        "mpc".into(),
+        toml::Value::try_from(MpcConfig::for_env(env))?,
+    );
+    if let Some(path) = config {
+        let section: toml::Table = load_section(path, "mpc")?;
+        table["mpc"]
+            .as_table_mut()
+            .expect("a table")
+            .extend(section);
+    }
+    for o in overrides {
+        if dpail_config::override_key(o)?.first() != Some(&"mpc") {
+            anyhow::bail!("--set {o}: only mpc.KEY=VALUE settings apply here");
+        }
+        dpail_config::apply_override(&mut table, o)?;
+    }
+    let mpc_cfg: MpcConfig = table
+        .remove("mpc")
+        .expect("inserted above")
+        .try_into()
+        .context("the [mpc] settings")?;
+    let modes: Vec<usize> = if modes.is_empty() {
+        (0..spec.num_modes).collect()
+    } else {
+        modes.to_vec()
+    };
+    let mut planners = modes
+        .iter()
+        .map(|&m| Mpc::new(env, m, mpc_cfg.clone()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let sources = modes
+        .iter()
+        .map(|&m| serde_json::json!({ "mode": m, "method": "mppi", "mpc": &mpc_cfg }))
+        .collect();
+    record_to(env, &mut planners, "mpc", sources, &cfg, out)
+}
+
+/// Records with `experts` into `out`, saving every finished episode to `<out>.partial` so
+/// that the same command, run again after a stop, goes on from there; the partial file is
+/// removed once the dataset is written.
+fn record_to<D: dpail_experts::Demonstrator>(
+    env: &str,
+    experts: &mut [D],
+    generator: &str,
+    sources: Vec<serde_json::Value>,
+    cfg: &dpail_experts::RecordConfig,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let partial = PathBuf::from(format!("{}.partial", out.display()));
+    let settings =
+        serde_json::json!({ "generator": generator, "record": cfg, "experts": &sources });
+    let resume = if partial.exists() {
+        let ds = Dataset::read(&partial)?;
+        if ds.meta.env != env || ds.meta.params.get("recording") != Some(&settings) {
+            anyhow::bail!(
+                "{} holds a recording with other settings; remove it to start over",
+                partial.display()
+            );
+        }
+        tracing::info!(
+            "resuming from {} ({} episodes recorded)",
+            partial.display(),
+            ds.episodes.len()
         );
-    bar.set_message(format!("demos {env}"));
-    let ds = dpail_sac::record::record(env, &mut policies, sources, &cfg, |k| bar.inc(k as u64))?;
+        ds.episodes
+    } else {
+        Vec::new()
+    };
+    let spec = dpail_env::spec_of(env)?;
+    let total = cfg.episodes_per_mode * experts.len();
+    let bar = indicatif::ProgressBar::new((total * spec.max_episode_steps) as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} steps, {msg} ({per_sec}, elapsed {elapsed}, eta {eta})",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(format!("demos {env}"));
+    bar.set_position((resume.len() * spec.max_episode_steps) as u64);
+    bar.set_message(format!("{}/{total} episodes", resume.len()));
+    let mut meta = None;
+    let mut last_log = std::time::Instant::now();
+    let ds = dpail_experts::record(
+        env,
+        experts,
+        generator,
+        sources.clone(),
+        cfg,
+        resume,
+        |episodes| {
+            // The partial file is a dataset of the episodes so far, with the settings to check.
+            let m = meta.get_or_insert_with(|| dpail_data::dataset::DatasetMeta {
+                env: env.to_string(),
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+                seed: cfg.seed,
+                generator: generator.to_string(),
+                dpail_version: env!("CARGO_PKG_VERSION").into(),
+                params: serde_json::json!({ "recording": settings }),
+            });
+            let part = Dataset {
+                meta: m.clone(),
+                episodes: episodes.to_vec(),
+            };
+            part.write(&partial)
+                .map_err(|e| dpail_experts::RecordError::Save(e.into()))
+        },
+        |p| match p {
+            dpail_experts::record::RecordProgress::Step => {
+                bar.inc(1);
+                // Without a terminal (a log file) progress goes out as a line a minute.
+                if bar.is_hidden() && last_log.elapsed() > std::time::Duration::from_secs(60) {
+                    last_log = std::time::Instant::now();
+                    let rate = bar.per_sec();
+                    tracing::info!(
+                        "step {}/{} ({rate:.1} steps/s, eta {:.0} min)",
+                        bar.position(),
+                        bar.length().unwrap_or(0),
+                        bar.length().unwrap_or(0).saturating_sub(bar.position()) as f64
+                            / rate.max(1e-9)
+                            / 60.0
+                    );
+                }
+            }
+            dpail_experts::record::RecordProgress::Episode { done, ret } => {
+                // Episodes that end early leave their remaining steps uncounted: skip them.
+                bar.set_position((done * spec.max_episode_steps) as u64);
+                bar.set_message(format!("{done}/{total} episodes, last return {ret:.0}"));
+                if bar.is_hidden() {
+                    tracing::info!("episode {done}/{total}: return {ret:.0}");
+                }
+            }
+        },
+    )?;
     bar.finish_and_clear();
     ds.write(out)
         .with_context(|| format!("writing {}", out.display()))?;
+    let _ = std::fs::remove_file(&partial);
     println!("{}", serde_json::to_string(&summary(&ds, out))?);
     Ok(())
 }

@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Subcommand;
-use dpail_sac::ExpertPolicy;
-use dpail_sac::train::{self, EXPERT_FILE, ExpertRun, ExpertRunConfig, METRICS_FILE};
+use dpail_experts::ExpertPolicy;
+use dpail_experts::sac::train::{self, EXPERT_FILE, ExpertRun, ExpertRunConfig, METRICS_FILE};
 use plotters::prelude::*;
 
 #[derive(Subcommand)]

@@ -250,24 +250,25 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
     };
     // The launcher knows its actors, so it collects from them in lockstep (a run reproduces
-    // from its seed) unless told otherwise with --set.
-    let lockstep_given = dpail_config::overrides_set(&args.overrides, "learner", "lockstep_actors");
-    if !lockstep_given && config.learner.max_version_lag > 0 {
-        // Lagged data means actors keep sending across snapshots: no per-version quota.
-        tracing::info!(
-            "learner.max_version_lag = {}: collecting first come, not in lockstep",
-            config.learner.max_version_lag
-        );
-        config.learner.lockstep_actors = 0;
-    } else if !lockstep_given {
-        config.learner.lockstep_actors = args.actors;
-        config.validate()?;
-    } else if config.learner.lockstep_actors != 0 && config.learner.lockstep_actors != args.actors {
-        bail!(
-            "learner.lockstep_actors = {} waits for that many actor slots, but --actors is {}",
-            config.learner.lockstep_actors,
+    // from its seed) unless the config says otherwise.
+    match config.learner.lockstep_actors {
+        None if config.learner.max_version_lag > 0 => {
+            // Lagged data means actors keep sending across snapshots: no per-version quota.
+            tracing::info!(
+                "learner.max_version_lag = {}: collecting first come, not in lockstep",
+                config.learner.max_version_lag
+            );
+            config.learner.lockstep_actors = Some(0);
+        }
+        None => {
+            config.learner.lockstep_actors = Some(args.actors);
+            config.validate()?;
+        }
+        Some(n) if n != 0 && n != args.actors => bail!(
+            "learner.lockstep_actors = {n} waits for that many actor slots, but --actors is {}",
             args.actors
-        );
+        ),
+        Some(_) => {}
     }
     // A run stopped during its warm start has no checkpoint yet; the learner starts it over.
     if args.resume && !run_dir.join("checkpoints").is_dir() && config.learner.warm_start_steps == 0

@@ -283,3 +283,62 @@ fn experts_train_resume_and_record_demonstrations() {
     );
     assert_eq!((w, h), (1500, 460));
 }
+
+/// `demos generate --mpc`: the planner records every mode with the settings given by `--set`,
+/// and a leftover partial recording of other settings is refused, not mixed in.
+#[test]
+fn demos_generate_with_the_planner_records_and_guards_its_partial_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("hc-mpc.safetensors");
+    let args = |out: &std::path::Path| {
+        let mut c = dpail();
+        c.args([
+            "demos",
+            "generate",
+            "--env",
+            "halfcheetah-v3",
+            "--mpc",
+            "--episodes",
+            "1",
+        ])
+        .args(["--set", "mpc.horizon=3", "--set", "mpc.samples=2", "--out"])
+        .arg(out);
+        c
+    };
+    let s: serde_json::Value = serde_json::from_str(&run_ok(&mut args(&out))).unwrap();
+    assert_eq!(s["generator"], "mpc");
+    assert_eq!(s["episodes_per_mode"], serde_json::json!({"0": 1, "1": 1}));
+    assert_eq!(s["params"]["experts"][1]["mpc"]["horizon"], 3);
+    assert!(
+        !dir.path().join("hc-mpc.safetensors.partial").exists(),
+        "the partial file is removed once the dataset is written"
+    );
+    // A partial file from another recording: refused with its name, nothing written.
+    let other = dir.path().join("other.safetensors");
+    std::fs::copy(&out, dir.path().join("other.safetensors.partial")).unwrap();
+    let o = args(&other).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("other.safetensors.partial") && err.contains("other settings"),
+        "{err}"
+    );
+    assert!(!other.exists());
+    // Settings outside [mpc] are refused.
+    let o = dpail()
+        .args([
+            "demos",
+            "generate",
+            "--env",
+            "halfcheetah-v3",
+            "--mpc",
+            "--set",
+            "learner.seed=1",
+            "--out",
+        ])
+        .arg(&other)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("only mpc.KEY=VALUE"));
+}

@@ -71,9 +71,11 @@ pub struct LearnerConfig {
     /// the learner orders the iteration's data by slot. The data then no longer depends on
     /// which actor happens to be faster, so a run reproduces from its seed. 0: first come,
     /// first taken, from any number of actors (a deployment whose actors come and go).
-    /// `dpail train --actors N` sets it to N unless it is given with `--set` (or
-    /// `max_version_lag` is above 0, which needs first come).
-    pub lockstep_actors: u32,
+    /// Unset (absent from the file and from `--set`): `dpail train --actors N` makes it N
+    /// (0 where `max_version_lag` is above 0, which needs first come), and a learner started
+    /// by itself takes 0. Read it with [`LearnerConfig::lockstep`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lockstep_actors: Option<u32>,
     /// The longest subtrajectory one message may carry, in transitions.
     pub max_subtrajectory_len: usize,
     /// Snapshot chunk size over gRPC, bytes.
@@ -82,6 +84,13 @@ pub struct LearnerConfig {
     pub shm: bool,
     /// Seed of the run: initial weights, batch sampling, diffusion noise, actors' seeds.
     pub seed: u64,
+}
+
+impl LearnerConfig {
+    /// The actor slots collected from in lockstep (0: first come, also where unset).
+    pub fn lockstep(&self) -> u32 {
+        self.lockstep_actors.unwrap_or(0)
+    }
 }
 
 impl Default for LearnerConfig {
@@ -99,7 +108,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 5,
             keep_checkpoints: 3,
             max_version_lag: 0,
-            lockstep_actors: 0,
+            lockstep_actors: None,
             max_subtrajectory_len: 4096,
             snapshot_chunk_bytes: 1 << 20,
             shm: true,
@@ -243,16 +252,18 @@ impl RunConfig {
                 l.bc_ema
             ));
         }
-        if l.lockstep_actors > 0 && l.max_version_lag > 0 {
+        if l.lockstep() > 0 && l.max_version_lag > 0 {
             return bad(format!(
                 "[learner] lockstep_actors {} and max_version_lag {}: actors in lockstep only send for the current snapshot (set one of them to 0)",
-                l.lockstep_actors, l.max_version_lag
+                l.lockstep(),
+                l.max_version_lag
             ));
         }
-        if u64::from(l.lockstep_actors) > l.transitions_per_iteration {
+        if u64::from(l.lockstep()) > l.transitions_per_iteration {
             return bad(format!(
                 "[learner] lockstep_actors {} exceeds transitions_per_iteration {}",
-                l.lockstep_actors, l.transitions_per_iteration
+                l.lockstep(),
+                l.transitions_per_iteration
             ));
         }
         if self.dpail.threads == 0 {
@@ -286,8 +297,6 @@ impl RunConfig {
     }
 }
 
-/// Applies one `section.key=value` override to a parsed TOML table (the value parsed as TOML,
-/// otherwise taken as a string): the `--set` of every command.
 /// The dotted key an override sets (`learner.iterations` of `learner.iterations = 10`), as
 /// [`apply_override`] reads it.
 pub fn override_key(o: &str) -> Result<Vec<&str>, ConfigError> {
@@ -301,13 +310,8 @@ pub fn override_key(o: &str) -> Result<Vec<&str>, ConfigError> {
     Ok(parts)
 }
 
-/// Whether `overrides` set `section.field` (so a launcher's own choice for it gives way).
-pub fn overrides_set(overrides: &[String], section: &str, field: &str) -> bool {
-    overrides
-        .iter()
-        .any(|o| override_key(o).is_ok_and(|k| k == [section, field]))
-}
-
+/// Applies one `section.key=value` override to a parsed TOML table (the value parsed as TOML,
+/// otherwise taken as a string): the `--set` of every command.
 pub fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
     let parts = override_key(o)?;
     let key = parts.join(".");
@@ -346,16 +350,18 @@ mod tests {
     }
 
     #[test]
-    fn overrides_set_reads_keys_as_overrides_apply_them() {
-        let o = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-        let set = |v: &[&str]| overrides_set(&o(v), "learner", "lockstep_actors");
-        assert!(set(&["learner.lockstep_actors=3"]));
-        assert!(set(&["dpail.lr=1e-3", " learner.lockstep_actors = 0"]));
-        assert!(!set(&["learner.lockstep=1", "dpail.lockstep_actors=1"]));
-        assert!(
-            !set(&["learner.lockstep_actors"]),
-            "no '=': not an override"
-        );
+    fn lockstep_is_unset_unless_the_file_or_a_set_gives_it() {
+        let unset = RunConfig::from_toml("[learner]\niterations = 3\n", &[], "t").unwrap();
+        assert_eq!(unset.learner.lockstep_actors, None);
+        assert_eq!(unset.learner.lockstep(), 0);
+        assert!(!unset.to_toml().contains("lockstep_actors"));
+        let set = RunConfig::from_toml("", &["learner.lockstep_actors=0".into()], "t").unwrap();
+        assert_eq!(set.learner.lockstep_actors, Some(0));
+        let file = RunConfig::from_toml("[learner]\nlockstep_actors = 2\n", &[], "t").unwrap();
+        assert_eq!(file.learner.lockstep_actors, Some(2));
+        // What a launcher saved comes back as it was set.
+        let again = RunConfig::from_toml(&file.to_toml(), &[], "t").unwrap();
+        assert_eq!(again.learner.lockstep_actors, Some(2));
     }
 
     #[test]

@@ -78,6 +78,29 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// An episode of `mode` from the reset with `seed`, with no steps yet.
+    pub fn new(mode: usize, seed: u64) -> Self {
+        Self {
+            observations: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            next_observations: Vec::new(),
+            terminated: false,
+            truncated: false,
+            mode,
+            seed,
+        }
+    }
+
+    /// Appends one transition, stored in float32 as the dataset keeps it.
+    pub fn push(&mut self, obs: &[f64], action: &[f64], reward: f64, next_obs: &[f64]) {
+        self.observations.extend(obs.iter().map(|&v| v as f32));
+        self.actions.extend(action.iter().map(|&v| v as f32));
+        self.rewards.push(reward as f32);
+        self.next_observations
+            .extend(next_obs.iter().map(|&v| v as f32));
+    }
+
     pub fn len(&self) -> usize {
         self.rewards.len()
     }

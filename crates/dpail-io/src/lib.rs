@@ -19,6 +19,27 @@ pub fn append_json_line(path: &Path, line: &serde_json::Value) -> io::Result<()>
     f.sync_data()
 }
 
+/// Keeps the lines of a JSON-lines file whose `key` is a number at most `upto` (a run resumed
+/// from a checkpoint drops the lines written after it); a missing file is left missing.
+pub fn truncate_json_lines(path: &Path, key: &str, upto: u64) -> io::Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get(key).and_then(|i| i.as_u64()))
+                .is_some_and(|i| i <= upto)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    atomic_write(path, kept.as_bytes())
+}
+
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one, never a
 /// torn mix: temp file in the same folder, fsync, rename over the target, fsync the folder.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {
@@ -66,6 +87,24 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "temp file left behind: {names:?}");
+    }
+
+    #[test]
+    fn truncating_json_lines_keeps_the_lines_up_to_the_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("metrics.jsonl");
+        truncate_json_lines(&p, "step", 5).unwrap();
+        assert!(!p.exists(), "a missing file stays missing");
+        fs::write(
+            &p,
+            "{\"step\":1}\n{\"step\":5,\"x\":2}\nnot json\n{\"other\":3}\n{\"step\":6}\n",
+        )
+        .unwrap();
+        truncate_json_lines(&p, "step", 5).unwrap();
+        assert_eq!(
+            fs::read_to_string(&p).unwrap(),
+            "{\"step\":1}\n{\"step\":5,\"x\":2}\n"
+        );
     }
 }
 

@@ -126,21 +126,7 @@ pub(crate) fn truncate_metrics_by(
     key: &str,
     upto: u64,
 ) -> Result<(), LearnerError> {
-    let path = run_dir.join("metrics.jsonl");
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        return Ok(());
-    };
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v.get(key).and_then(|i| i.as_u64()))
-                .is_some_and(|i| i <= upto)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    dpail_io::atomic_write(&path, kept.as_bytes())?;
+    dpail_io::truncate_json_lines(&run_dir.join("metrics.jsonl"), key, upto)?;
     Ok(())
 }
 
@@ -280,7 +266,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         transitions_per_iteration: cfg.learner.transitions_per_iteration,
         updates_per_iteration: cfg.learner.updates_per_iteration,
         max_version_lag: cfg.learner.max_version_lag,
-        lockstep_actors: cfg.learner.lockstep_actors,
+        lockstep_actors: cfg.learner.lockstep(),
     };
     let state = LearnerState {
         phase: if warm_start_steps > 0 {

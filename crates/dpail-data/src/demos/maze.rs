@@ -212,16 +212,7 @@ pub fn controller_episode(
     let mut noise_rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let noise = Normal::new(0.0, action_noise.max(0.0)).expect("non-negative std");
     let mut obs = env.reset(Some(seed));
-    let mut ep = Episode {
-        observations: Vec::new(),
-        actions: Vec::new(),
-        rewards: Vec::new(),
-        next_observations: Vec::new(),
-        terminated: false,
-        truncated: false,
-        mode: goal,
-        seed,
-    };
+    let mut ep = Episode::new(goal, seed);
     loop {
         let expert = ctrl.action([obs[0], obs[1]], [obs[2], obs[3]], target);
         let mut a = expert;
@@ -232,11 +223,7 @@ pub fn controller_episode(
         }
         let step = env.step(&a)?;
         let recorded = if record_expert_action { &expert } else { &a };
-        ep.observations.extend(obs.iter().map(|&v| v as f32));
-        ep.actions.extend(recorded.iter().map(|&v| v as f32));
-        ep.rewards.push(step.reward as f32);
-        ep.next_observations
-            .extend(step.obs.iter().map(|&v| v as f32));
+        ep.push(&obs, recorded, step.reward, &step.obs);
         obs = step.obs.clone();
         if step.done() {
             ep.terminated = step.terminated;

@@ -1,9 +1,10 @@
 //! Recording demonstrations from experts, and merging per-mode files into one dataset.
 
 use dpail_data::Dataset;
-use dpail_sac::mlp::Mlp;
-use dpail_sac::record::{RecordConfig, record};
-use dpail_sac::{ExpertPolicy, InputMap};
+use dpail_data::dataset::Episode;
+use dpail_experts::record::{RecordConfig, RecordError, RecordProgress};
+use dpail_experts::sac::mlp::Mlp;
+use dpail_experts::{Demonstrator, ExpertPolicy, InputMap};
 use rand::SeedableRng;
 
 fn expert(env: &str, obs_dim: usize, act_dim: usize, mode: usize, seed: u64) -> ExpertPolicy {
@@ -11,6 +12,30 @@ fn expert(env: &str, obs_dim: usize, act_dim: usize, mode: usize, seed: u64) -> 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let actor = Mlp::new(&[input.dim(), 16, 2 * act_dim], &mut rng);
     ExpertPolicy::new(actor, input, env.into(), mode)
+}
+
+/// Records without resuming or saving.
+fn record<D: Demonstrator>(
+    env: &str,
+    experts: &mut [D],
+    sources: Vec<serde_json::Value>,
+    cfg: &RecordConfig,
+    mut episodes_done: impl FnMut(usize),
+) -> Result<Dataset, RecordError> {
+    dpail_experts::record(
+        env,
+        experts,
+        "test",
+        sources,
+        cfg,
+        Vec::new(),
+        |_| Ok(()),
+        |p| {
+            if let RecordProgress::Episode { .. } = p {
+                episodes_done(1)
+            }
+        },
+    )
 }
 
 #[test]
@@ -106,4 +131,88 @@ fn an_ant_expert_serves_every_direction() {
     assert!(expert("halfcheetah-v3", 18, 6, 0, 1).for_mode(1).is_err());
     let g = expert("antgoal-v3", 29, 8, 0, 1);
     assert!(g.clone().for_mode(2).is_ok() && g.for_mode(5).is_err());
+}
+
+/// A recording stopped after some episodes goes on from them to the same dataset, and one
+/// given another recording's episodes refuses to resume.
+#[test]
+fn a_stopped_recording_resumes_to_the_same_dataset() {
+    let cfg = RecordConfig {
+        episodes_per_mode: 2,
+        action_noise: 0.01,
+        seed: 7,
+    };
+    let mut experts = vec![
+        expert("halfcheetah-v3", 18, 6, 0, 1),
+        expert("halfcheetah-v3", 18, 6, 1, 2),
+    ];
+    let mut saved: Vec<Vec<Episode>> = Vec::new();
+    let full = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut experts,
+        "test",
+        vec![],
+        &cfg,
+        Vec::new(),
+        |eps| {
+            saved.push(eps.to_vec());
+            Ok(())
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(saved.len(), 4, "one save per episode");
+    assert_eq!(saved[3], full.episodes);
+    // Stopped after three episodes (into the second mode): the rest are recorded, not redone.
+    let mut recorded = 0;
+    let resumed = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut experts,
+        "test",
+        vec![],
+        &cfg,
+        saved[2].clone(),
+        |_| Ok(()),
+        |p| {
+            if let RecordProgress::Episode { done, .. } = p {
+                recorded += 1;
+                assert_eq!(done, 4);
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(recorded, 1);
+    assert_eq!(resumed.episodes, full.episodes);
+    assert_eq!(resumed.meta.params, full.meta.params);
+    // Episodes of another seed are not this recording's start.
+    let other = RecordConfig {
+        seed: 8,
+        ..cfg.clone()
+    };
+    let err = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut experts,
+        "test",
+        vec![],
+        &other,
+        saved[0].clone(),
+        |_| Ok(()),
+        |_| {},
+    )
+    .unwrap_err();
+    assert!(matches!(err, RecordError::Resume(_)), "{err}");
+    assert!(err.to_string().contains("seed"), "{err}");
+    // A failing save stops the recording with the saver's error.
+    let err = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut experts,
+        "test",
+        vec![],
+        &cfg,
+        Vec::new(),
+        |_| Err(RecordError::Save("disk full".into())),
+        |_| {},
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("disk full"), "{err}");
 }

@@ -2,7 +2,7 @@
 //! action gives the turned next state, and the +y reward becomes the +x one.
 
 use dpail_env as env;
-use dpail_sac::symmetry::{turn_action, turn_obs};
+use dpail_experts::symmetry::{turn_action, turn_obs};
 use rand::{Rng, SeedableRng};
 
 #[test]

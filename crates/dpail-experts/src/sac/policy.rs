@@ -5,8 +5,8 @@ use std::path::Path;
 
 use dpail_io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
 
-use crate::agent::deterministic_action;
-use crate::mlp::{Mlp, Tape};
+use crate::sac::agent::deterministic_action;
+use crate::sac::mlp::{Mlp, Tape};
 use crate::symmetry;
 
 pub const EXPERT_FORMAT: &str = "dpail-sac-expert";

@@ -7,8 +7,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::adam::Adam;
-use crate::mlp::{Mlp, Tape};
+use crate::sac::adam::Adam;
+use crate::sac::mlp::{Mlp, Tape};
 
 /// SAC's hyperparameters: the authors' and CleanRL's values by default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -23,10 +23,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Sac, SacConfig, UpdateStats};
-use crate::expert::{ExpertPolicy, InputMap};
-use crate::mlp::Mlp;
-use crate::replay::{Replay, Sampled};
+use crate::sac::agent::{Sac, SacConfig, UpdateStats};
+use crate::sac::mlp::Mlp;
+use crate::sac::policy::{ExpertPolicy, InputMap};
+use crate::sac::replay::{Replay, Sampled};
 
 pub const CHECKPOINT_FORMAT: &str = "dpail-sac-checkpoint";
 pub const CHECKPOINT_VERSION: u64 = 1;
@@ -713,18 +713,5 @@ fn accumulate(acc: &mut (UpdateStats, u64), s: &UpdateStats) {
 
 /// Drops metrics lines of steps after `step` (written after the checkpoint a run resumes from).
 fn truncate_metrics(path: &Path, step: u64) -> Result<(), ExpertError> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
-                .is_some_and(|s| s <= step)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    atomic_write(path, kept.as_bytes()).map_err(io_err(path))
+    dpail_io::truncate_json_lines(path, "step", step).map_err(io_err(path))
 }

@@ -3,7 +3,7 @@
 use std::sync::atomic::AtomicBool;
 
 use dpail_env::{Env, EnvError, EnvSpec, Info, SimState, Step};
-use dpail_sac::train::{self, ExpertRun, ExpertRunConfig};
+use dpail_experts::sac::train::{self, ExpertRun, ExpertRunConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -145,7 +145,8 @@ fn sac_learns_to_reach_a_point() {
         );
     }
     assert!(dir.path().join(train::CHECKPOINT_FILE).exists());
-    let (loaded, _) = dpail_sac::ExpertPolicy::load(&dir.path().join(train::EXPERT_FILE)).unwrap();
+    let (loaded, _) =
+        dpail_experts::ExpertPolicy::load(&dir.path().join(train::EXPERT_FILE)).unwrap();
     assert_eq!(loaded.actor.sizes(), &[4, 64, 64, 4]);
 }
 

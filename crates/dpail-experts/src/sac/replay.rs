@@ -17,7 +17,7 @@ pub struct Replay {
     pub done: Vec<f32>,
 }
 
-/// Sampled rows, laid out for [`crate::agent::Batch`].
+/// Sampled rows, laid out for [`crate::sac::agent::Batch`].
 #[derive(Default)]
 pub struct Sampled {
     pub n: usize,
@@ -29,8 +29,8 @@ pub struct Sampled {
 }
 
 impl Sampled {
-    pub fn batch(&self) -> crate::agent::Batch<'_> {
-        crate::agent::Batch {
+    pub fn batch(&self) -> crate::sac::agent::Batch<'_> {
+        crate::sac::agent::Batch {
             n: self.n,
             obs: &self.obs,
             act: &self.act,

@@ -1,0 +1,210 @@
+//! Recording demonstrations from experts: each mode's expert acts (plus the authors' Gaussian
+//! action noise) for a number of episodes, and the executed actions are stored with the states
+//! in the project's dataset format, with each mode's expert return and summed progress (the
+//! paper's score normaliser) in the dataset's `params`.
+//!
+//! Any [`Demonstrator`] records: a trained SAC policy ([`ExpertPolicy`]) or the MPPI planner
+//! ([`Mpc`]), which needs the simulator's state rather than the observation. A recording can
+//! resume: [`record`] starts after the episodes it is given and reports each finished episode,
+//! so a caller that saves them loses at most one episode to a stop.
+
+use dpail_data::dataset::{Dataset, DatasetMeta, Episode};
+use dpail_data::demos::expert_scores;
+use dpail_env::{self as env, Env, EnvError};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::mpc::{Mpc, MpcError};
+use crate::sac::policy::ExpertPolicy;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    pub episodes_per_mode: usize,
+    /// σ of the Gaussian noise added to the expert's action (the authors': 0.01); the noisy
+    /// action, clipped to the bounds, is executed and recorded.
+    pub action_noise: f64,
+    /// Fixes every episode's reset and noise.
+    pub seed: u64,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        Self {
+            episodes_per_mode: 10,
+            action_noise: 0.01,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Mpc(#[from] MpcError),
+    /// The episodes to resume from are not the start of this recording.
+    #[error("cannot resume: {0}")]
+    Resume(String),
+    /// The caller's saving of the episodes recorded so far failed.
+    #[error("saving the episodes recorded so far: {0}")]
+    Save(#[source] Box<dyn std::error::Error + Send + Sync>),
+}
+
+/// An expert that acts for one mode.
+pub trait Demonstrator {
+    fn mode(&self) -> usize;
+    /// A new episode begins from the reset with `seed`.
+    fn begin_episode(&mut self, _seed: u64) {}
+    /// The action for `env`'s current state, whose observation is `obs`.
+    fn act(&mut self, env: &dyn Env, obs: &[f64]) -> Result<Vec<f64>, RecordError>;
+}
+
+impl Demonstrator for ExpertPolicy {
+    fn mode(&self) -> usize {
+        self.mode
+    }
+    fn act(&mut self, _env: &dyn Env, obs: &[f64]) -> Result<Vec<f64>, RecordError> {
+        Ok(ExpertPolicy::act(self, obs))
+    }
+}
+
+impl Demonstrator for Mpc {
+    fn mode(&self) -> usize {
+        Mpc::mode(self)
+    }
+    fn begin_episode(&mut self, seed: u64) {
+        self.reset(seed);
+    }
+    fn act(&mut self, env: &dyn Env, _obs: &[f64]) -> Result<Vec<f64>, RecordError> {
+        Ok(Mpc::act(self, &env.state())?)
+    }
+}
+
+/// The reset seed of episode `e` of mode `mode`.
+pub fn demo_seed(seed: u64, mode: usize, e: usize) -> u64 {
+    seed.wrapping_mul(1_000_000)
+        .wrapping_add(mode as u64 * 1000 + e as u64)
+}
+
+/// How far a recording is, for progress displays.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RecordProgress {
+    /// One environment step of the episode in progress.
+    Step,
+    /// An episode ended with this return; `done` episodes are recorded in all.
+    Episode { done: usize, ret: f64 },
+}
+
+/// Records `config.episodes_per_mode` episodes with each expert (in its own mode) in
+/// `env_name`, after the `resume` episodes already recorded (a prefix of this very recording,
+/// checked by mode and seed). `sources` describes each expert for the dataset's metadata, and
+/// `generator` names the method (`sac-experts`, `mpc`). `on_episode` sees all episodes so far
+/// after each new one (to save them).
+#[allow(clippy::too_many_arguments)]
+pub fn record<D: Demonstrator>(
+    env_name: &str,
+    experts: &mut [D],
+    generator: &str,
+    sources: Vec<serde_json::Value>,
+    config: &RecordConfig,
+    resume: Vec<Episode>,
+    mut on_episode: impl FnMut(&[Episode]) -> Result<(), RecordError>,
+    mut progress: impl FnMut(RecordProgress),
+) -> Result<Dataset, RecordError> {
+    let spec = env::spec_of(env_name)?;
+    let noise = Normal::new(0.0, config.action_noise.max(0.0)).expect("finite σ");
+    let plan: Vec<(usize, u64)> = experts
+        .iter()
+        .flat_map(|d| {
+            let m = d.mode();
+            (0..config.episodes_per_mode).map(move |e| (m, demo_seed(config.seed, m, e)))
+        })
+        .collect();
+    if resume.len() > plan.len() {
+        return Err(RecordError::Resume(format!(
+            "{} episodes recorded, this recording has {}",
+            resume.len(),
+            plan.len()
+        )));
+    }
+    if let Some((i, (ep, want))) = resume
+        .iter()
+        .zip(&plan)
+        .enumerate()
+        .find(|(_, (ep, want))| (ep.mode, ep.seed) != **want)
+    {
+        return Err(RecordError::Resume(format!(
+            "episode {i} has mode {} and seed {}, this recording's has mode {} and seed {}",
+            ep.mode, ep.seed, want.0, want.1
+        )));
+    }
+    let mut episodes = resume;
+    for expert in experts.iter_mut() {
+        let mode = expert.mode();
+        let mut env = env::make(env_name, Some(mode))?;
+        for e in 0..config.episodes_per_mode {
+            let seed = demo_seed(config.seed, mode, e);
+            if episodes.iter().any(|ep| ep.mode == mode && ep.seed == seed) {
+                continue;
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut obs = env.reset(Some(seed));
+            expert.begin_episode(seed);
+            let mut ep = Episode::new(mode, seed);
+            loop {
+                let action: Vec<f64> = expert
+                    .act(env.as_ref(), &obs)?
+                    .into_iter()
+                    .map(|a| {
+                        let n = if config.action_noise > 0.0 {
+                            noise.sample(&mut rng)
+                        } else {
+                            0.0
+                        };
+                        (a + n).clamp(spec.act_low, spec.act_high)
+                    })
+                    .collect();
+                let step = env.step(&action)?;
+                progress(RecordProgress::Step);
+                ep.push(&obs, &action, step.reward, &step.obs);
+                if step.done() {
+                    ep.terminated = step.terminated;
+                    ep.truncated = step.truncated;
+                    break;
+                }
+                obs = step.obs;
+            }
+            let ret = ep.rewards.iter().map(|&r| r as f64).sum();
+            episodes.push(ep);
+            on_episode(&episodes)?;
+            progress(RecordProgress::Episode {
+                done: episodes.len(),
+                ret,
+            });
+        }
+    }
+    let mut ds = Dataset {
+        meta: DatasetMeta {
+            env: env_name.to_string(),
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            seed: config.seed,
+            generator: generator.into(),
+            dpail_version: env!("CARGO_PKG_VERSION").into(),
+            params: serde_json::json!({
+                "episodes_per_mode": config.episodes_per_mode,
+                "action_noise": config.action_noise,
+                "experts": sources,
+            }),
+        },
+        episodes,
+    };
+    let (ret, prog) = expert_scores(&ds, spec.num_modes, spec.dt);
+    ds.meta.params["expert_return"] = ret.into();
+    ds.meta.params["expert_progress"] = prog.into();
+    Ok(ds)
+}
