@@ -33,10 +33,16 @@ pub struct MpcConfig {
     pub temperature: f64,
     /// Discount inside the horizon.
     pub gamma: f64,
-    /// Subtracted from a sample's score when it ends unhealthy (a fall).
+    /// Subtracted, undiscounted, from a sample's score when it ends unhealthy (a fall): a fall
+    /// anywhere in the horizon costs what the rest of the episode would have paid.
     pub fall_penalty: f64,
     /// Added when it ends by reaching its goal (AntGoal).
     pub success_bonus: f64,
+    /// The most progress per step (the mode's velocity) the planner is paid for; unset: no
+    /// limit. A walker that plans for ever more speed ends up falling, so its planner is paid
+    /// for a steady pace; the recorded rewards are the environment's own.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub progress_cap: Option<f64>,
     /// Fixes the perturbations (with the episode's reset seed).
     pub seed: u64,
 }
@@ -51,8 +57,9 @@ impl Default for MpcConfig {
             noise_smoothing: 0.5,
             temperature: 0.1,
             gamma: 0.99,
-            fall_penalty: 100.0,
+            fall_penalty: 1000.0,
             success_bonus: 100.0,
+            progress_cap: None,
             seed: 0,
         }
     }
@@ -72,13 +79,15 @@ pub enum MpcError {
 
 impl MpcConfig {
     /// The settings measured to work per environment (docs/results.md): a walker must look
-    /// 0.6 s ahead (80 steps of 8 ms) to see a fall coming, with smooth perturbations.
+    /// 0.64 s ahead (80 steps of 8 ms) to see a fall coming, with smooth perturbations, and
+    /// keeps a steady pace.
     pub fn for_env(env: &str) -> Self {
         match env {
             "walker2d-v3" => Self {
                 horizon: 80,
                 samples: 32,
                 noise_smoothing: 0.8,
+                progress_cap: Some(3.2),
                 ..Self::default()
             },
             _ => Self::default(),
@@ -115,6 +124,15 @@ impl MpcConfig {
                 "temperature",
                 self.temperature.to_string(),
                 "must be positive",
+            );
+        }
+        if let Some(cap) = self.progress_cap
+            && !cap.is_finite()
+        {
+            return bad(
+                "progress_cap",
+                cap.to_string(),
+                "must be finite (leave it unset for none)",
             );
         }
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
@@ -196,16 +214,24 @@ impl Mpc {
                 }
             }
             let cfg = &self.config;
-            let scores: Vec<f64> = self
+            let scores: Vec<Score> = self
                 .rollouts
                 .par_iter_mut()
                 .zip(candidates.par_chunks(h * d))
                 .map(|(env, cand)| score(env.as_mut(), state, cand, d, cfg))
                 .collect::<Result<_, _>>()?;
-            let best = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let worst = scores.iter().cloned().fold(f64::INFINITY, f64::min);
+            // λ follows the spread of the samples that stay healthy, so that one fallen sample
+            // does not flatten the weights of all the others (its own weight is then ~0).
+            let all: Vec<f64> = scores.iter().map(|s| s.value).collect();
+            let healthy: Vec<f64> = scores.iter().filter(|s| !s.fell).map(|s| s.value).collect();
+            let spread = if healthy.len() >= 2 { &healthy } else { &all };
+            let best = all.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let worst = spread.iter().cloned().fold(f64::INFINITY, f64::min);
             let lambda = cfg.temperature * (best - worst).max(1e-9);
-            let weights: Vec<f64> = scores.iter().map(|s| ((s - best) / lambda).exp()).collect();
+            let weights: Vec<f64> = scores
+                .iter()
+                .map(|s| ((s.value - best) / lambda).exp())
+                .collect();
             let total: f64 = weights.iter().sum();
             self.plan.iter_mut().for_each(|a| *a = 0.0);
             for (w, cand) in weights.iter().zip(candidates.chunks(h * d)) {
@@ -226,33 +252,51 @@ impl Mpc {
     }
 }
 
-/// The discounted score of one candidate plan rolled out from `state`.
+/// A candidate plan's discounted reward over the horizon, with the fall penalty or success
+/// bonus added at its end.
+struct Score {
+    value: f64,
+    fell: bool,
+}
+
+/// The score of one candidate plan rolled out from `state`.
 fn score(
     env: &mut dyn Env,
     state: &SimState,
     plan: &[f64],
     d: usize,
     cfg: &MpcConfig,
-) -> Result<f64, EnvError> {
+) -> Result<Score, EnvError> {
     env.set_state(state)?;
-    let mut total = 0.0;
+    let mut value = 0.0;
     let mut discount = 1.0;
     for action in plan.chunks(d) {
         let step = env.step(action)?;
-        total += discount * step.reward;
+        let mut reward = step.reward;
+        if let Some(cap) = cfg.progress_cap {
+            let progress = step
+                .info
+                .mode_progress
+                .get(env.mode())
+                .copied()
+                .unwrap_or(0.0);
+            reward -= progress - progress.min(cap);
+        }
+        value += discount * reward;
         if step.terminated {
-            total += discount
-                * if step.info.success {
-                    cfg.success_bonus
-                } else {
-                    -cfg.fall_penalty
-                };
-            break;
+            if step.info.success {
+                value += discount * cfg.success_bonus;
+                break;
+            }
+            return Ok(Score {
+                value: value - cfg.fall_penalty,
+                fell: true,
+            });
         }
         if step.truncated {
             break;
         }
         discount *= cfg.gamma;
     }
-    Ok(total)
+    Ok(Score { value, fell: false })
 }

@@ -53,6 +53,26 @@ fn mppi_moves_the_cheetah_the_way_its_mode_pays_and_repeats_itself() {
     assert_eq!(run(0, 40, |env| again.act(&env.state()).unwrap()), (ret, x));
 }
 
+/// Capping the progress the planner is paid for slows the cheetah down; the environment's
+/// reward, which the episode records, is not capped.
+#[test]
+fn a_progress_cap_keeps_the_pace_down() {
+    let mut free = Mpc::new("halfcheetah-v3", 0, small()).unwrap();
+    free.reset(1);
+    let (_, x_free) = run(0, 40, |env| free.act(&env.state()).unwrap());
+    let capped_cfg = MpcConfig {
+        progress_cap: Some(0.2),
+        ..small()
+    };
+    let mut capped = Mpc::new("halfcheetah-v3", 0, capped_cfg).unwrap();
+    capped.reset(1);
+    let (_, x_capped) = run(0, 40, |env| capped.act(&env.state()).unwrap());
+    assert!(
+        x_capped < x_free - 0.3,
+        "capped at 0.2 m/s: x {x_capped:.2} against {x_free:.2} uncapped"
+    );
+}
+
 #[test]
 fn bad_settings_are_refused_by_name() {
     for (cfg, key) in [
