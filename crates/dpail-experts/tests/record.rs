@@ -133,6 +133,25 @@ fn an_ant_expert_serves_every_direction() {
     assert!(g.clone().for_mode(2).is_ok() && g.for_mode(5).is_err());
 }
 
+/// Records HalfCheetah after the `resume` episodes, handing every save to `save`.
+fn cheetah_from(
+    experts: &mut [ExpertPolicy],
+    cfg: &RecordConfig,
+    resume: Vec<Episode>,
+    save: impl FnMut(&[Episode]) -> Result<(), RecordError>,
+) -> Result<Dataset, RecordError> {
+    dpail_experts::record(
+        "halfcheetah-v3",
+        experts,
+        "test",
+        vec![],
+        cfg,
+        resume,
+        save,
+        |_| {},
+    )
+}
+
 /// A recording stopped after some episodes goes on from them to the same dataset, and one
 /// given another recording's episodes refuses to resume.
 #[test]
@@ -147,41 +166,21 @@ fn a_stopped_recording_resumes_to_the_same_dataset() {
         expert("halfcheetah-v3", 18, 6, 1, 2),
     ];
     let mut saved: Vec<Vec<Episode>> = Vec::new();
-    let full = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut experts,
-        "test",
-        vec![],
-        &cfg,
-        Vec::new(),
-        |eps| {
-            saved.push(eps.to_vec());
-            Ok(())
-        },
-        |_| {},
-    )
+    let full = cheetah_from(&mut experts, &cfg, Vec::new(), |eps| {
+        saved.push(eps.to_vec());
+        Ok(())
+    })
     .unwrap();
     assert_eq!(saved.len(), 4, "one save per episode");
     assert_eq!(saved[3], full.episodes);
     // Stopped after three episodes (into the second mode): the rest are recorded, not redone.
-    let mut recorded = 0;
-    let resumed = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut experts,
-        "test",
-        vec![],
-        &cfg,
-        saved[2].clone(),
-        |_| Ok(()),
-        |p| {
-            if let RecordProgress::Episode { done, .. } = p {
-                recorded += 1;
-                assert_eq!(done, 4);
-            }
-        },
-    )
+    let mut saves = Vec::new();
+    let resumed = cheetah_from(&mut experts, &cfg, saved[2].clone(), |eps| {
+        saves.push(eps.len());
+        Ok(())
+    })
     .unwrap();
-    assert_eq!(recorded, 1);
+    assert_eq!(saves, [4], "only the fourth episode is recorded");
     assert_eq!(resumed.episodes, full.episodes);
     assert_eq!(resumed.meta.params, full.meta.params);
     // Episodes of another seed are not this recording's start.
@@ -189,30 +188,13 @@ fn a_stopped_recording_resumes_to_the_same_dataset() {
         seed: 8,
         ..cfg.clone()
     };
-    let err = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut experts,
-        "test",
-        vec![],
-        &other,
-        saved[0].clone(),
-        |_| Ok(()),
-        |_| {},
-    )
-    .unwrap_err();
+    let err = cheetah_from(&mut experts, &other, saved[0].clone(), |_| Ok(())).unwrap_err();
     assert!(matches!(err, RecordError::Resume(_)), "{err}");
     assert!(err.to_string().contains("seed"), "{err}");
     // A failing save stops the recording with the saver's error.
-    let err = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut experts,
-        "test",
-        vec![],
-        &cfg,
-        Vec::new(),
-        |_| Err(RecordError::Save("disk full".into())),
-        |_| {},
-    )
+    let err = cheetah_from(&mut experts, &cfg, Vec::new(), |_| {
+        Err(RecordError::Save("disk full".into()))
+    })
     .unwrap_err();
     assert!(err.to_string().contains("disk full"), "{err}");
 }
