@@ -338,28 +338,27 @@ fn record_to<D: dpail_experts::Demonstrator>(
     bar.set_prefix(format!("demos {env}"));
     bar.set_position((resume.len() * spec.max_episode_steps) as u64);
     bar.set_message(format!("{}/{total} episodes", resume.len()));
-    let mut meta = None;
+    // The partial file is a dataset of the episodes so far, with the settings to check.
+    let partial_meta = dpail_data::dataset::DatasetMeta {
+        env: env.to_string(),
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        seed: cfg.seed,
+        generator: generator.to_string(),
+        dpail_version: env!("CARGO_PKG_VERSION").into(),
+        params: serde_json::json!({ "recording": settings }),
+    };
     let mut last_log = std::time::Instant::now();
     let ds = dpail_experts::record(
         env,
         experts,
         generator,
-        sources.clone(),
+        sources,
         cfg,
         resume,
         |episodes| {
-            // The partial file is a dataset of the episodes so far, with the settings to check.
-            let m = meta.get_or_insert_with(|| dpail_data::dataset::DatasetMeta {
-                env: env.to_string(),
-                obs_dim: spec.obs_dim,
-                act_dim: spec.act_dim,
-                seed: cfg.seed,
-                generator: generator.to_string(),
-                dpail_version: env!("CARGO_PKG_VERSION").into(),
-                params: serde_json::json!({ "recording": settings }),
-            });
             let part = Dataset {
-                meta: m.clone(),
+                meta: partial_meta.clone(),
                 episodes: episodes.to_vec(),
             };
             part.write(&partial)

@@ -142,15 +142,18 @@ pub fn record<D: Demonstrator>(
             ep.mode, ep.seed, want.0, want.1
         )));
     }
+    // `resume` is checked to be the plan's first episodes: go on after them.
+    let n = config.episodes_per_mode;
+    let done = resume.len();
     let mut episodes = resume;
-    for expert in experts.iter_mut() {
+    for (i, expert) in experts.iter_mut().enumerate() {
+        if (i + 1) * n <= done {
+            continue;
+        }
         let mode = expert.mode();
         let mut env = env::make(env_name, Some(mode))?;
-        for e in 0..config.episodes_per_mode {
+        for e in done.saturating_sub(i * n)..n {
             let seed = demo_seed(config.seed, mode, e);
-            if episodes.iter().any(|ep| ep.mode == mode && ep.seed == seed) {
-                continue;
-            }
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut obs = env.reset(Some(seed));
             expert.begin_episode(seed);
