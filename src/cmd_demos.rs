@@ -43,6 +43,11 @@ pub enum DemosCommand {
         /// (DART-style) instead of the noisy one executed (D4RL).
         #[arg(long)]
         record_expert_action: bool,
+        /// Tries per episode: locomotion redoes one that ends early (a fall) from another
+        /// reset, keeping the last try (default 1; the dataset counts the redone ones); the
+        /// mazes retry one that misses its goal (default: [demos] max_attempts, 20).
+        #[arg(long)]
+        max_attempts: Option<usize>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -98,6 +103,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             mpc,
             overrides,
             modes,
+            max_attempts,
             out,
         } => {
             let record_cfg = || {
@@ -105,6 +111,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
                 cfg.episodes_per_mode = episodes.unwrap_or(cfg.episodes_per_mode);
                 cfg.seed = seed.unwrap_or(cfg.seed);
                 cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
+                cfg.max_attempts = max_attempts.unwrap_or(cfg.max_attempts);
                 cfg
             };
             if mpc {
@@ -133,6 +140,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
                 cfg.env = env;
             }
             cfg.episodes = episodes.unwrap_or(cfg.episodes);
+            cfg.max_attempts = max_attempts.unwrap_or(cfg.max_attempts);
             cfg.seed = seed.unwrap_or(cfg.seed);
             cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
             cfg.record_expert_action |= record_expert_action;
@@ -388,6 +396,18 @@ fn record_to<D: dpail_experts::Demonstrator>(
                 if bar.is_hidden() {
                     tracing::info!("episode {done}/{total}: return {ret:.0}");
                 }
+            }
+            dpail_experts::record::RecordProgress::Retry {
+                mode,
+                attempt,
+                steps,
+                ret,
+            } => {
+                bar.set_position(bar.position().saturating_sub(steps as u64));
+                tracing::info!(
+                    "mode {mode}: try {} ended early after {steps} steps (return {ret:.0}); recording it again from another reset",
+                    attempt + 1
+                );
             }
         },
     )?;

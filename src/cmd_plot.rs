@@ -231,13 +231,38 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         )
         .map_err(err)?;
     }
-    panel(
-        &panels[3],
-        "loss against wall-clock",
-        "minutes",
-        &[("loss", series(&minutes, "wall_min", "loss"), blue)],
-    )
-    .map_err(err)?;
+    if m.iter().any(|r| r.get("arg_generated").is_some()) {
+        // Where the terms sit on their sigmoids: above 10 a window gives no gradient.
+        let quantile = |key: &str, k: usize| -> Vec<(f64, f64)> {
+            m.iter()
+                .filter_map(|r| Some((r["iteration"].as_f64()?, r.get(key)?.get(k)?.as_f64()?)))
+                .collect()
+        };
+        let pale = |c: RGBColor| {
+            let half = |v: u8| ((u16::from(v) + 255) / 2) as u8;
+            RGBColor(half(c.0), half(c.1), half(c.2))
+        };
+        panel(
+            &panels[3],
+            "sigmoid arguments (saturated above 10)",
+            "iteration",
+            &[
+                ("generated, 10 %", quantile("arg_generated", 0), pale(green)),
+                ("generated, median", quantile("arg_generated", 1), green),
+                ("generated, 90 %", quantile("arg_generated", 2), pale(green)),
+                ("expert, median", quantile("arg_expert", 1), orange),
+            ],
+        )
+        .map_err(err)?;
+    } else {
+        panel(
+            &panels[3],
+            "loss against wall-clock",
+            "minutes",
+            &[("loss", series(&minutes, "wall_min", "loss"), blue)],
+        )
+        .map_err(err)?;
+    }
     root.present().map_err(err)?;
     Ok(())
 }
@@ -489,12 +514,8 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
         .map_err(err)?;
         // The torso's tilt from upright: the angle between its z axis and the world's.
         let tilt = |s: &[f32]| {
-            let (w, x, y) = (s[3] as f64, s[4] as f64, s[5] as f64);
-            let z = s[6] as f64;
-            let n = (w * w + x * x + y * y + z * z).sqrt().max(1e-12);
-            (1.0 - 2.0 * (x * x + y * y) / (n * n))
-                .clamp(-1.0, 1.0)
-                .acos()
+            let qpos: Vec<f64> = s[..7].iter().map(|&v| f64::from(v)).collect();
+            dpail_env::LocomotionKind::Ant.tilt(&qpos)
         };
         episodes_panel(
             &panels[2],

@@ -86,7 +86,7 @@ fn phase_name(p: i32) -> &'static str {
 
 pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
     let st = s.state.unwrap_or_default();
-    let u = s.last_update.unwrap_or_default();
+    let u = s.last_update.clone().unwrap_or_default();
     serde_json::json!({
         "run_id": s.run_id,
         "env": s.env,
@@ -113,6 +113,9 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
         "last_update": {
             "loss": u.loss, "l_expert": u.l_expert, "l_generated": u.l_generated,
             "gap_expert": u.gap_expert, "gap_generated": u.gap_generated, "grad_norm": u.grad_norm,
+            "arg_expert": u.arg_expert, "arg_generated": u.arg_generated,
+            "saturated_expert": u.saturated_expert, "saturated_generated": u.saturated_generated,
+            "grad_norm_expert": u.grad_norm_expert, "grad_norm_generated": u.grad_norm_generated,
         },
         "transitions_per_s": s.transitions_per_s,
         "updates_per_s": s.updates_per_s,
@@ -139,7 +142,7 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let st = s.state.unwrap_or_default();
-    let u = s.last_update.unwrap_or_default();
+    let u = s.last_update.clone().unwrap_or_default();
     println!(
         "run {} ({}, seed {}), up {:.0} s",
         s.run_id, s.env, s.seed, s.uptime_s
@@ -176,6 +179,19 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         u.l_expert,
         u.l_generated,
         u.gap_expert
+    );
+    let q = |v: &[f64]| match v {
+        [a, b, c] => format!("{a:.1} / {b:.1} / {c:.1}"),
+        _ => "-".into(),
+    };
+    println!(
+        "terms: κ·gap 10/50/90 % expert {}, generated {}; saturated {:.0} % / {:.0} %; gradient norm {:.3} / {:.3}",
+        q(&u.arg_expert),
+        q(&u.arg_generated),
+        100.0 * u.saturated_expert,
+        100.0 * u.saturated_generated,
+        u.grad_norm_expert,
+        u.grad_norm_generated
     );
     if let Some(e) = s.last_evaluation {
         println!(
@@ -420,7 +436,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         }) && let Ok(s) = s
         {
             let st = s.state.unwrap_or_default();
-            let u = s.last_update.unwrap_or_default();
+            let u = s.last_update.clone().unwrap_or_default();
             iteration = st.iteration;
             bar.set_position(st.iteration);
             let eval = s

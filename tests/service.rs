@@ -259,6 +259,11 @@ fn learning(run_dir: &Path) -> Vec<Value> {
         "gap_expert",
         "gap_generated",
         "grad_norm",
+        "arg_expert",
+        "arg_generated",
+        "saturated_generated",
+        "grad_norm_expert",
+        "grad_norm_generated",
     ];
     std::fs::read_to_string(run_dir.join("metrics.jsonl"))
         .unwrap()
@@ -295,6 +300,29 @@ fn lockstep_runs_reproduce_from_their_seed() {
             "each slot sends whole rounds up to its share: {it}"
         );
         assert_eq!(it[3], 0, "no actor sends past its share: {it}");
+        // The terms' diagnostics: ordered quantiles, a fraction, each term's gradient norm.
+        // This tiny run's generated windows are all saturated (arguments in the hundreds), and
+        // a saturated term gives no gradient.
+        let q: Vec<f64> = it[11]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(q.len() == 3 && q[0] <= q[1] && q[1] <= q[2], "{it}");
+        let (saturated, g_expert, g_generated) = (
+            it[12].as_f64().unwrap(),
+            it[13].as_f64().unwrap(),
+            it[14].as_f64().unwrap(),
+        );
+        assert!((0.0..=1.0).contains(&saturated), "{it}");
+        assert!(g_expert > 0.0 && g_generated >= 0.0, "{it}");
+        if saturated == 1.0 {
+            assert!(
+                g_generated <= 1e-6 * g_expert,
+                "saturated, yet a gradient: {it}"
+            );
+        }
     }
     assert_eq!(runs[0], runs[1]);
 }

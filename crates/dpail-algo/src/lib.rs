@@ -6,5 +6,6 @@ pub mod eval;
 pub mod objective;
 
 pub use objective::{
-    DpailConfig, GeneratedOldError, RestoreError, SnapshotUpdate, StepStats, Trainer, TrainerState,
+    DpailConfig, GeneratedOldError, RestoreError, SATURATED_ARG, SnapshotUpdate, StepStats,
+    TermDiagnostics, Trainer, TrainerState, WindowErrors,
 };

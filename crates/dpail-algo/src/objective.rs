@@ -4,10 +4,15 @@
 //! Per window, the error is the squared noise error averaged over a transition's dimensions
 //! and summed over the horizon: e(τ) = Σ_h mean_d (ε − ε_θ(τ^i, i))². The surrogate, maximised:
 //!
-//!   L = mean_E log σ(κ·(e_old − e_θ)) + mean_G log σ(κ·(e_θ − ê_old)),
+//!   L = mean_E log σ(κ·(e_old − e_θ)) + mean_G log σ(κ_G·(e_θ − ê_old)),
 //!
-//! with κ = N·C_i held constant (the authors' coef·N = 100) and ê_old the snapshot's error on
-//! generated windows as configured ([`GeneratedOldError`]).
+//! with κ = N·C_i held constant (the authors' coef·N = 100), κ_G = κ unless
+//! `generated_kappa` says otherwise, and ê_old the snapshot's error on generated windows as
+//! configured ([`GeneratedOldError`]). `generated_term = false` leaves the second term out.
+//!
+//! Each step also reports where the two terms sit on their sigmoids ([`TermDiagnostics`]): a
+//! term whose argument is far right of 0 is saturated, log σ ≈ 0 with no gradient, and an
+//! update then learns from the other term alone.
 
 use burn::module::{ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams};
@@ -47,6 +52,14 @@ pub enum SnapshotUpdate {
 pub struct DpailConfig {
     /// κ, the constant standing for N·C_i (authors: coef 2 × N 50 = 100).
     pub kappa: f64,
+    /// κ of the generated-window term; unset: `kappa`. With e summed over the horizon, the
+    /// term's argument κ·(e_θ − ê_old) is of order κ·H·(per-step error) for the clipped or
+    /// zero ê_old, far into the sigmoid's flat part; a smaller κ_G brings it back.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub generated_kappa: Option<f64>,
+    /// The generated-window term (Eq. 10) in the objective; false: the expert term alone (an
+    /// ablation: the rollouts then change nothing but θ_old's schedule).
+    pub generated_term: bool,
     pub generated_old_error: GeneratedOldError,
     pub snapshot_update: SnapshotUpdate,
     /// One ε for θ and θ_old (the paper's Eq. 9/10) or one each (the authors' code).
@@ -69,6 +82,8 @@ impl Default for DpailConfig {
     fn default() -> Self {
         Self {
             kappa: 100.0,
+            generated_kappa: None,
+            generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
             shared_noise: true,
@@ -96,6 +111,102 @@ pub struct StepStats {
     pub gap_generated: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
+    /// Where each term sits on its sigmoid and what it adds to the gradient.
+    #[serde(flatten)]
+    pub terms: TermDiagnostics,
+}
+
+/// A term is saturated on a window when its sigmoid's argument is above this: log σ is then
+/// within 5·10⁻⁵ of 0 and so is its slope, so the window adds (almost) no gradient.
+pub const SATURATED_ARG: f64 = 10.0;
+
+/// Where the two terms of a step sit on their sigmoids, over the step's batch, and each
+/// term's gradient norm (both before the clip). An iteration's figures are the means of its
+/// steps' ([`StepStats::mean`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TermDiagnostics {
+    /// 10, 50 and 90 % quantiles of κ·(e_old − e_θ) over the expert windows.
+    pub arg_expert: [f64; 3],
+    /// 10, 50 and 90 % quantiles of κ_G·(e_θ − ê_old) over the generated windows.
+    pub arg_generated: [f64; 3],
+    /// Fraction of the expert windows whose argument is above [`SATURATED_ARG`].
+    pub saturated_expert: f64,
+    /// Fraction of the generated windows whose argument is above [`SATURATED_ARG`].
+    pub saturated_generated: f64,
+    /// Norm of the expert term's gradient (0 where no step computed one, e.g. `evaluate`).
+    pub grad_norm_expert: f64,
+    /// Norm of the generated term's gradient.
+    pub grad_norm_generated: f64,
+}
+
+impl TermDiagnostics {
+    /// Quantiles and saturated fractions of per-window arguments (norms left at 0).
+    fn of_args(expert: &[f64], generated: &[f64]) -> Self {
+        Self {
+            arg_expert: quantiles(expert),
+            arg_generated: quantiles(generated),
+            saturated_expert: saturated(expert),
+            saturated_generated: saturated(generated),
+            grad_norm_expert: 0.0,
+            grad_norm_generated: 0.0,
+        }
+    }
+}
+
+/// The 10, 50 and 90 % quantiles (linear between order statistics); zeros when empty.
+fn quantiles(values: &[f64]) -> [f64; 3] {
+    if values.is_empty() {
+        return [0.0; 3];
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    [0.1, 0.5, 0.9].map(|q| {
+        let x = q * (v.len() - 1) as f64;
+        let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
+        v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
+    })
+}
+
+fn saturated(args: &[f64]) -> f64 {
+    if args.is_empty() {
+        return 0.0;
+    }
+    args.iter().filter(|&&a| a > SATURATED_ARG).count() as f64 / args.len() as f64
+}
+
+impl StepStats {
+    /// The mean of several steps' statistics, field by field (an iteration's line).
+    pub fn mean(steps: &[StepStats]) -> StepStats {
+        let n = steps.len().max(1) as f64;
+        let mut m = StepStats::default();
+        for s in steps {
+            m.loss += s.loss / n;
+            m.l_expert += s.l_expert / n;
+            m.l_generated += s.l_generated / n;
+            m.gap_expert += s.gap_expert / n;
+            m.gap_generated += s.gap_generated / n;
+            m.grad_norm += s.grad_norm / n;
+            let (t, u) = (&mut m.terms, &s.terms);
+            for k in 0..3 {
+                t.arg_expert[k] += u.arg_expert[k] / n;
+                t.arg_generated[k] += u.arg_generated[k] / n;
+            }
+            t.saturated_expert += u.saturated_expert / n;
+            t.saturated_generated += u.saturated_generated / n;
+            t.grad_norm_expert += u.grad_norm_expert / n;
+            t.grad_norm_generated += u.grad_norm_generated / n;
+        }
+        m
+    }
+}
+
+/// Per-window errors of θ and θ_old on a batch ([`Trainer::window_errors`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WindowErrors {
+    pub expert_theta: Vec<f64>,
+    pub expert_old: Vec<f64>,
+    pub generated_theta: Vec<f64>,
+    pub generated_old: Vec<f64>,
 }
 
 /// A batch of windows, normalised, row-major B × H × D.
@@ -245,21 +356,16 @@ impl Trainer {
         }
     }
 
-    /// The surrogate's share from windows `rows` of a drawn batch, with θ = `theta` (an
-    /// autodiff copy of this trainer's θ). Sums over the share are divided by the whole
-    /// batch's counts, so the shares' losses and statistics add up to the batch's.
-    fn surrogate_share(
+    /// θ's (autodiff) and θ_old's errors on windows `rows` of a drawn batch, shape (rows,).
+    fn share_errors(
         &self,
         theta: &TemporalUnet,
         draw: &Draw,
         rows: std::ops::Range<usize>,
-    ) -> (Tensor<1>, StepStats) {
+    ) -> (Tensor<1>, Tensor<1>) {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let w = h * d;
-        let (be, bg) = (draw.be, draw.bg);
         let b = rows.len();
-        let ne = rows.end.min(be).saturating_sub(rows.start);
-        let ng = b - ne;
         let ad = self.device.clone().autodiff();
         let plain = &self.device;
         let shape = [b, h, d];
@@ -284,15 +390,40 @@ impl Trainer {
             self.snapshot.forward(tens(xt_old, plain), t_plain),
             mask,
         );
+        (e_theta, e_old)
+    }
+
+    /// κ_G, the generated-window term's κ.
+    fn generated_kappa(&self) -> f64 {
+        self.config.generated_kappa.unwrap_or(self.config.kappa)
+    }
+
+    /// The surrogate's share from windows `rows` of a drawn batch, with θ = `theta` (an
+    /// autodiff copy of this trainer's θ). Sums over the share are divided by the whole
+    /// batch's counts, so the shares' losses and statistics add up to the batch's.
+    fn surrogate_share(
+        &self,
+        theta: &TemporalUnet,
+        draw: &Draw,
+        rows: std::ops::Range<usize>,
+    ) -> (Tensor<1>, Share) {
+        let (be, bg) = (draw.be, draw.bg);
+        let b = rows.len();
+        let ne = rows.end.min(be).saturating_sub(rows.start);
+        let ng = b - ne;
+        let ad = self.device.clone().autodiff();
+        let (e_theta, e_old) = self.share_errors(theta, draw, rows);
         let kappa = self.config.kappa;
-        let mut stats = StepStats::default();
+        let mut share = Share::default();
         let mut objective: Option<Tensor<1>> = None;
         if ne > 0 {
             let gap =
                 e_old.clone().narrow(0, 0, ne).to_device(&ad) - e_theta.clone().narrow(0, 0, ne);
-            let l = log_sigmoid(gap.clone() * kappa).sum() / be as f64;
-            stats.l_expert = scalar(l.clone().inner());
-            stats.gap_expert = scalar(gap.inner().sum()) / be as f64;
+            let arg = gap.clone() * kappa;
+            let l = log_sigmoid(arg.clone()).sum() / be as f64;
+            share.stats.l_expert = scalar(l.clone().inner());
+            share.stats.gap_expert = scalar(gap.inner().sum()) / be as f64;
+            share.args_expert = values(arg.inner());
             objective = Some(l);
         }
         if ng > 0 {
@@ -303,30 +434,32 @@ impl Trainer {
                 GeneratedOldError::Raw => e_old_g,
             };
             let gap = e_theta.narrow(0, ne, ng) - e_hat.to_device(&ad);
-            let l = log_sigmoid(gap.clone() * kappa).sum() / bg as f64;
-            stats.l_generated = scalar(l.clone().inner());
-            stats.gap_generated = scalar(gap.inner().sum()) / bg as f64;
+            let arg = gap.clone() * self.generated_kappa();
+            let l = log_sigmoid(arg.clone()).sum() / bg as f64;
+            share.stats.l_generated = scalar(l.clone().inner());
+            share.stats.gap_generated = scalar(gap.inner().sum()) / bg as f64;
+            share.args_generated = values(arg.inner());
             objective = Some(match objective {
                 Some(o) => o + l,
                 None => l,
             });
         }
         let loss = -objective.expect("a share holds at least one window");
-        stats.loss = scalar(loss.clone().inner());
-        (loss, stats)
+        share.stats.loss = scalar(loss.clone().inner());
+        (loss, share)
     }
 
-    /// The loss and gradients of a batch of `rows` windows, split into `config.threads`
-    /// shares that run on their own threads (each on a fresh autodiff copy of θ, so no graph
-    /// is shared); `share(θ, rows)` builds one share's loss, scaled so the shares add up.
-    /// Returns the summed gradients and the shares' statistics in order.
-    fn sharded_grads<S: Send>(
+    /// Runs `share(θ, rows)` on each of `ranges` (concurrently when `config.threads` > 1,
+    /// each on a fresh autodiff copy of θ, so no graph is shared) and returns each range's
+    /// gradients and statistics, in order; `share` scales its loss so the ranges add up.
+    fn range_grads<S: Send>(
         &self,
-        rows: usize,
+        ranges: &[std::ops::Range<usize>],
         share: impl Fn(&TemporalUnet, std::ops::Range<usize>) -> (Tensor<1>, S) + Sync,
-    ) -> (GradientsParams, Vec<S>) {
-        let fresh_copies = self.config.threads.min(rows) > 1;
-        let mut results = dpail_model::backend::run_shares(rows, self.config.threads, |r| {
+    ) -> Vec<(GradientsParams, S)> {
+        let fresh_copies = ranges.len() > 1;
+        let concurrent = self.config.threads > 1;
+        dpail_model::backend::run_ranges(ranges, concurrent, |r| {
             let theta = if fresh_copies {
                 self.theta
                     .valid()
@@ -337,31 +470,89 @@ impl Trainer {
             };
             let (loss, stats) = share(&theta, r);
             (GradientsParams::from_grads(loss.backward(), &theta), stats)
-        });
-        let (mut grads, first) = results.remove(0);
-        let mut stats = vec![first];
-        for (g, st) in results {
-            let mut add = AddGrads {
-                into: &mut grads,
-                from: g,
-            };
-            self.theta.visit(&mut add);
-            stats.push(st);
+        })
+    }
+
+    /// Adds gradients `from` into `into`, parameter by parameter.
+    fn add_grads(&self, into: &mut GradientsParams, from: GradientsParams) {
+        let mut add = AddGrads { into, from };
+        self.theta.visit(&mut add);
+    }
+
+    /// Sums a list of gradients (None when empty).
+    fn sum_grads(&self, grads: Vec<GradientsParams>) -> Option<GradientsParams> {
+        let mut it = grads.into_iter();
+        let mut total = it.next()?;
+        for g in it {
+            self.add_grads(&mut total, g);
         }
+        Some(total)
+    }
+
+    /// The global norm of gradients over θ's parameters.
+    fn grad_norm(&self, grads: &GradientsParams) -> f64 {
+        let mut norm = GradNorm { grads, sum: 0.0 };
+        self.theta.visit(&mut norm);
+        norm.sum.sqrt()
+    }
+
+    /// The loss and gradients of a batch of `rows` windows over `config.threads` shares;
+    /// returns the summed gradients and the shares' statistics in order.
+    fn sharded_grads<S: Send>(
+        &self,
+        rows: usize,
+        share: impl Fn(&TemporalUnet, std::ops::Range<usize>) -> (Tensor<1>, S) + Sync,
+    ) -> (GradientsParams, Vec<S>) {
+        let ranges = dpail_model::backend::split_range(0..rows, self.config.threads);
+        let (grads, stats): (Vec<_>, Vec<_>) = self.range_grads(&ranges, share).into_iter().unzip();
+        (self.sum_grads(grads).expect("at least one share"), stats)
+    }
+
+    /// The whole surrogate on a drawn batch: its gradients and statistics. The shares never
+    /// mix the two kinds of window (expert rows, then generated rows, split over the threads
+    /// in proportion), so each term's own gradient, and its norm, comes for free.
+    fn surrogate(&self, draw: &Draw) -> (GradientsParams, StepStats) {
+        let ranges = term_ranges(draw.be, draw.bg, self.config.threads);
+        let results = self.range_grads(&ranges, |theta, rows| {
+            self.surrogate_share(theta, draw, rows)
+        });
+        let (mut expert, mut generated, mut shares) = (Vec::new(), Vec::new(), Vec::new());
+        for (range, (g, share)) in ranges.iter().zip(results) {
+            if range.start < draw.be {
+                expert.push(g);
+            } else {
+                generated.push(g);
+            }
+            shares.push(share);
+        }
+        let mut stats = Share::sum(&shares);
+        let expert = self.sum_grads(expert);
+        let generated = self.sum_grads(generated);
+        stats.terms.grad_norm_expert = expert.as_ref().map_or(0.0, |g| self.grad_norm(g));
+        stats.terms.grad_norm_generated = generated.as_ref().map_or(0.0, |g| self.grad_norm(g));
+        let grads = match (expert, generated) {
+            (Some(mut e), Some(g)) => {
+                self.add_grads(&mut e, g);
+                e
+            }
+            (Some(e), None) => e,
+            (None, Some(g)) => g,
+            (None, None) => unreachable!("a batch holds at least one window"),
+        };
         (grads, stats)
     }
 
-    /// The whole surrogate on a drawn batch: loss graph gradients and summed statistics.
-    fn surrogate(&self, draw: &Draw) -> (GradientsParams, StepStats) {
-        let (grads, shares) = self.sharded_grads(draw.be + draw.bg, |theta, rows| {
-            self.surrogate_share(theta, draw, rows)
-        });
-        (grads, sum_stats(&shares))
-    }
-
     /// One DPAIL update on a batch of expert and generated windows (normalised). With no
-    /// generated windows only the expert term is used.
+    /// generated windows, or `generated_term` off, only the expert term is used.
     pub fn dpail_step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        let generated = if self.config.generated_term {
+            generated
+        } else {
+            Windows {
+                data: &[],
+                count: 0,
+            }
+        };
         let mut rng = self.rng.clone();
         let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
@@ -372,12 +563,41 @@ impl Trainer {
     }
 
     /// The surrogate on a batch without updating anything, with the noise of `seed` (so two
-    /// evaluations of different weights see the same noise).
+    /// evaluations of different weights see the same noise). The generated windows count as
+    /// configured (`generated_term`); the gradient norms stay 0.
     pub fn evaluate(&self, expert: Windows<'_>, generated: Windows<'_>, seed: u64) -> StepStats {
+        let generated = if self.config.generated_term {
+            generated
+        } else {
+            Windows {
+                data: &[],
+                count: 0,
+            }
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let draw = self.draw(&expert, &generated, &mut rng);
-        self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg)
-            .1
+        let (_, share) = self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg);
+        Share::sum(&[share])
+    }
+
+    /// θ's and θ_old's error on every window of a batch, with the noise of `seed` (as
+    /// [`Trainer::evaluate`] draws it), whatever the objective's settings.
+    pub fn window_errors(
+        &self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        seed: u64,
+    ) -> WindowErrors {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let draw = self.draw(&expert, &generated, &mut rng);
+        let (e_theta, e_old) = self.share_errors(&self.theta, &draw, 0..draw.be + draw.bg);
+        let (theta, old) = (values(e_theta.inner()), values(e_old));
+        WindowErrors {
+            expert_theta: theta[..draw.be].to_vec(),
+            expert_old: old[..draw.be].to_vec(),
+            generated_theta: theta[draw.be..].to_vec(),
+            generated_old: old[draw.be..].to_vec(),
+        }
     }
 
     /// One Diffusion-BC step (Eq. 3, mean squared noise error on expert windows). Returns
@@ -418,12 +638,7 @@ impl Trainer {
 
     /// Global-norm clip, Adam step. Returns the norm before clipping.
     fn apply(&mut self, mut grads: GradientsParams) -> f64 {
-        let mut norm = GradNorm {
-            grads: &grads,
-            sum: 0.0,
-        };
-        self.theta.visit(&mut norm);
-        let total = norm.sum.sqrt();
+        let total = self.grad_norm(&grads);
         let clip = self.config.grad_clip;
         if clip > 0.0 && total > clip {
             let mut scale = ScaleGrads {
@@ -521,15 +736,57 @@ struct Draw {
     old: Option<(Vec<f32>, Vec<f32>)>,
 }
 
-fn sum_stats(shares: &[StepStats]) -> StepStats {
-    shares.iter().fold(StepStats::default(), |a, s| StepStats {
-        loss: a.loss + s.loss,
-        l_expert: a.l_expert + s.l_expert,
-        l_generated: a.l_generated + s.l_generated,
-        gap_expert: a.gap_expert + s.gap_expert,
-        gap_generated: a.gap_generated + s.gap_generated,
-        grad_norm: 0.0,
-    })
+/// One share's statistics (sums divided by the whole batch's counts) and its windows'
+/// sigmoid arguments.
+#[derive(Default)]
+struct Share {
+    stats: StepStats,
+    args_expert: Vec<f64>,
+    args_generated: Vec<f64>,
+}
+
+impl Share {
+    /// The batch's statistics from its shares (the gradient norms left at 0).
+    fn sum(shares: &[Share]) -> StepStats {
+        let mut s = StepStats::default();
+        let (mut expert, mut generated) = (Vec::new(), Vec::new());
+        for sh in shares {
+            s.loss += sh.stats.loss;
+            s.l_expert += sh.stats.l_expert;
+            s.l_generated += sh.stats.l_generated;
+            s.gap_expert += sh.stats.gap_expert;
+            s.gap_generated += sh.stats.gap_generated;
+            expert.extend_from_slice(&sh.args_expert);
+            generated.extend_from_slice(&sh.args_generated);
+        }
+        s.terms = TermDiagnostics::of_args(&expert, &generated);
+        s
+    }
+}
+
+/// Row ranges for a batch of `be` expert then `bg` generated windows over `threads`: expert
+/// ranges, then generated ones, never one that holds both (each kind gets at least one range,
+/// the threads shared in proportion to the counts).
+fn term_ranges(be: usize, bg: usize, threads: usize) -> Vec<std::ops::Range<usize>> {
+    use dpail_model::backend::split_range;
+    let b = be + bg;
+    if be == 0 || bg == 0 {
+        return split_range(0..b, threads);
+    }
+    let t = threads.max(2);
+    let te = ((t * be + b / 2) / b).clamp(1, t - 1);
+    let mut ranges = split_range(0..be, te);
+    ranges.extend(split_range(be..b, t - te));
+    ranges
+}
+
+fn values(t: Tensor<1>) -> Vec<f64> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .expect("f32 tensor")
+        .into_iter()
+        .map(f64::from)
+        .collect()
 }
 
 /// Adds another share's gradients into `into`, parameter by parameter.
@@ -622,4 +879,31 @@ pub enum RestoreError {
     Snapshot(#[source] burn::store::RecordError),
     #[error("trainer state, optimiser: {0}")]
     Optimizer(#[source] burn::store::RecordError),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_interpolate_between_order_statistics() {
+        let v: Vec<f64> = (1..=11).rev().map(f64::from).collect();
+        assert_eq!(quantiles(&v), [2.0, 6.0, 10.0]);
+        assert_eq!(quantiles(&[0.0, 1.0]), [0.1, 0.5, 0.9]);
+        assert_eq!(quantiles(&[]), [0.0; 3]);
+        assert_eq!(saturated(&[9.0, 10.0, 10.5, 30.0]), 0.5);
+    }
+
+    #[test]
+    fn term_ranges_never_mix_expert_and_generated_rows() {
+        assert_eq!(term_ranges(4, 3, 1), vec![0..4, 4..7]);
+        assert_eq!(term_ranges(4, 3, 2), vec![0..4, 4..7]);
+        assert_eq!(
+            term_ranges(100, 100, 4),
+            vec![0..50, 50..100, 100..150, 150..200]
+        );
+        assert_eq!(term_ranges(1, 9, 4), vec![0..1, 1..4, 4..7, 7..10]);
+        assert_eq!(term_ranges(7, 0, 2), vec![0..3, 3..7]);
+        assert_eq!(term_ranges(0, 5, 1), vec![0..5]);
+    }
 }

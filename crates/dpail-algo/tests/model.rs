@@ -94,6 +94,153 @@ fn surrogate_is_two_log_sigmoid_zero_when_theta_is_the_snapshot() {
     );
 }
 
+/// log σ(x), computed stably.
+fn log_sigmoid(x: f64) -> f64 {
+    if x >= 0.0 {
+        -(-x).exp().ln_1p()
+    } else {
+        x - x.exp().ln_1p()
+    }
+}
+
+#[test]
+fn every_generated_term_variant_matches_its_formula_at_theta_old() {
+    // θ = θ_old with one ε for both: the expert term is log σ(0) in every variant, and the
+    // generated term is log σ(κ_G·(e − ê)) with ê the variant's stand-in for θ_old's error.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 1);
+    let d = cfg.transition_dim();
+    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
+    fn w(v: &[f32]) -> Windows<'_> {
+        Windows { data: v, count: 16 }
+    }
+    let base = Trainer::new(&p, DpailConfig::default(), &Device::flex());
+    let e = base.window_errors(w(&ex), w(&gen_), 9);
+    for (a, b) in e.generated_theta.iter().zip(&e.generated_old) {
+        assert!((a - b).abs() < 1e-5, "θ = θ_old: {a} vs {b}");
+    }
+    let mut sorted = e.generated_old.clone();
+    sorted.sort_by(f64::total_cmp);
+    // A clip level inside the errors' range, so it binds on some windows and not on others.
+    let max = sorted[8];
+    assert!(sorted[0] < max && max < sorted[15], "{sorted:?}");
+    let kappa = 1.0;
+    for old_error in [
+        GeneratedOldError::Clip { max },
+        GeneratedOldError::Zero,
+        GeneratedOldError::Raw,
+    ] {
+        for generated_kappa in [None, Some(0.25)] {
+            let dcfg = DpailConfig {
+                kappa,
+                generated_kappa,
+                generated_old_error: old_error,
+                ..DpailConfig::default()
+            };
+            let t = Trainer::new(&p, dcfg, &Device::flex());
+            let s = t.evaluate(w(&ex), w(&gen_), 9);
+            let kg = generated_kappa.unwrap_or(kappa);
+            let args: Vec<f64> = e
+                .generated_theta
+                .iter()
+                .zip(&e.generated_old)
+                .map(|(&eth, &eold)| {
+                    let e_hat = match old_error {
+                        GeneratedOldError::Clip { max } => eold.min(max),
+                        GeneratedOldError::Zero => 0.0,
+                        GeneratedOldError::Raw => eold,
+                    };
+                    kg * (eth - e_hat)
+                })
+                .collect();
+            let want = args.iter().map(|&x| log_sigmoid(x)).sum::<f64>() / 16.0;
+            assert!(
+                (s.l_generated - want).abs() < 1e-4,
+                "{old_error:?}, κ_G {kg}: {} vs {want}",
+                s.l_generated
+            );
+            assert!((s.l_expert - 0.5f64.ln()).abs() < 1e-6, "{s:?}");
+            let mut sorted = args.clone();
+            sorted.sort_by(f64::total_cmp);
+            let median = (sorted[7] + sorted[8]) / 2.0;
+            assert!(
+                (s.terms.arg_generated[1] - median).abs() < 1e-4 * (1.0 + median.abs()),
+                "{old_error:?}: median argument {} vs {median}",
+                s.terms.arg_generated[1]
+            );
+            assert!(s.terms.arg_expert.iter().all(|a| a.abs() < 1e-4));
+        }
+    }
+    // The term left out: nothing from the generated windows.
+    let off = Trainer::new(
+        &p,
+        DpailConfig {
+            generated_term: false,
+            ..DpailConfig::default()
+        },
+        &Device::flex(),
+    );
+    let s = off.evaluate(w(&ex), w(&gen_), 9);
+    assert_eq!((s.l_generated, s.gap_generated), (0.0, 0.0));
+    assert!((s.loss + 0.5f64.ln()).abs() < 1e-6, "{s:?}");
+}
+
+#[test]
+fn without_the_generated_term_the_generated_windows_change_nothing() {
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 5);
+    let d = cfg.transition_dim();
+    let ex = random_windows(8, 8 * d, 1);
+    let (gen_a, gen_b) = (random_windows(8, 8 * d, 2), random_windows(8, 8 * d, 3));
+    let run = |generated_term: bool, generated: &[f32]| {
+        let mut t = Trainer::new(
+            &p,
+            DpailConfig {
+                generated_term,
+                generated_old_error: GeneratedOldError::Raw,
+                ..DpailConfig::default()
+            },
+            &Device::flex(),
+        );
+        let mut last = None;
+        for _ in 0..2 {
+            let s = t.dpail_step(
+                Windows {
+                    data: &ex,
+                    count: 8,
+                },
+                Windows {
+                    data: generated,
+                    count: 8,
+                },
+            );
+            t.update_snapshot();
+            last = Some(s);
+        }
+        (last.unwrap(), flat_params(&t.theta_plain()))
+    };
+    let (sa, pa) = run(false, &gen_a);
+    let (_, pb) = run(false, &gen_b);
+    assert_eq!(pa, pb, "the generated windows moved θ with their term off");
+    assert_eq!(sa.terms.grad_norm_generated, 0.0);
+    assert!(
+        (sa.grad_norm - sa.terms.grad_norm_expert).abs() <= 1e-5 * sa.grad_norm,
+        "{sa:?}"
+    );
+    // The control: with the term on, other generated windows give another θ.
+    let (so, po) = run(true, &gen_a);
+    assert_ne!(po, run(true, &gen_b).1);
+    let t = &so.terms;
+    assert!(
+        t.grad_norm_expert > 0.0 && t.grad_norm_generated > 0.0,
+        "{so:?}"
+    );
+    assert!(
+        so.grad_norm <= (t.grad_norm_expert + t.grad_norm_generated) * (1.0 + 1e-5),
+        "the whole gradient is the two terms' sum: {so:?}"
+    );
+}
+
 #[test]
 fn a_step_raises_the_surrogate_on_a_fixed_batch() {
     let cfg = small(3, 2, 8);
@@ -538,6 +685,8 @@ fn an_update_split_over_threads_matches_one_graph() {
             (a.l_generated, b.l_generated),
             (a.gap_expert, b.gap_expert),
             (a.grad_norm, b.grad_norm),
+            (a.terms.grad_norm_expert, b.terms.grad_norm_expert),
+            (a.terms.grad_norm_generated, b.terms.grad_norm_generated),
         ] {
             assert!((x - y).abs() <= 1e-4 * (1.0 + x.abs()), "{a:?} vs {b:?}");
         }

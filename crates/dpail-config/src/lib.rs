@@ -269,6 +269,17 @@ impl RunConfig {
         if self.dpail.threads == 0 {
             return bad("[dpail] threads must be at least 1".into());
         }
+        let d = &self.dpail;
+        for (key, k) in [
+            ("kappa", Some(d.kappa)),
+            ("generated_kappa", d.generated_kappa),
+        ] {
+            if let Some(k) = k
+                && !(k.is_finite() && k > 0.0)
+            {
+                return bad(format!("[dpail] {key} {k} must be positive"));
+            }
+        }
         if l.max_subtrajectory_len < self.model.horizon {
             return bad(format!(
                 "[learner] max_subtrajectory_len {} is shorter than the horizon {}",

@@ -78,6 +78,10 @@ pub struct Info {
     pub goal_distances: Vec<f64>,
     /// A goal was reached (mazes: within 0.25 of any goal; AntGoal: within 0.5 of the goal).
     pub success: bool,
+    /// Locomotion: the torso's angle from upright after the step (rad): for the Ant, the angle
+    /// between its z axis and the world's; for the planar walkers, the root's |pitch|. 0 for
+    /// the mazes.
+    pub tilt: f64,
     /// The agent's x–y position after the step (torso for Ant, root for planar walkers with y = 0).
     pub xy: [f64; 2],
 }

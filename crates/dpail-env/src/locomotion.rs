@@ -67,6 +67,20 @@ impl LocomotionKind {
     fn is_ant(self) -> bool {
         matches!(self, Self::Ant | Self::AntGoal)
     }
+
+    /// The torso's angle from upright (rad) in a state whose qpos begins with `qpos`: the
+    /// Ant's free joint holds x, y, z and the orientation quaternion (w, x, y, z), so the angle
+    /// between the torso's z axis and the world's is acos(1 − 2(x² + y²)/|q|²); the planar
+    /// walkers' root pitch is qpos[2].
+    pub fn tilt(self, qpos: &[f64]) -> f64 {
+        if self.is_ant() {
+            let (w, x, y, z) = (qpos[3], qpos[4], qpos[5], qpos[6]);
+            let n2 = (w * w + x * x + y * y + z * z).max(1e-24);
+            (1.0 - 2.0 * (x * x + y * y) / n2).clamp(-1.0, 1.0).acos()
+        } else {
+            qpos[2].abs()
+        }
+    }
 }
 
 /// The 8 AntGoal goals in DPAIL's order: +x, +y, −x, −y, then the diagonals ++, −+, −−, +−.
@@ -277,6 +291,7 @@ impl Env for Locomotion {
                 mode_progress,
                 goal_distances,
                 success,
+                tilt: self.kind.tilt(self.sim.qpos()),
                 xy: xy_after,
             },
         })

@@ -1,8 +1,9 @@
 //! Sampling-based model-predictive control on the simulator itself (MPPI, Williams et al. 2017):
 //! the expert method for the modes SAC does not master within this machine's budget. At every
 //! step it rolls `samples` perturbed copies of its current plan `horizon` steps ahead in copies
-//! of the environment started from the true state, scores each by the mode's reward (a fall
-//! costs `fall_penalty`, reaching an AntGoal goal earns `success_bonus`), and moves the plan to
+//! of the environment started from the true state, scores each by the mode's reward (a fall,
+//! or a tilt past `max_tilt`, costs `fall_penalty`; reaching an AntGoal goal earns
+//! `success_bonus`), and moves the plan to
 //! the exp-weighted mean of the samples; the plan's first action is executed and the plan shifts
 //! by one step. The simulator is the model, so nothing is learned and nothing is approximate:
 //! the expert is as good as its search.
@@ -43,6 +44,12 @@ pub struct MpcConfig {
     /// for a steady pace; the recorded rewards are the environment's own.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub progress_cap: Option<f64>,
+    /// A sample whose torso tilts further than this from upright (rad, `Info::tilt`) counts as
+    /// fallen; unset: only the environment's own termination. The Ant's episodes end only on
+    /// its height, so a planner that may tumble learns to run on its back (its legs still
+    /// push it along); this keeps it on its feet.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_tilt: Option<f64>,
     /// Fixes the perturbations (with the episode's reset seed).
     pub seed: u64,
 }
@@ -60,6 +67,7 @@ impl Default for MpcConfig {
             fall_penalty: 1000.0,
             success_bonus: 100.0,
             progress_cap: None,
+            max_tilt: None,
             seed: 0,
         }
     }
@@ -80,8 +88,17 @@ pub enum MpcError {
 impl MpcConfig {
     /// The settings measured to work per environment (docs/results.md): a walker must look
     /// 0.64 s ahead (80 steps of 8 ms) to see a fall coming, with smooth perturbations, and
-    /// keeps a steady pace.
+    /// keeps a steady pace; the Ant looks 1.5 s ahead at 2.5 m/s and stays on its feet (its
+    /// AntGoal progress is 10·Δdistance a step of 0.05 s, so 1.25 is the same 2.5 m/s).
     pub fn for_env(env: &str) -> Self {
+        let ant = Self {
+            horizon: 30,
+            samples: 32,
+            noise_smoothing: 0.8,
+            progress_cap: Some(2.5),
+            max_tilt: Some(0.8),
+            ..Self::default()
+        };
         match env {
             "walker2d-v3" => Self {
                 horizon: 80,
@@ -89,6 +106,11 @@ impl MpcConfig {
                 noise_smoothing: 0.8,
                 progress_cap: Some(3.2),
                 ..Self::default()
+            },
+            "ant-v3" => ant,
+            "antgoal-v3" => Self {
+                progress_cap: Some(1.25),
+                ..ant
             },
             _ => Self::default(),
         }
@@ -133,6 +155,15 @@ impl MpcConfig {
                 "progress_cap",
                 cap.to_string(),
                 "must be finite (leave it unset for none)",
+            );
+        }
+        if let Some(m) = self.max_tilt
+            && !(m.is_finite() && m > 0.0)
+        {
+            return bad(
+                "max_tilt",
+                m.to_string(),
+                "must be positive (leave it unset for none)",
             );
         }
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
@@ -283,7 +314,8 @@ fn score(
             reward -= progress - progress.min(cap);
         }
         value += discount * reward;
-        if step.terminated {
+        let tipped = cfg.max_tilt.is_some_and(|m| step.info.tilt > m);
+        if step.terminated || tipped {
             if step.info.success {
                 value += discount * cfg.success_bonus;
                 break;

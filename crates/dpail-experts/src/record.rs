@@ -28,6 +28,11 @@ pub struct RecordConfig {
     pub action_noise: f64,
     /// Fixes every episode's reset and noise.
     pub seed: u64,
+    /// Tries per episode: one that ends early (a fall, not a reached goal) is recorded again
+    /// from another reset, up to this many times, the last try kept whatever it did. Each
+    /// try's seed says which try it is ([`attempt_seed`]), so the dataset shows how many
+    /// episodes were recorded again. 1: every episode as it comes.
+    pub max_attempts: usize,
 }
 
 impl Default for RecordConfig {
@@ -36,6 +41,7 @@ impl Default for RecordConfig {
             episodes_per_mode: 10,
             action_noise: 0.01,
             seed: 0,
+            max_attempts: 1,
         }
     }
 }
@@ -90,6 +96,20 @@ pub fn demo_seed(seed: u64, mode: usize, e: usize) -> u64 {
         .wrapping_add(mode as u64 * 1000 + e as u64)
 }
 
+/// The seed's bits above this count the try ([`attempt_seed`]).
+const ATTEMPT_SHIFT: u32 = 48;
+
+/// The reset seed of try `attempt` (0: the first) of episode `e` of mode `mode`.
+pub fn attempt_seed(seed: u64, mode: usize, e: usize, attempt: usize) -> u64 {
+    demo_seed(seed, mode, e).wrapping_add((attempt as u64) << ATTEMPT_SHIFT)
+}
+
+/// Which try of its episode a recorded `seed` is, given the episode's first-try seed.
+fn attempt_of(seed: u64, first: u64) -> Option<usize> {
+    let d = seed.wrapping_sub(first);
+    (d & ((1 << ATTEMPT_SHIFT) - 1) == 0).then_some((d >> ATTEMPT_SHIFT) as usize)
+}
+
 /// How far a recording is, for progress displays.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RecordProgress {
@@ -97,6 +117,14 @@ pub enum RecordProgress {
     Step,
     /// An episode ended with this return; `done` episodes are recorded in all.
     Episode { done: usize, ret: f64 },
+    /// Try `attempt` (0: the first) of an episode ended early after `steps` steps and is
+    /// recorded again.
+    Retry {
+        mode: usize,
+        attempt: usize,
+        steps: usize,
+        ret: f64,
+    },
 }
 
 /// Records `config.episodes_per_mode` episodes with each expert (in its own mode) in
@@ -131,14 +159,17 @@ pub fn record<D: Demonstrator>(
             plan.len()
         )));
     }
+    let tries = config.max_attempts.max(1);
     if let Some((i, (ep, want))) = resume
         .iter()
         .zip(&plan)
         .enumerate()
-        .find(|(_, (ep, want))| (ep.mode, ep.seed) != **want)
+        .find(|(_, (ep, want))| {
+            ep.mode != want.0 || attempt_of(ep.seed, want.1).is_none_or(|a| a >= tries)
+        })
     {
         return Err(RecordError::Resume(format!(
-            "episode {i} has mode {} and seed {}, this recording's has mode {} and seed {}",
+            "episode {i} has mode {} and seed {}, this recording's has mode {} and seed {} (or a retry's, up to {tries} tries)",
             ep.mode, ep.seed, want.0, want.1
         )));
     }
@@ -153,35 +184,30 @@ pub fn record<D: Demonstrator>(
         let mode = expert.mode();
         let mut env = env::make(env_name, Some(mode))?;
         for e in done.saturating_sub(i * n)..n {
-            let seed = demo_seed(config.seed, mode, e);
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let mut obs = env.reset(Some(seed));
-            expert.begin_episode(seed);
-            let mut ep = Episode::new(mode, seed);
-            loop {
-                let action: Vec<f64> = expert
-                    .act(env.as_ref(), &obs)?
-                    .into_iter()
-                    .map(|a| {
-                        let n = if config.action_noise > 0.0 {
-                            noise.sample(&mut rng)
-                        } else {
-                            0.0
-                        };
-                        (a + n).clamp(spec.act_low, spec.act_high)
-                    })
-                    .collect();
-                let step = env.step(&action)?;
-                progress(RecordProgress::Step);
-                ep.push(&obs, &action, step.reward, &step.obs);
-                if step.done() {
-                    ep.terminated = step.terminated;
-                    ep.truncated = step.truncated;
-                    break;
+            let mut attempt = 0;
+            let (ep, ret) = loop {
+                let seed = attempt_seed(config.seed, mode, e, attempt);
+                let (ep, fell) = run_episode(
+                    env.as_mut(),
+                    expert,
+                    seed,
+                    &noise,
+                    config,
+                    &spec,
+                    &mut progress,
+                )?;
+                let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
+                if !fell || attempt + 1 >= tries {
+                    break (ep, ret);
                 }
-                obs = step.obs;
-            }
-            let ret = ep.rewards.iter().map(|&r| r as f64).sum();
+                progress(RecordProgress::Retry {
+                    mode,
+                    attempt,
+                    steps: ep.len(),
+                    ret,
+                });
+                attempt += 1;
+            };
             episodes.push(ep);
             on_episode(&episodes)?;
             progress(RecordProgress::Episode {
@@ -209,5 +235,53 @@ pub fn record<D: Demonstrator>(
     let (ret, prog) = expert_scores(&ds, spec.num_modes, spec.dt);
     ds.meta.params["expert_return"] = ret.into();
     ds.meta.params["expert_progress"] = prog.into();
+    if tries > 1 {
+        // Tries before the kept one, per mode: the episodes that ended early and were redone.
+        let mut retried = vec![0usize; spec.num_modes];
+        for (ep, (_, first)) in ds.episodes.iter().zip(&plan) {
+            retried[ep.mode] += attempt_of(ep.seed, *first).unwrap_or(0);
+        }
+        ds.meta.params["max_attempts"] = tries.into();
+        ds.meta.params["early_ends_redone"] = retried.into();
+    }
     Ok(ds)
+}
+
+/// One episode from the reset with `seed`; whether it ended early (a fall, not a goal).
+fn run_episode<D: Demonstrator>(
+    env: &mut dyn Env,
+    expert: &mut D,
+    seed: u64,
+    noise: &Normal<f64>,
+    config: &RecordConfig,
+    spec: &env::EnvSpec,
+    progress: &mut impl FnMut(RecordProgress),
+) -> Result<(Episode, bool), RecordError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut obs = env.reset(Some(seed));
+    expert.begin_episode(seed);
+    let mut ep = Episode::new(expert.mode(), seed);
+    loop {
+        let action: Vec<f64> = expert
+            .act(env, &obs)?
+            .into_iter()
+            .map(|a| {
+                let n = if config.action_noise > 0.0 {
+                    noise.sample(&mut rng)
+                } else {
+                    0.0
+                };
+                (a + n).clamp(spec.act_low, spec.act_high)
+            })
+            .collect();
+        let step = env.step(&action)?;
+        progress(RecordProgress::Step);
+        ep.push(&obs, &action, step.reward, &step.obs);
+        if step.done() {
+            ep.terminated = step.terminated;
+            ep.truncated = step.truncated;
+            return Ok((ep, step.terminated && !step.info.success));
+        }
+        obs = step.obs;
+    }
 }

@@ -44,6 +44,7 @@ fn recorder_writes_the_requested_episodes_and_their_returns() {
         episodes_per_mode: 2,
         action_noise: 0.01,
         seed: 3,
+        ..RecordConfig::default()
     };
     let mut experts = vec![
         expert("halfcheetah-v3", 18, 6, 0, 1),
@@ -160,6 +161,7 @@ fn a_stopped_recording_resumes_to_the_same_dataset() {
         episodes_per_mode: 2,
         action_noise: 0.01,
         seed: 7,
+        ..RecordConfig::default()
     };
     let mut experts = vec![
         expert("halfcheetah-v3", 18, 6, 0, 1),
@@ -197,4 +199,103 @@ fn a_stopped_recording_resumes_to_the_same_dataset() {
     })
     .unwrap_err();
     assert!(err.to_string().contains("disk full"), "{err}");
+}
+
+/// An episode that ends early is recorded again from another reset, up to `max_attempts`
+/// tries, the last one kept; each try's seed says which it was, the dataset counts the redone
+/// ones, and such a recording resumes. One that never ends early is recorded once.
+#[test]
+fn episodes_that_end_early_are_recorded_again_up_to_the_limit() {
+    use dpail_experts::record::attempt_seed;
+    let cfg = RecordConfig {
+        episodes_per_mode: 2,
+        action_noise: 0.0,
+        seed: 5,
+        max_attempts: 3,
+    };
+    // An untrained walker falls within a few hundred steps, every time.
+    let mut walkers = vec![expert("walker2d-v3", 18, 6, 1, 3)];
+    let mut retries = Vec::new();
+    let mut saved = Vec::new();
+    let ds = dpail_experts::record(
+        "walker2d-v3",
+        &mut walkers,
+        "test",
+        vec![],
+        &cfg,
+        Vec::new(),
+        |eps| {
+            saved.push(eps.to_vec());
+            Ok(())
+        },
+        |p| {
+            if let RecordProgress::Retry {
+                mode,
+                attempt,
+                steps,
+                ..
+            } = p
+            {
+                retries.push((mode, attempt, steps));
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(
+        retries.iter().map(|r| (r.0, r.1)).collect::<Vec<_>>(),
+        [(1, 0), (1, 1), (1, 0), (1, 1)]
+    );
+    assert!(retries.iter().all(|r| r.2 < 1000));
+    let seeds: Vec<u64> = ds.episodes.iter().map(|e| e.seed).collect();
+    assert_eq!(seeds, [attempt_seed(5, 1, 0, 2), attempt_seed(5, 1, 1, 2)]);
+    assert!(ds.episodes.iter().all(|e| e.terminated && e.len() < 1000));
+    assert_eq!(
+        ds.meta.params["early_ends_redone"],
+        serde_json::json!([0, 4])
+    );
+    // Stopped after the first episode: it resumes from the kept try's seed.
+    let resumed = dpail_experts::record(
+        "walker2d-v3",
+        &mut walkers,
+        "test",
+        vec![],
+        &cfg,
+        saved[0].clone(),
+        |_| Ok(()),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(resumed.episodes, ds.episodes);
+    // With one try, the same episodes are the first tries.
+    let once = record(
+        "walker2d-v3",
+        &mut walkers,
+        vec![],
+        &RecordConfig {
+            max_attempts: 1,
+            ..cfg.clone()
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(once.episodes[0].seed, attempt_seed(5, 1, 0, 0));
+    assert!(once.meta.params.get("early_ends_redone").is_none());
+    // A cheetah never ends early: its first tries are kept.
+    let mut cheetah = vec![expert("halfcheetah-v3", 18, 6, 0, 1)];
+    let ds = record(
+        "halfcheetah-v3",
+        &mut cheetah,
+        vec![],
+        &RecordConfig {
+            episodes_per_mode: 1,
+            ..cfg
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(ds.episodes[0].seed, attempt_seed(5, 0, 0, 0));
+    assert_eq!(
+        ds.meta.params["early_ends_redone"],
+        serde_json::json!([0, 0])
+    );
 }

@@ -528,6 +528,12 @@ fn step_stats_message(s: &StepStats) -> proto::StepStats {
         gap_expert: s.gap_expert,
         gap_generated: s.gap_generated,
         grad_norm: s.grad_norm,
+        arg_expert: s.terms.arg_expert.to_vec(),
+        arg_generated: s.terms.arg_generated.to_vec(),
+        saturated_expert: s.terms.saturated_expert,
+        saturated_generated: s.terms.saturated_generated,
+        grad_norm_expert: s.terms.grad_norm_expert,
+        grad_norm_generated: s.terms.grad_norm_generated,
     }
 }
 

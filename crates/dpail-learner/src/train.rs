@@ -46,20 +46,6 @@ pub struct Summary {
     pub wall_s: f64,
 }
 
-fn mean_stats(acc: &[StepStats]) -> StepStats {
-    let n = acc.len().max(1) as f64;
-    let mut m = StepStats::default();
-    for s in acc {
-        m.loss += s.loss / n;
-        m.l_expert += s.l_expert / n;
-        m.l_generated += s.l_generated / n;
-        m.gap_expert += s.gap_expert / n;
-        m.gap_generated += s.gap_generated / n;
-        m.grad_norm += s.grad_norm / n;
-    }
-    m
-}
-
 impl Training {
     fn ckpt_dir(&self) -> PathBuf {
         self.run_dir.join("checkpoints")
@@ -263,7 +249,7 @@ impl Training {
             let t_publish = Instant::now();
             self.hub.publish(self.snapshot());
             let publish_s = t_publish.elapsed().as_secs_f64();
-            let mean = mean_stats(&stats);
+            let mean = StepStats::mean(&stats);
             let line = {
                 let s = self
                     .hub
@@ -288,6 +274,12 @@ impl Training {
                     "gap_expert": mean.gap_expert,
                     "gap_generated": mean.gap_generated,
                     "grad_norm": mean.grad_norm,
+                    "grad_norm_expert": mean.terms.grad_norm_expert,
+                    "grad_norm_generated": mean.terms.grad_norm_generated,
+                    "arg_expert": mean.terms.arg_expert,
+                    "arg_generated": mean.terms.arg_generated,
+                    "saturated_expert": mean.terms.saturated_expert,
+                    "saturated_generated": mean.terms.saturated_generated,
                     "eval_version": s.last_evaluation.as_ref().map(|e| e.version),
                     "eval_score": s.last_evaluation.as_ref().map(|e| e.score),
                     "eval_entropy": s.last_evaluation.as_ref().map(|e| e.entropy),

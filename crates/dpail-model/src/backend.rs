@@ -44,14 +44,36 @@ pub fn run_shares<T: Send>(
     threads: usize,
     f: impl Fn(std::ops::Range<usize>) -> T + Sync,
 ) -> Vec<T> {
-    let threads = threads.clamp(1, rows.max(1));
-    let ranges: Vec<std::ops::Range<usize>> = (0..threads)
-        .map(|k| rows * k / threads..rows * (k + 1) / threads)
+    run_ranges(&split_range(0..rows, threads), true, f)
+}
+
+/// `range` cut into at most `parts` contiguous, non-empty pieces of near-equal length (one
+/// empty piece for an empty range).
+pub fn split_range(range: std::ops::Range<usize>, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let n = range.len();
+    let parts = parts.clamp(1, n.max(1));
+    let pieces: Vec<_> = (0..parts)
+        .map(|k| range.start + n * k / parts..range.start + n * (k + 1) / parts)
         .filter(|r| !r.is_empty())
         .collect();
-    match ranges.as_slice() {
+    if pieces.is_empty() {
+        vec![range.start..range.start]
+    } else {
+        pieces
+    }
+}
+
+/// Runs `f` on each of `ranges`, all at once (the first on this thread, the others on scoped
+/// threads) when `concurrent`, else one after the other on this thread; results in order.
+pub fn run_ranges<T: Send>(
+    ranges: &[std::ops::Range<usize>],
+    concurrent: bool,
+    f: impl Fn(std::ops::Range<usize>) -> T + Sync,
+) -> Vec<T> {
+    match ranges {
         [] => vec![f(0..0)],
         [only] => vec![f(only.clone())],
+        _ if !concurrent => ranges.iter().map(|r| f(r.clone())).collect(),
         [first, rest @ ..] => std::thread::scope(|scope| {
             let f = &f;
             let handles: Vec<_> = rest
