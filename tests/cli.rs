@@ -266,6 +266,24 @@ fn experts_train_resume_and_record_demonstrations() {
     assert_eq!(info["episodes_per_mode"]["0"], 10);
     assert_eq!(info["episodes_per_mode"]["1"], 10);
     assert!(info["expert_progress"][0].as_f64().unwrap() > 4200.0);
+    // Walker2d's: the bars (mean return +x ≥ 3500, −x ≥ 3000), no episode ended early.
+    let walker = shipped.with_file_name("walker2d-v3.safetensors");
+    let w: serde_json::Value =
+        serde_json::from_str(&run_ok(dpail().args(["demos", "info"]).arg(&walker))).unwrap();
+    assert_eq!(
+        w["episodes_per_mode"],
+        serde_json::json!({"0": 10, "1": 10})
+    );
+    assert!(
+        w["episode_lengths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|l| l == 1000),
+        "{w}"
+    );
+    let ret = |m: usize| w["expert_return"][m].as_f64().unwrap();
+    assert!(ret(0) >= 3500.0 && ret(1) >= 3000.0, "{w}");
     // Its picture: a PNG of 1500 × 460 pixels.
     let png = dir.path().join("halfcheetah.png");
     run_ok(
