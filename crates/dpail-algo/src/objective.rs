@@ -542,17 +542,22 @@ impl Trainer {
         (grads, stats)
     }
 
-    /// One DPAIL update on a batch of expert and generated windows (normalised). With no
-    /// generated windows, or `generated_term` off, only the expert term is used.
-    pub fn dpail_step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        let generated = if self.config.generated_term {
+    /// The generated windows the objective counts: none with `generated_term` off.
+    fn counted<'a>(&self, generated: Windows<'a>) -> Windows<'a> {
+        if self.config.generated_term {
             generated
         } else {
             Windows {
                 data: &[],
                 count: 0,
             }
-        };
+        }
+    }
+
+    /// One DPAIL update on a batch of expert and generated windows (normalised). With no
+    /// generated windows, or `generated_term` off, only the expert term is used.
+    pub fn dpail_step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        let generated = self.counted(generated);
         let mut rng = self.rng.clone();
         let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
@@ -566,14 +571,7 @@ impl Trainer {
     /// evaluations of different weights see the same noise). The generated windows count as
     /// configured (`generated_term`); the gradient norms stay 0.
     pub fn evaluate(&self, expert: Windows<'_>, generated: Windows<'_>, seed: u64) -> StepStats {
-        let generated = if self.config.generated_term {
-            generated
-        } else {
-            Windows {
-                data: &[],
-                count: 0,
-            }
-        };
+        let generated = self.counted(generated);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let draw = self.draw(&expert, &generated, &mut rng);
         let (_, share) = self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg);

@@ -38,6 +38,15 @@ fn record<D: Demonstrator>(
     )
 }
 
+/// One episode of one expert's mode, otherwise as `cfg` says.
+fn one_episode(env: &str, expert: ExpertPolicy, cfg: RecordConfig) -> Dataset {
+    let cfg = RecordConfig {
+        episodes_per_mode: 1,
+        ..cfg
+    };
+    record(env, &mut [expert], vec![], &cfg, |_| {}).unwrap()
+}
+
 #[test]
 fn recorder_writes_the_requested_episodes_and_their_returns() {
     let cfg = RecordConfig {
@@ -103,17 +112,7 @@ fn recorder_writes_the_requested_episodes_and_their_returns() {
         ds.meta.params["expert_return"]
     );
     // Datasets of different environments do not merge.
-    let ant = record(
-        "ant-v3",
-        &mut [expert("ant-v3", 29, 8, 0, 5)],
-        vec![],
-        &RecordConfig {
-            episodes_per_mode: 1,
-            ..cfg
-        },
-        |_| {},
-    )
-    .unwrap();
+    let ant = one_episode("ant-v3", expert("ant-v3", 29, 8, 0, 5), cfg);
     let err = Dataset::merge(vec![("a".into(), ds), ("b".into(), ant)]).unwrap_err();
     assert!(err.to_string().contains("halfcheetah-v3"), "{err}");
 }
@@ -281,18 +280,7 @@ fn episodes_that_end_early_are_recorded_again_up_to_the_limit() {
     assert_eq!(once.episodes[0].seed, attempt_seed(5, 1, 0, 0));
     assert!(once.meta.params.get("early_ends_redone").is_none());
     // A cheetah never ends early: its first tries are kept.
-    let mut cheetah = vec![expert("halfcheetah-v3", 18, 6, 0, 1)];
-    let ds = record(
-        "halfcheetah-v3",
-        &mut cheetah,
-        vec![],
-        &RecordConfig {
-            episodes_per_mode: 1,
-            ..cfg
-        },
-        |_| {},
-    )
-    .unwrap();
+    let ds = one_episode("halfcheetah-v3", expert("halfcheetah-v3", 18, 6, 0, 1), cfg);
     assert_eq!(ds.episodes[0].seed, attempt_seed(5, 0, 0, 0));
     assert_eq!(
         ds.meta.params["early_ends_redone"],
