@@ -57,7 +57,8 @@ pub fn split_range(range: std::ops::Range<usize>, parts: usize) -> Vec<std::ops:
         .filter(|r| !r.is_empty())
         .collect();
     if pieces.is_empty() {
-        vec![range.start..range.start]
+        // One empty share, so a caller always gets a result for an empty batch.
+        std::iter::once(range.start..range.start).collect()
     } else {
         pieces
     }
