@@ -530,15 +530,9 @@ impl Trainer {
         let generated = self.sum_grads(generated);
         stats.terms.grad_norm_expert = expert.as_ref().map_or(0.0, |g| self.grad_norm(g));
         stats.terms.grad_norm_generated = generated.as_ref().map_or(0.0, |g| self.grad_norm(g));
-        let grads = match (expert, generated) {
-            (Some(mut e), Some(g)) => {
-                self.add_grads(&mut e, g);
-                e
-            }
-            (Some(e), None) => e,
-            (None, Some(g)) => g,
-            (None, None) => unreachable!("a batch holds at least one window"),
-        };
+        let grads = self
+            .sum_grads(expert.into_iter().chain(generated).collect())
+            .expect("a batch holds at least one window");
         (grads, stats)
     }
 
