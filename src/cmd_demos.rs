@@ -543,8 +543,54 @@ fn summary(ds: &Dataset, path: &std::path::Path) -> serde_json::Value {
         "episode_lengths": lengths,
         "expert_return": ds.meta.params.get("expert_return"),
         "expert_progress": ds.meta.params.get("expert_progress"),
+        "reached": reached(ds),
         "params": ds.meta.params,
     })
+}
+
+/// Where a locomotion dataset's episodes got to, per mode: for a running mode the metres
+/// travelled along its direction from the first state to the last (`min`, `mean`), for an
+/// AntGoal goal how many episodes end within `ANTGOAL_SUCCESS` of it (`goal_reached`, of
+/// `episodes`). Null for the mazes, whose success is in their own evaluation.
+fn reached(ds: &Dataset) -> serde_json::Value {
+    use dpail_env::{ANTGOAL_SUCCESS, LocomotionKind, antgoal_goals};
+    let Some(kind) = LocomotionKind::by_name(&ds.meta.env) else {
+        return serde_json::Value::Null;
+    };
+    let o = ds.meta.obs_dim;
+    let ground = |v: &[f32]| kind.ground_position(&v.iter().map(|&x| x as f64).collect::<Vec<_>>());
+    let mut per_mode = std::collections::BTreeMap::<usize, Vec<f64>>::new();
+    for e in ds.episodes.iter().filter(|e| !e.is_empty()) {
+        let start = ground(&e.observations[..o]);
+        let end = ground(&e.next_observations[e.next_observations.len() - o..]);
+        let value = match kind.mode_direction(e.mode) {
+            Some(d) => (end[0] - start[0]) * d[0] + (end[1] - start[1]) * d[1],
+            None => match antgoal_goals().get(e.mode) {
+                Some(g) => ((end[0] - g[0]).powi(2) + (end[1] - g[1]).powi(2)).sqrt(),
+                None => continue,
+            },
+        };
+        per_mode.entry(e.mode).or_default().push(value);
+    }
+    let rows: std::collections::BTreeMap<String, serde_json::Value> = per_mode
+        .into_iter()
+        .map(|(mode, v)| {
+            let row = if kind == LocomotionKind::AntGoal {
+                serde_json::json!({
+                    "goal_reached": v.iter().filter(|&&d| d < ANTGOAL_SUCCESS).count(),
+                    "episodes": v.len(),
+                    "max_end_distance": v.iter().copied().fold(0.0, f64::max),
+                })
+            } else {
+                serde_json::json!({
+                    "min_travelled": v.iter().copied().fold(f64::INFINITY, f64::min),
+                    "mean_travelled": v.iter().sum::<f64>() / v.len() as f64,
+                })
+            };
+            (mode.to_string(), row)
+        })
+        .collect();
+    serde_json::json!(rows)
 }
 
 /// One component's section of a TOML config file.

@@ -132,19 +132,14 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
     let maze = cfg.env().starts_with("maze2d");
-    // Locomotion score: the best mode's return over that mode's mean expert return.
+    // Locomotion score (the authors' E.7): an episode's Σ progress in its best mode over that
+    // mode's mean in the expert data (the dataset's stored `expert_progress`, computed again
+    // for a file without it), the best mode chosen among the modes the expert data holds.
     let spec = dpail_env::spec_of(cfg.env())?;
-    let mut expert_return = vec![0.0; spec.num_modes.max(1)];
-    let mut expert_count = vec![0usize; spec.num_modes.max(1)];
-    for e in &expert.episodes {
-        if e.mode < expert_return.len() {
-            expert_return[e.mode] += e.rewards.iter().map(|&r| r as f64).sum::<f64>();
-            expert_count[e.mode] += 1;
-        }
-    }
-    for (r, c) in expert_return.iter_mut().zip(&expert_count) {
-        *r /= (*c).max(1) as f64;
-    }
+    let modes_present: Vec<usize> = (0..spec.num_modes)
+        .filter(|&m| expert.episodes.iter().any(|e| e.mode == m))
+        .collect();
+    let normaliser = score_normaliser(&expert, spec.num_modes, spec.dt);
     let mut expert_pts = expert.transition_rows();
     policy.normalizer.normalize(&mut expert_pts, d);
     let rollout = RolloutSpec {
@@ -152,6 +147,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         execute: cfg.actor.execute,
         temperature: cfg.actor.temperature,
         batch: args.episodes.min(64),
+        modes: modes_present,
     };
     let bandwidths = eval::mmd_bandwidths();
     let bar = indicatif::ProgressBar::new(args.episodes as u64 * args.seeds).with_style(
@@ -177,7 +173,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             eps.iter().filter(|e| e.success).count() as f64 / eps.len().max(1) as f64
         } else {
             eps.iter()
-                .map(|e| e.mode_returns[e.mode] / expert_return[e.mode].max(1e-9))
+                .map(|e| e.mode_progress[e.mode] / normaliser[e.mode].max(1e-9))
                 .sum::<f64>()
                 / eps.len().max(1) as f64
         };
@@ -229,6 +225,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "mmd_points": args.mmd_points,
         "per_seed": per_seed,
         "sampler": {"execute": rollout.execute, "temperature": rollout.temperature},
+        "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
     });
     let out = args
         .out
@@ -284,4 +281,16 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         }))?
     );
     Ok(())
+}
+
+/// Per-mode Σ progress of the expert data, the paper's score normaliser: the dataset's
+/// `params.expert_progress` when it holds one number per mode, else computed from its episodes.
+fn score_normaliser(expert: &dpail_data::Dataset, num_modes: usize, dt: f64) -> Vec<f64> {
+    let stored: Option<Vec<f64>> = expert.meta.params["expert_progress"]
+        .as_array()
+        .and_then(|v| v.iter().map(|x| x.as_f64()).collect());
+    match stored {
+        Some(v) if v.len() == num_modes => v,
+        _ => dpail_data::demos::expert_scores(expert, num_modes, dt).1,
+    }
 }

@@ -1,7 +1,8 @@
 //! `dpail plot RUN_DIR`: the run's pictures. `learning_curves.png` (loss and its two terms,
 //! the expert error gap, against iteration and wall-clock, with evaluation points when the run
-//! has them) and, for mazes, `trajectories.png` like the paper's Figures 1 and 6 (walls, start,
-//! goals as stars; the expert demonstrations beside the policy's evaluation rollouts).
+//! has them) and `trajectories.png` like the paper's Figures 1 and 6, the expert demonstrations
+//! beside the policy's evaluation rollouts (mazes: walls, start, goals as stars; HalfCheetah and
+//! Walker2d: x over time; Ant and AntGoal: x–y paths).
 
 use std::path::{Path, PathBuf};
 
@@ -338,26 +339,7 @@ pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
             (e.mode, pts)
         })
         .collect();
-    let rollouts: Vec<serde_json::Value> =
-        std::fs::read_to_string(run.join("eval_trajectories.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or_default();
-    let policy_paths: Vec<(usize, Vec<(f64, f64)>)> = rollouts
-        .iter()
-        .map(|r| {
-            let mode = r["mode"].as_u64().unwrap_or(0) as usize;
-            let pts = r["xy"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .filter_map(|p| Some((p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
-                        .collect()
-                })
-                .unwrap_or_default();
-            (mode, pts)
-        })
-        .collect();
+    let policy_paths = eval_paths(run);
     let cols = layout.rows[0].len() as u32;
     let rows = layout.rows.len() as u32;
     let cell = 70;
@@ -382,6 +364,126 @@ pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
     Ok(())
 }
 
+/// The x–y paths of the run's evaluation rollouts (`eval_trajectories.json`, written by
+/// `dpail eval`: its first seed), with their modes; empty before any evaluation.
+fn eval_paths(run: &Path) -> Vec<(usize, Vec<(f64, f64)>)> {
+    let rollouts: Vec<serde_json::Value> =
+        std::fs::read_to_string(run.join("eval_trajectories.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+    rollouts
+        .iter()
+        .map(|r| {
+            let mode = r["mode"].as_u64().unwrap_or(0) as usize;
+            let pts = r["xy"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|p| Some((p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            (mode, pts)
+        })
+        .collect()
+}
+
+/// The paper's Figure 1 for a locomotion task, expert demonstrations beside the policy's
+/// evaluation rollouts, coloured by mode: the planar runners' x over time (both directions
+/// show when both modes are learned), the Ants' x–y paths with AntGoal's goals marked.
+pub fn locomotion_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Result<()> {
+    register_font();
+    let kind = dpail_env::LocomotionKind::by_name(cfg.env()).context("not a locomotion task")?;
+    let planar = matches!(
+        kind,
+        dpail_env::LocomotionKind::HalfCheetah | dpail_env::LocomotionKind::Walker2d
+    );
+    let dt = dpail_env::spec_of(cfg.env())?.dt;
+    // Ground positions (x, y) over an episode, drawn as x over time or as a path.
+    let curve = |pts: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
+        if planar {
+            pts.iter()
+                .enumerate()
+                .map(|(t, p)| (t as f64 * dt, p.0))
+                .collect()
+        } else {
+            pts
+        }
+    };
+    let expert = crate::cmd_eval::expert_for(run, cfg)?;
+    let o = cfg.model.obs_dim;
+    let expert_curves: Vec<(usize, Vec<(f64, f64)>)> = expert
+        .episodes
+        .iter()
+        .map(|e| {
+            let pts = e
+                .observations
+                .chunks_exact(o)
+                .map(|s| {
+                    let g = kind.ground_position(&[f64::from(s[0]), f64::from(s[1])]);
+                    (g[0], g[1])
+                })
+                .collect();
+            (e.mode, curve(pts))
+        })
+        .collect();
+    let policy_curves: Vec<(usize, Vec<(f64, f64)>)> = eval_paths(run)
+        .into_iter()
+        .map(|(m, pts)| (m, curve(pts)))
+        .collect();
+    let goals: Vec<(f64, f64)> = if kind == dpail_env::LocomotionKind::AntGoal {
+        dpail_env::antgoal_goals()
+            .iter()
+            .map(|g| (g[0], g[1]))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let labels = if planar {
+        ("time (s)", "x (m)")
+    } else {
+        ("x (m)", "y (m)")
+    };
+    // One scale for both panels, so the policy's reach reads against the expert's.
+    let both: Vec<(usize, Vec<(f64, f64)>)> = expert_curves
+        .iter()
+        .chain(&policy_curves)
+        .cloned()
+        .collect();
+    let axes = Some(curves_range(&both, &goals));
+    let root = BitMapBackend::new(out, (1200, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let halves = root.split_evenly((1, 2));
+    let title = |who: &str| format!("{}: {who}", cfg.env());
+    episodes_panel(
+        &halves[0],
+        &title(&format!("expert ({} demos)", expert_curves.len())),
+        labels,
+        &expert_curves,
+        &goals,
+        axes,
+    )
+    .map_err(err)?;
+    let policy_title = if policy_curves.is_empty() {
+        "policy (run dpail eval first)".to_string()
+    } else {
+        format!("policy ({} evaluation episodes)", policy_curves.len())
+    };
+    episodes_panel(
+        &halves[1],
+        &title(&policy_title),
+        labels,
+        &policy_curves,
+        &goals,
+        axes,
+    )
+    .map_err(err)?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
 /// Draws every picture the run supports; returns their paths.
 pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let cfg = RunConfig::load(&run.join("config.toml"), &[])?;
@@ -389,11 +491,13 @@ pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let curves = run.join("learning_curves.png");
     learning_curves(run, &curves)?;
     out.push(curves);
+    let t = run.join("trajectories.png");
     if cfg.env().starts_with("maze2d") {
-        let t = run.join("trajectories.png");
         maze_trajectories(run, &cfg, &t)?;
-        out.push(t);
+    } else {
+        locomotion_trajectories(run, &cfg, &t)?;
     }
+    out.push(t);
     Ok(out)
 }
 
@@ -406,23 +510,32 @@ pub fn plot(args: PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One panel of per-episode curves, coloured by mode, with one legend entry per mode.
-fn episodes_panel(
-    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
-    title: &str,
-    labels: (&str, &str),
+/// The x and y ranges that hold every curve's points and every mark.
+fn curves_range(
     curves: &[(usize, Vec<(f64, f64)>)],
     marks: &[(f64, f64)],
-) -> Result<(), Err> {
+) -> ((f64, f64), (f64, f64)) {
     let points = || {
         curves
             .iter()
             .flat_map(|c| c.1.iter().copied())
             .chain(marks.iter().copied())
     };
-    let xr = range(points().map(|p| p.0));
-    let yr = range(points().map(|p| p.1));
-    chart_panel(area, title, labels, (xr, yr), |chart| {
+    (range(points().map(|p| p.0)), range(points().map(|p| p.1)))
+}
+
+/// One panel of per-episode curves, coloured by mode, with one legend entry per mode, on the
+/// given axes (default: the ones that hold its curves).
+fn episodes_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    labels: (&str, &str),
+    curves: &[(usize, Vec<(f64, f64)>)],
+    marks: &[(f64, f64)],
+    axes: Option<((f64, f64), (f64, f64))>,
+) -> Result<(), Err> {
+    let axes = axes.unwrap_or_else(|| curves_range(curves, marks));
+    chart_panel(area, title, labels, axes, |chart| {
         let mut labelled = std::collections::BTreeSet::new();
         for (mode, pts) in curves {
             let c = MODE_COLORS[mode % MODE_COLORS.len()];
@@ -502,6 +615,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("x (m)", "y (m)"),
             &paths,
             &goals,
+            None,
         )
         .map_err(err)?;
         episodes_panel(
@@ -510,6 +624,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("time (s)", "z (m)"),
             &per_step(&|s| s[2] as f64),
             &[],
+            None,
         )
         .map_err(err)?;
         // The torso's tilt from upright: the angle between its z axis and the world's.
@@ -523,6 +638,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("time (s)", "rad"),
             &per_step(&tilt),
             &[],
+            None,
         )
         .map_err(err)?;
     } else {
@@ -533,6 +649,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("time (s)", "x (m)"),
             &per_step(&|s| s[0] as f64),
             &[],
+            None,
         )
         .map_err(err)?;
         episodes_panel(
@@ -541,6 +658,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("time (s)", "rad"),
             &per_step(&|s| s[2] as f64),
             &[],
+            None,
         )
         .map_err(err)?;
         episodes_panel(
@@ -549,6 +667,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
             ("time (s)", "z (m)"),
             &per_step(&|s| s[1] as f64),
             &[],
+            None,
         )
         .map_err(err)?;
     }

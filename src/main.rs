@@ -41,7 +41,7 @@ enum Command {
     Bc(cmd_bc::BcArgs),
     /// Evaluate a run's policy as the paper does (score, mode entropy, MMD) into RUN/eval.json.
     Eval(cmd_eval::EvalArgs),
-    /// Draw a run's pictures (learning curves; maze trajectories like the paper's Figure 1).
+    /// Draw a run's pictures (learning curves; trajectories like the paper's Figure 1).
     Plot(cmd_plot::PlotArgs),
     /// The learner's state over gRPC.
     Status(cmd_train::StatusArgs),

@@ -24,7 +24,8 @@ fn ok(c: &mut Command) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     let text = String::from_utf8_lossy(&out.stdout).to_string();
-    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+    let last = text.lines().last().unwrap_or_default();
+    serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: the last line of {c:?}: {last:?}"))
 }
 
 /// Width and height from a PNG's IHDR chunk, after checking the signature.
@@ -280,4 +281,64 @@ fn diffusion_bc_stops_mid_chunk_and_resumes_from_there() {
         (Some(steps + 3), Some(true))
     );
     assert_eq!(r["run_id"], s["run_id"], "resume keeps the run id");
+}
+
+/// A locomotion run evaluates as the authors do (each episode's Σ progress in its best mode
+/// over that mode's expert Σ progress, stored in the dataset) and draws the paper's Figure 1:
+/// the expert's and the policy's x over time, coloured by mode.
+#[test]
+fn a_locomotion_run_is_scored_by_progress_and_drawn_over_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("hc");
+    let data = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/demos/halfcheetah-v3.safetensors"
+    );
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/halfcheetah-quick.toml"
+    );
+    let mut bc = dpail();
+    bc.args([
+        "bc",
+        "--config",
+        config,
+        "--steps",
+        "3",
+        "--save-every",
+        "3",
+    ])
+    .arg("--run-dir")
+    .arg(&run)
+    .args(["--set", &format!("learner.dataset={data}")]);
+    for s in TINY {
+        bc.args(["--set", s]);
+    }
+    ok(&mut bc);
+    let e = ok(dpail()
+        .args(["eval", "--episodes", "2", "--seeds", "1", "--run"])
+        .arg(&run));
+    let info: serde_json::Value = serde_json::from_slice(
+        &dpail()
+            .args(["demos", "info", data])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    let e_full: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(
+        e_full["score_normaliser"], info["expert_progress"],
+        "{e_full}"
+    );
+    let score = e["score"]["mean"].as_f64().unwrap();
+    // The best of +x and −x never moved backwards; an untrained policy is far below the expert.
+    assert!((0.0..0.5).contains(&score), "{e}");
+    let counts = &e_full["per_seed"][0]["mode_counts"];
+    assert_eq!(counts.as_array().unwrap().len(), 2);
+    assert_eq!(counts[0].as_u64().unwrap() + counts[1].as_u64().unwrap(), 2);
+    let p = ok(dpail().arg("plot").arg(&run));
+    assert_eq!(p["pictures"].as_array().unwrap().len(), 2);
+    assert_eq!(png_size(&run.join("trajectories.png")), (1200, 520));
 }

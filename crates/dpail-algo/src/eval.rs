@@ -99,12 +99,17 @@ pub fn mean_stderr(v: &[f64]) -> (f64, f64) {
 /// One evaluation episode.
 #[derive(Clone, Debug, Serialize)]
 pub struct EpisodeRecord {
-    /// Mazes: the goal closest to the final position; locomotion: the best-return mode.
+    /// Mazes: the goal closest to the final position; locomotion: the mode (of
+    /// [`RolloutSpec::modes`]) with the most progress, as the authors' evaluation labels it.
     pub mode: usize,
     /// Mazes: a goal was reached; locomotion: always true.
     pub success: bool,
     /// Return under each mode (locomotion) or the episode's return (mazes: one entry).
     pub mode_returns: Vec<f64>,
+    /// Locomotion: Σ of each mode's progress term (`info.mode_progress`: velocity along the
+    /// mode's direction, AntGoal's 10·Δdistance to each goal), the measure of the paper's
+    /// score; empty for the mazes.
+    pub mode_progress: Vec<f64>,
     pub length: usize,
     /// x–y path, for trajectory pictures.
     pub xy: Vec<[f32; 2]>,
@@ -123,6 +128,9 @@ pub struct RolloutSpec {
     pub temperature: f64,
     /// Environments stepped (and planned) together.
     pub batch: usize,
+    /// Locomotion: the modes an episode may be labelled with, those the expert data holds
+    /// (the authors mask the rest); empty: every mode.
+    pub modes: Vec<usize>,
 }
 
 /// `episodes` episodes from resets seeded `seed`, `seed + 1`, …
@@ -156,6 +164,7 @@ pub fn run_episodes(
                 mode: 0,
                 success: false,
                 mode_returns: vec![0.0; if maze { 1 } else { modes }],
+                mode_progress: vec![0.0; if maze { 0 } else { modes }],
                 length: 0,
                 xy: Vec::new(),
                 states: Vec::new(),
@@ -193,6 +202,9 @@ pub fn run_episodes(
                     for (m, v) in step.info.mode_rewards.iter().enumerate() {
                         r.mode_returns[m] += v;
                     }
+                    for (m, v) in step.info.mode_progress.iter().enumerate() {
+                        r.mode_progress[m] += v;
+                    }
                 }
                 last_dist[i] = step.info.goal_distances.clone();
                 obs[i] = step.obs.clone();
@@ -207,7 +219,7 @@ pub fn run_episodes(
                 argmin(&last_dist[i])
             } else {
                 r.success = true;
-                argmax(&r.mode_returns)
+                best_mode(&r.mode_progress, &spec.modes)
             };
             out.push(r);
         }
@@ -222,8 +234,14 @@ fn argmin(v: &[f64]) -> usize {
         .unwrap_or(0)
 }
 
-fn argmax(v: &[f64]) -> usize {
-    (0..v.len())
+/// The mode of `allowed` (every mode when empty) with the largest `v`.
+fn best_mode(v: &[f64], allowed: &[usize]) -> usize {
+    let all: Vec<usize> = (0..v.len()).collect();
+    let among = if allowed.is_empty() { &all } else { allowed };
+    among
+        .iter()
+        .copied()
+        .filter(|&m| m < v.len())
         .max_by(|&a, &b| v[a].total_cmp(&v[b]))
         .unwrap_or(0)
 }
@@ -231,6 +249,16 @@ fn argmax(v: &[f64]) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_best_mode_is_chosen_among_the_allowed_ones() {
+        let progress = [10.0, 50.0, 30.0, -5.0];
+        assert_eq!(best_mode(&progress, &[]), 1);
+        assert_eq!(best_mode(&progress, &[0, 2, 3]), 2);
+        assert_eq!(best_mode(&progress, &[3]), 3);
+        // A mode the episode has no entry for is never chosen.
+        assert_eq!(best_mode(&progress, &[0, 9]), 0);
+    }
 
     #[test]
     fn entropy_of_hand_made_labels() {

@@ -9,7 +9,7 @@ pub mod maze;
 mod sim;
 mod vec;
 
-pub use locomotion::{Locomotion, LocomotionKind, antgoal_goals};
+pub use locomotion::{ANTGOAL_SUCCESS, Locomotion, LocomotionKind, antgoal_goals};
 pub use maze::{Maze2d, MazeLayout};
 pub use sim::{RawSim, SimState};
 pub use vec::{VecEnv, VecStep};
@@ -190,13 +190,8 @@ pub fn raw_sim_of(name: &str) -> Result<RawSim, EnvError> {
     if let Some(layout) = MazeLayout::by_name(name) {
         return RawSim::from_xml(&layout.mjcf());
     }
-    let kind = match name {
-        "halfcheetah-v3" => LocomotionKind::HalfCheetah,
-        "walker2d-v3" => LocomotionKind::Walker2d,
-        "ant-v3" => LocomotionKind::Ant,
-        "antgoal-v3" => LocomotionKind::AntGoal,
-        other => return Err(EnvError::UnknownEnv(other.to_string())),
-    };
+    let kind =
+        LocomotionKind::by_name(name).ok_or_else(|| EnvError::UnknownEnv(name.to_string()))?;
     RawSim::from_xml(kind.xml())
 }
 

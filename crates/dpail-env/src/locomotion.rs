@@ -29,6 +29,34 @@ pub enum LocomotionKind {
 }
 
 impl LocomotionKind {
+    /// The kind of a locomotion environment's name (`"ant-v3"`, …); `None` for any other name.
+    pub fn by_name(name: &str) -> Option<Self> {
+        [Self::HalfCheetah, Self::Walker2d, Self::Ant, Self::AntGoal]
+            .into_iter()
+            .find(|k| k.env_name() == name)
+    }
+
+    /// Where the body is on the ground in a state whose observation (or qpos) begins with
+    /// `obs`: the Ant's x–y; the planar walkers' x, with y 0 (their qpos[1] is the height).
+    pub fn ground_position(self, obs: &[f64]) -> [f64; 2] {
+        if self.is_ant() {
+            [obs[0], obs[1]]
+        } else {
+            [obs[0], 0.0]
+        }
+    }
+
+    /// The unit direction a running mode is paid to move in (+x, −x, then for Ant +y, −y);
+    /// `None` for AntGoal, whose modes are goals ([`antgoal_goals`]), and for modes out of range.
+    pub fn mode_direction(self, mode: usize) -> Option<[f64; 2]> {
+        const DIRECTIONS: [[f64; 2]; 4] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]];
+        match self {
+            Self::AntGoal => None,
+            _ if mode < self.num_modes() => Some(DIRECTIONS[mode]),
+            _ => None,
+        }
+    }
+
     pub fn env_name(self) -> &'static str {
         match self {
             Self::HalfCheetah => "halfcheetah-v3",
