@@ -81,6 +81,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         num_envs: 1,
         slot: a.slot,
         shm_limits: cfg.shm_limits(),
+        token: None,
     };
     let mut link = connect(&a.addr, &info)?;
     let id = link.registration().actor_id;
@@ -174,6 +175,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 hub.clone(),
                 shm,
                 1 << 20,
+                dpail_transport::auth::RequireToken::new(None),
                 async {
                     let _ = stop_rx.await;
                 },

@@ -48,6 +48,10 @@ pub struct EvalArgs {
     /// Also report the figures to the learner at this gRPC address (best effort).
     #[arg(long)]
     report: Option<String>,
+    /// A file holding the learner's bearer token, for --report (default: the DPAIL_TOKEN
+    /// environment variable).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
 }
 
 fn rows_of(eps: &[EpisodeRecord], o: usize, a: usize) -> Vec<f32> {
@@ -264,7 +268,11 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .build()?;
         let sent = rt.block_on(async {
             let url = dpail_transport::link::endpoint(addr);
-            let mut c = dpail_proto::learner_client::LearnerClient::connect(url).await?;
+            let channel = tonic::transport::Endpoint::from_shared(url)?
+                .connect()
+                .await?;
+            let token = dpail_transport::auth::Token::resolve(args.token_file.as_deref())?;
+            let mut c = dpail_transport::auth::learner_client(channel, token.as_ref());
             c.report_evaluation(report).await?;
             anyhow::Ok(())
         });

@@ -13,7 +13,8 @@ use dpail_launch::{
     ActorPool, EvalSchedule, PoolEvent, ProcessSpec, log_tail, terminate, wait_or_kill,
     wait_until_serving,
 };
-use dpail_proto::{self as proto, learner_client::LearnerClient};
+use dpail_proto as proto;
+use dpail_transport::auth::Token;
 use dpail_transport::link::endpoint;
 
 #[derive(clap::Args, Debug)]
@@ -47,6 +48,11 @@ pub struct TrainArgs {
     /// No progress bar (periodic log lines instead).
     #[arg(long)]
     quiet: bool,
+    /// A file holding the bearer token the learner requires of every call but health, given
+    /// to the learner, the actors and the evaluations (default: DPAIL_TOKEN, which they
+    /// inherit). Required with --allow-remote.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -57,12 +63,18 @@ pub struct StatusArgs {
     /// Print the reply as JSON.
     #[arg(long)]
     json: bool,
+    /// A file holding the learner's bearer token (default: the DPAIL_TOKEN environment
+    /// variable; neither: no token).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
 }
 
-pub async fn fetch_status(addr: &str) -> anyhow::Result<proto::StatusReply> {
-    let mut c = LearnerClient::connect(endpoint(addr))
+pub async fn fetch_status(addr: &str, token: Option<&Token>) -> anyhow::Result<proto::StatusReply> {
+    let channel = tonic::transport::Endpoint::from_shared(endpoint(addr))?
+        .connect()
         .await
         .with_context(|| format!("connecting to the learner at {addr}"))?;
+    let mut c = dpail_transport::auth::learner_client(channel, token);
     Ok(c.status(proto::StatusRequest {}).await?.into_inner())
 }
 
@@ -109,6 +121,7 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
             "quota": a.quota,
         })).collect::<Vec<_>>(),
         "lockstep_actors": s.lockstep_actors,
+        "unauthenticated_calls": s.unauthenticated_calls,
         "rejected": s.rejected.iter().map(|r| (r.reason.clone(), r.count)).collect::<std::collections::BTreeMap<_, _>>(),
         "last_update": {
             "loss": u.loss, "l_expert": u.l_expert, "l_generated": u.l_generated,
@@ -136,7 +149,8 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let s = rt.block_on(fetch_status(&args.addr))?;
+    let token = Token::resolve(args.token_file.as_deref())?;
+    let s = rt.block_on(fetch_status(&args.addr, token.as_ref()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
         return Ok(());
@@ -326,6 +340,13 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     if args.allow_remote {
         learner_spec = learner_spec.arg("--allow-remote");
     }
+    // Read here first, so a bad token file fails before any process starts.
+    let token = Token::resolve(args.token_file.as_deref())?;
+    let token_args: Vec<std::ffi::OsString> = match &args.token_file {
+        Some(f) => vec!["--token-file".into(), f.into()],
+        None => Vec::new(),
+    };
+    learner_spec = learner_spec.args(&token_args);
     let mut learner = learner_spec.spawn()?;
     tracing::info!(run_dir = %run_dir.display(), pid = learner.id(), "learner started");
 
@@ -343,7 +364,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             let text = std::fs::read_to_string(run_dir.join("learner.json")).ok()?;
             let v: serde_json::Value = serde_json::from_str(&text).ok()?;
             let a = v.get("listen")?.as_str()?.to_string();
-            rt.block_on(fetch_status(&a)).is_ok().then_some(a)
+            rt.block_on(fetch_status(&a, token.as_ref()))
+                .is_ok()
+                .then_some(a)
         },
     )?;
     tracing::info!(%addr, "learner serving");
@@ -360,6 +383,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             .arg(&saved)
             .args(["--learner", &addr, "--slot", &slot.to_string()])
             .args(["--backend", &args.backend])
+            .args(&token_args)
         })
         .collect();
     let mut actors = ActorPool::start(actor_specs, args.max_restarts)?;
@@ -375,6 +399,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         .arg("--append")
         .arg(run_dir.join("evals.jsonl"))
         .args(["--report", &addr, "--backend", &args.backend])
+        .args(&token_args)
         .nice(10);
     let mut schedule = EvalSchedule::new(config.eval.every);
     let mut evaluating: Option<Child> = None;
@@ -432,7 +457,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             evaluating = Some(eval_spec.spawn()?);
         }
         if let Ok(s) = rt.block_on(async {
-            tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr)).await
+            tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr, token.as_ref())).await
         }) && let Ok(s) = s
         {
             let st = s.state.unwrap_or_default();

@@ -599,3 +599,118 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
 fn args_without_flags(args: &[String]) -> Vec<String> {
     args.iter().filter(|a| *a != "--set").cloned().collect()
 }
+
+/// A learner given a token: calls without it or with another are refused with UNAUTHENTICATED
+/// and counted, health stays open for probes, `dpail status` with the token reads the run, an
+/// actor without the token is refused at once, and actors with it train the run to its end.
+#[test]
+fn a_learner_with_a_token_refuses_and_counts_calls_without_it_while_actors_train() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let token_file = dir.path().join("token");
+    std::fs::write(&token_file, "tok-3f9a1c\n").unwrap();
+    let wrong_file = dir.path().join("wrong");
+    std::fs::write(&wrong_file, "tok-3f9a1d\n").unwrap();
+    let token_args = |f: &Path| vec!["--token-file".to_string(), f.display().to_string()];
+    let args = tiny("grpc", 2, 1000);
+    let with_token: Vec<String> = args
+        .iter()
+        .cloned()
+        .chain(token_args(&token_file))
+        .collect();
+    let mut l = learner(&run_dir, &with_token);
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        // Health needs no token.
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .unwrap();
+        let mut bare = LearnerClient::new(channel.clone());
+        let none = bare.status(proto::StatusRequest {}).await.unwrap_err();
+        assert_eq!(none.code(), tonic::Code::Unauthenticated, "{none:?}");
+        let reg = bare
+            .register(proto::RegisterRequest {
+                env: "maze2d-medium-v1".into(),
+                obs_dim: 4,
+                act_dim: 2,
+                transport: "grpc".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(reg.code(), tonic::Code::Unauthenticated);
+        let wrong = dpail_transport::auth::Token::from_file(&wrong_file).unwrap();
+        let mut imposter = dpail_transport::auth::learner_client(channel, Some(&wrong));
+        let st = imposter.status(proto::StatusRequest {}).await.unwrap_err();
+        assert_eq!(st.code(), tonic::Code::Unauthenticated);
+        assert!(st.message().contains("wrong bearer token"), "{st:?}");
+    });
+    // `dpail status` without the token fails and says why; with it, it reads the count.
+    let refused = dpail()
+        .args(["status", "--json", "--addr", &addr])
+        .env_remove("DPAIL_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("bearer token"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
+    let s: Value = serde_json::from_slice(
+        &dpail()
+            .args(["status", "--json", "--addr", &addr])
+            .args(token_args(&token_file))
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    assert_eq!(s["unauthenticated_calls"], 4, "{s}");
+    // An actor with the wrong token is refused for good (it does not retry for ever).
+    let bad_actor = actor(
+        &addr,
+        1,
+        &args
+            .iter()
+            .cloned()
+            .chain(token_args(&wrong_file))
+            .collect::<Vec<_>>(),
+    )
+    .wait_with_output()
+    .unwrap();
+    assert!(!bad_actor.status.success());
+    // The token through the environment, as `dpail train` children inherit it.
+    let good = dpail()
+        .args([
+            "actor",
+            "--config",
+            CONFIG,
+            "--learner",
+            &addr,
+            "--slot",
+            "0",
+        ])
+        .args(&args)
+        .env("DPAIL_TOKEN", "tok-3f9a1c")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+        .wait_with_output()
+        .unwrap();
+    assert!(good.status.success());
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["iteration"], 2);
+}

@@ -20,6 +20,10 @@ pub struct ActorFlags {
     pub slot: u32,
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// A file holding the learner's bearer token (default: the DPAIL_TOKEN environment
+    /// variable; neither: no token).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
 }
 
 #[derive(clap::Parser, Debug)]
@@ -42,6 +46,7 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
         learner: flags.learner,
         slot: flags.slot,
         backend: flags.backend,
+        token: dpail_transport::auth::Token::resolve(flags.token_file.as_deref())?,
     };
     let summary = crate::run(&opts, stop)?;
     println!("{}", serde_json::to_string(&summary)?);

@@ -45,6 +45,8 @@ pub struct ActorOptions {
     pub backend: String,
     /// Shared-memory sizes; must match the learner's ([`ShmLimits::for_run`]).
     pub shm_limits: ShmLimits,
+    /// The learner's bearer token, if it has one.
+    pub token: Option<dpail_transport::auth::Token>,
 }
 
 /// What an actor did before it left.
@@ -95,6 +97,7 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
         num_envs: cfg.actor.num_envs,
         slot: opts.slot,
         shm_limits: opts.shm_limits.clone(),
+        token: opts.token.clone(),
     };
     let initial = Duration::from_secs_f64(cfg.actor.backoff_initial_s.max(0.01));
     let longest = Duration::from_secs_f64(cfg.actor.backoff_max_s.max(0.01));

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use dpail_config::RunConfig;
+use dpail_transport::auth::Token;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct LearnerFlags {
@@ -29,6 +30,10 @@ pub struct LearnerFlags {
     /// burn backend: flex (CPU), or wgpu when built with that feature.
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// A file holding the bearer token every call but health must carry (default: the
+    /// DPAIL_TOKEN environment variable; neither: no token). Required with --allow-remote.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
     /// Seconds to keep serving after the run ends (final status, actors flushing).
     #[arg(long, default_value_t = 1.0)]
     pub linger_s: f64,
@@ -44,11 +49,24 @@ pub struct LearnerArgs {
     pub flags: LearnerFlags,
 }
 
-/// Refuses a non-loopback address unless explicitly allowed.
-pub fn check_listen(addr: &SocketAddr, allow_remote: bool) -> anyhow::Result<()> {
-    if !addr.ip().is_loopback() && !allow_remote {
+/// Refuses a non-loopback address unless explicitly allowed, and then only with a token.
+pub fn check_listen(
+    addr: &SocketAddr,
+    allow_remote: bool,
+    token: Option<&Token>,
+) -> anyhow::Result<()> {
+    if addr.ip().is_loopback() {
+        return Ok(());
+    }
+    if !allow_remote {
         anyhow::bail!(
             "refusing to listen on {addr}: not a loopback address; pass --allow-remote to serve other hosts"
+        );
+    }
+    if token.is_none() {
+        anyhow::bail!(
+            "refusing to serve other hosts on {addr} without a bearer token: give --token-file or set {}",
+            dpail_transport::auth::TOKEN_ENV
         );
     }
     Ok(())
@@ -72,7 +90,8 @@ pub async fn shutdown_signal() {
 
 pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
     dpail_model::backend::init_cpu_threads();
-    check_listen(&flags.listen, flags.allow_remote)?;
+    let token = Token::resolve(flags.token_file.as_deref())?;
+    check_listen(&flags.listen, flags.allow_remote, token.as_ref())?;
     let config = RunConfig::load(&flags.config, &flags.overrides)?;
     let opts = crate::LearnerOptions {
         config,
@@ -80,6 +99,7 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
         resume: flags.resume,
         backend: flags.backend.clone(),
         linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
+        token,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

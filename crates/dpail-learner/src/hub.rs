@@ -515,6 +515,8 @@ impl Hub {
             updates_per_iteration: f.updates_per_iteration,
             warm_start: s.warm_start,
             lockstep_actors: f.lockstep_actors,
+            // Filled in by the service, which holds the token check's counter.
+            unauthenticated_calls: 0,
         }
     }
 }

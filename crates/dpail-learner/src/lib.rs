@@ -23,11 +23,13 @@ use dpail_data::Dataset;
 use dpail_data::demos::generate_maze_demos;
 use dpail_model::{DiffusionPolicy, Normalizer};
 use dpail_proto::{self as proto, learner_server::LearnerServer};
+use dpail_transport::auth::RequireToken;
 use dpail_transport::shm::{ShmLearnerEnd, ShmLimits, prefix_for_run};
 use dpail_transport::{LearnerState, Phase, Reject, Subtrajectory};
 use rand::SeedableRng;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
 
 pub use checkpoint::Checkpoint;
 pub use hub::{Hub, RunFacts};
@@ -77,6 +79,8 @@ pub struct LearnerOptions {
     /// Keep serving (status, late subtrajectories counted as surplus) this long after the
     /// run ends, so actors can flush and tools can read the final state.
     pub linger: Duration,
+    /// Every call but health needs `authorization: Bearer <token>` when set.
+    pub token: Option<dpail_transport::auth::Token>,
 }
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
@@ -364,6 +368,7 @@ pub async fn serve(
     hub: Arc<Hub>,
     shm: Option<ShmLimits>,
     chunk_bytes: usize,
+    auth: RequireToken,
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), LearnerError> {
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -427,9 +432,14 @@ pub async fn serve(
     let learner = LearnerServer::new(service::LearnerService {
         hub: hub.clone(),
         chunk_bytes,
+        unauthenticated: auth.refused_counter(),
     })
     .max_decoding_message_size(max_msg)
     .max_encoding_message_size(chunk_bytes + 64 * 1024);
+    // The token guards everything but health, which probes read without a secret.
+    let learner = InterceptedService::new(learner, auth.clone());
+    let reflection_v1 = InterceptedService::new(reflection_v1, auth.clone());
+    let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth);
 
     let served = tonic::transport::Server::builder()
         .add_service(health_service)
@@ -500,6 +510,7 @@ pub async fn run(
         hub.clone(),
         shm,
         opts.config.learner.snapshot_chunk_bytes,
+        RequireToken::new(opts.token.clone()),
         stop,
     )
     .await?;

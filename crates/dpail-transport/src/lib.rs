@@ -5,6 +5,7 @@
 //! Both transports carry these same values: [`shm`] (iceoryx2, one host) and gRPC
 //! ([`dpail_proto`], anywhere); [`link`] puts them behind one interface for actors.
 
+pub mod auth;
 pub mod convert;
 pub mod link;
 pub mod shm;

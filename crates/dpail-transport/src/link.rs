@@ -13,7 +13,7 @@ use super::shm::{ShmActorEnd, ShmError, ShmLimits};
 use super::{LearnerState, Snapshot, SnapshotAssembler, Subtrajectory};
 use crate::TransportKind;
 use dpail_model::{ModelConfig, Normalizer};
-use dpail_proto::{self as proto, learner_client::LearnerClient, watch_event::Event};
+use dpail_proto::{self as proto, watch_event::Event};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
@@ -46,6 +46,9 @@ pub struct ActorInfo {
     pub slot: u32,
     /// Shared-memory sizes (only used with [`TransportKind::Shm`]).
     pub shm_limits: ShmLimits,
+    /// The learner's bearer token, attached to every call (registration and the watch stream
+    /// are gRPC on either transport).
+    pub token: Option<crate::auth::Token>,
 }
 
 /// What the learner answered.
@@ -149,7 +152,7 @@ impl GrpcLink {
                     .connect(),
             )
             .map_err(|e| connect_err(&e))?;
-        let mut client = LearnerClient::new(channel)
+        let mut client = crate::auth::learner_client(channel, info.token.as_ref())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);
         let reply = rt
@@ -164,9 +167,10 @@ impl GrpcLink {
                 slot: info.slot,
             }))
             .map_err(|s| match s.code() {
-                tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument => {
-                    LinkError::Refused(s.message().to_string())
-                }
+                // A wrong token does not become right by retrying.
+                tonic::Code::FailedPrecondition
+                | tonic::Code::InvalidArgument
+                | tonic::Code::Unauthenticated => LinkError::Refused(s.message().to_string()),
                 _ => connect_err(&s.message()),
             })?
             .into_inner();
