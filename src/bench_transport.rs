@@ -79,7 +79,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         act_dim: 2,
         transport: cfg.actor.transport,
         num_envs: 1,
-        slot: a.slot,
+        slot: Some(a.slot),
         shm_limits: cfg.shm_limits(),
         token: None,
     };

@@ -118,7 +118,7 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
             "transitions_this_iteration": a.transitions_this_iteration,
             "last_seen_s": a.last_seen_s,
             "surplus_transitions": a.surplus_transitions, "stale_transitions": a.stale_transitions,
-            "quota": a.quota,
+            "quota": a.quota, "live": a.live,
         })).collect::<Vec<_>>(),
         "lockstep_actors": s.lockstep_actors,
         "unauthenticated_calls": s.unauthenticated_calls,

@@ -714,3 +714,91 @@ fn a_learner_with_a_token_refuses_and_counts_calls_without_it_while_actors_train
     assert!(out.status.success());
     assert_eq!(last_json_line(&out.stdout)["iteration"], 2);
 }
+
+/// The learner assigns slots: an actor asking for none gets the lowest free one, a slot a live
+/// actor holds is refused (RESOURCE_EXHAUSTED, naming the holder), and it comes free when the
+/// holder's watch stream ends; an actor started without `--slot` then trains the run.
+#[test]
+fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let args = tiny("grpc", 1, 500);
+    let mut l = learner(&run_dir, &args);
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let request = |slot: Option<u32>| proto::RegisterRequest {
+        env: "maze2d-medium-v1".into(),
+        obs_dim: 4,
+        act_dim: 2,
+        transport: "grpc".into(),
+        pid: 4242,
+        slot,
+        ..Default::default()
+    };
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let first = rt.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut client = LearnerClient::new(channel);
+        let a = client.register(request(None)).await.unwrap().into_inner();
+        assert_eq!(a.slot, 0);
+        // Actor a watches, so it holds slot 0 for as long as the stream is open.
+        let watch = client
+            .watch(proto::WatchRequest {
+                actor_id: a.actor_id,
+                have_version: None,
+                snapshots: false,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let held = client.register(request(Some(0))).await.unwrap_err();
+        assert_eq!(held.code(), tonic::Code::ResourceExhausted, "{held:?}");
+        assert!(
+            held.message()
+                .contains(&format!("held by live actor {}", a.actor_id)),
+            "{}",
+            held.message()
+        );
+        let b = client.register(request(None)).await.unwrap().into_inner();
+        assert_eq!(b.slot, 1, "the lowest slot no live actor holds");
+        drop(watch);
+        a.actor_id
+    });
+    wait_until(&addr, "actor a's slot to come free", |s| {
+        s["actors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|x| x["actor_id"] == first && x["live"] == false)
+    });
+    let child = dpail()
+        .args(["actor", "--config", CONFIG, "--learner", &addr])
+        .args(&args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let s = wait_until(&addr, "the actor without --slot", |s| {
+        s["actors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|x| x["pid"] == pid)
+    });
+    let mine = s["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["pid"] == pid)
+        .unwrap()
+        .clone();
+    assert_eq!(mine["slot"], 0, "slot 0 came free: {s}");
+    assert!(child.wait_with_output().unwrap().status.success());
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+}

@@ -15,9 +15,10 @@ pub struct ActorFlags {
     /// The learner's gRPC address.
     #[arg(long, default_value = "127.0.0.1:50051")]
     pub learner: String,
-    /// This actor's slot: its seeds derive from the run's seed and the slot.
-    #[arg(long, default_value_t = 0)]
-    pub slot: u32,
+    /// The slot to ask for: its seeds derive from the run's seed and the slot. Default: the
+    /// learner gives the lowest free one (as for a Deployment's replicas).
+    #[arg(long)]
+    pub slot: Option<u32>,
     #[arg(long, default_value = "flex")]
     pub backend: String,
     /// A file holding the learner's bearer token (default: the DPAIL_TOKEN environment

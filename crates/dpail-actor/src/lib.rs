@@ -40,8 +40,9 @@ pub struct ActorOptions {
     pub config: RunConfig,
     /// The learner's gRPC address (host:port).
     pub learner: String,
-    /// This actor's slot (its seeds derive from the run's seed and the slot).
-    pub slot: u32,
+    /// The slot to ask for (its seeds derive from the run's seed and the slot); `None`: the
+    /// learner gives a free one, which this actor then asks for again when it reconnects.
+    pub slot: Option<u32>,
     pub backend: String,
     /// Shared-memory sizes; must match the learner's ([`ShmLimits::for_run`]).
     pub shm_limits: ShmLimits,
@@ -89,7 +90,7 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
     dpail_model::backend::init_cpu_threads();
     let cfg = &opts.config;
     let spec = dpail_env::spec_of(cfg.env())?;
-    let info = ActorInfo {
+    let mut info = ActorInfo {
         env: spec.name.clone(),
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
@@ -116,9 +117,12 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
         };
         backoff = initial;
         summary.connections += 1;
+        // A slot the learner gave is asked for again on reconnecting, so the seeds stay.
+        let slot = link.registration().slot;
+        info.slot = Some(slot);
         tracing::info!(
             actor = link.registration().actor_id,
-            slot = opts.slot,
+            slot,
             transport = cfg.actor.transport.name(),
             "connected to the learner"
         );
@@ -170,7 +174,7 @@ fn rollouts(
     let h = reg.model.horizon;
     let execute = cfg.execute.min(h);
     let sub_len = cfg.subtrajectory_len.min(reg.max_subtrajectory_len).max(1);
-    let env_seed = mix(reg.seed, opts.slot as u64 + 1);
+    let env_seed = mix(reg.seed, reg.slot as u64 + 1);
     let mut venv = VecEnv::new(opts.config.env(), None, cfg.num_envs)?;
     let mut obs = venv.reset(env_seed);
     let mut tracks: Vec<EnvTrack> = (0..cfg.num_envs)

@@ -57,6 +57,72 @@ pub struct ActorEntry {
     pub surplus_transitions: u64,
     pub stale_transitions: u64,
     pub last_seen: Instant,
+    pub registered: Instant,
+    /// Its watch streams open now, and whether it ever opened one.
+    pub watching: u32,
+    pub watched: bool,
+}
+
+/// How long a registered actor holds its slot before its watch stream opens (registration
+/// comes first); one that dies in between frees the slot after this.
+const REGISTER_GRACE: Duration = Duration::from_secs(3);
+
+/// Live actors one learner takes; a registration beyond is refused (RESOURCE_EXHAUSTED), so a
+/// caller cannot grow the learner's tables without bound.
+pub const MAX_LIVE_ACTORS: usize = 256;
+
+impl ActorEntry {
+    /// Whether this actor holds its slot: its watch stream (which every actor keeps open on
+    /// either transport) is open, or it registered within [`REGISTER_GRACE`] and has not
+    /// opened one yet. A killed actor's stream closes with its connection.
+    pub fn holds_slot(&self) -> bool {
+        self.watching > 0 || (!self.watched && self.registered.elapsed() < REGISTER_GRACE)
+    }
+}
+
+/// Why a registration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum RegisterError {
+    #[error(
+        "this run trains {run_env} (obs {run_obs}, act {run_act}); the actor has {env} (obs {obs}, act {act})"
+    )]
+    WrongEnv {
+        run_env: String,
+        run_obs: usize,
+        run_act: usize,
+        env: String,
+        obs: u32,
+        act: u32,
+    },
+    #[error(
+        "this run collects in lockstep from slots 0..{last} (learner.lockstep_actors); slot {slot} has no quota"
+    )]
+    NoQuota { slot: u32, last: u32 },
+    #[error("unknown transport '{0}'")]
+    UnknownTransport(String),
+    /// Another live actor has the slot asked for (two actors with one slot would share a seed
+    /// stream and send the same data).
+    #[error("slot {slot} is held by live actor {actor_id} ({host}, pid {pid})")]
+    SlotHeld {
+        slot: u32,
+        actor_id: u32,
+        host: String,
+        pid: u32,
+    },
+    #[error("every slot of this lockstep run (0..{last}) is held by a live actor")]
+    NoFreeSlot { last: u32 },
+    #[error("this learner already has {max} live actors")]
+    TooManyActors { max: usize },
+}
+
+impl RegisterError {
+    /// Whether trying again later can succeed (a slot or a place may come free).
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            Self::SlotHeld { .. } | Self::NoFreeSlot { .. } | Self::TooManyActors { .. }
+        )
+    }
 }
 
 #[derive(Clone, Debug, Default)]
@@ -103,6 +169,23 @@ struct HubState {
 }
 
 impl HubState {
+    /// Drops the oldest departed actors once there are more than 4 × [`MAX_LIVE_ACTORS`]
+    /// entries, so registrations cannot grow the table without bound; a departed actor's
+    /// counts stay in the totals and its slot's counts in `slot_transitions`.
+    fn forget_departed_actors(&mut self) {
+        let excess = self.actors.len().saturating_sub(4 * MAX_LIVE_ACTORS);
+        let departed: Vec<u32> = self
+            .actors
+            .iter()
+            .filter(|(_, a)| !a.holds_slot())
+            .map(|(&id, _)| id)
+            .take(excess)
+            .collect();
+        for id in departed {
+            self.actors.remove(&id);
+        }
+    }
+
     /// Whether `slot` has sent its lockstep quota of this iteration.
     fn has_quota(&self, f: &RunFacts, slot: u32) -> bool {
         self.slot_transitions.get(&slot).copied().unwrap_or(0) >= f.quota(slot)
@@ -253,35 +336,78 @@ impl Hub {
         self.stop.load(Ordering::SeqCst)
     }
 
-    /// A new actor; refused when its environment is not the run's.
-    pub fn register(&self, req: &proto::RegisterRequest) -> Result<u32, String> {
+    /// A new actor, given its id and its slot (the one it asked for, or the lowest free one);
+    /// refused when its environment is not the run's, its slot is held by a live actor or has
+    /// no quota, or the learner has [`MAX_LIVE_ACTORS`].
+    pub fn register(&self, req: &proto::RegisterRequest) -> Result<(u32, u32), RegisterError> {
         let f = &self.facts;
         if req.env != f.env
             || req.obs_dim as usize != f.obs_dim
             || req.act_dim as usize != f.act_dim
         {
-            return Err(format!(
-                "this run trains {} (obs {}, act {}); the actor has {} (obs {}, act {})",
-                f.env, f.obs_dim, f.act_dim, req.env, req.obs_dim, req.act_dim
-            ));
+            return Err(RegisterError::WrongEnv {
+                run_env: f.env.clone(),
+                run_obs: f.obs_dim,
+                run_act: f.act_dim,
+                env: req.env.clone(),
+                obs: req.obs_dim,
+                act: req.act_dim,
+            });
         }
-        if f.lockstep_actors > 0 && req.slot >= f.lockstep_actors {
-            return Err(format!(
-                "this run collects in lockstep from slots 0..{} (learner.lockstep_actors); slot {} has no quota",
-                f.lockstep_actors - 1,
-                req.slot
-            ));
+        let lockstep = f.lockstep_actors;
+        if let Some(slot) = req.slot
+            && lockstep > 0
+            && slot >= lockstep
+        {
+            return Err(RegisterError::NoQuota {
+                slot,
+                last: lockstep - 1,
+            });
         }
         if req.transport != "grpc" && req.transport != "shm" {
-            return Err(format!("unknown transport '{}'", req.transport));
+            return Err(RegisterError::UnknownTransport(req.transport.clone()));
         }
         let mut s = self.lock();
+        let live: Vec<(u32, &ActorEntry)> = s
+            .actors
+            .iter()
+            .filter(|(_, a)| a.holds_slot())
+            .map(|(&id, a)| (id, a))
+            .collect();
+        if live.len() >= MAX_LIVE_ACTORS {
+            return Err(RegisterError::TooManyActors {
+                max: MAX_LIVE_ACTORS,
+            });
+        }
+        let held = |slot: u32| live.iter().find(|(_, a)| a.slot == slot);
+        let slot = match req.slot {
+            Some(slot) => {
+                if let Some((actor_id, a)) = held(slot) {
+                    return Err(RegisterError::SlotHeld {
+                        slot,
+                        actor_id: *actor_id,
+                        host: a.host.clone(),
+                        pid: a.pid,
+                    });
+                }
+                slot
+            }
+            None => {
+                let free = (0..u32::MAX).find(|&k| held(k).is_none()).unwrap_or(0);
+                if lockstep > 0 && free >= lockstep {
+                    return Err(RegisterError::NoFreeSlot { last: lockstep - 1 });
+                }
+                free
+            }
+        };
+        s.forget_departed_actors();
         let id = s.next_actor_id;
         s.next_actor_id += 1;
+        let now = Instant::now();
         s.actors.insert(
             id,
             ActorEntry {
-                slot: req.slot,
+                slot,
                 transport: req.transport.clone(),
                 host: req.host.clone(),
                 pid: req.pid,
@@ -291,10 +417,28 @@ impl Hub {
                 transitions_this_iteration: 0,
                 surplus_transitions: 0,
                 stale_transitions: 0,
-                last_seen: Instant::now(),
+                last_seen: now,
+                registered: now,
+                watching: 0,
+                watched: false,
             },
         );
-        Ok(id)
+        Ok((id, slot))
+    }
+
+    /// Actor `id` opened a watch stream: it holds its slot while one is open.
+    pub fn watch_started(&self, id: u32) {
+        if let Some(a) = self.lock().actors.get_mut(&id) {
+            a.watching += 1;
+            a.watched = true;
+        }
+    }
+
+    /// One of actor `id`'s watch streams ended (it left, or its connection dropped).
+    pub fn watch_ended(&self, id: u32) {
+        if let Some(a) = self.lock().actors.get_mut(&id) {
+            a.watching = a.watching.saturating_sub(1);
+        }
     }
 
     pub fn count_reject(&self, reason: Reject) {
@@ -495,6 +639,7 @@ impl Hub {
                     surplus_transitions: a.surplus_transitions,
                     stale_transitions: a.stale_transitions,
                     quota: f.quota(a.slot),
+                    live: a.holds_slot(),
                 })
                 .collect(),
             rejected,
@@ -562,6 +707,12 @@ mod tests {
     }
 
     fn register(hub: &Hub, slot: u32) -> Result<u32, String> {
+        register_as(hub, Some(slot))
+            .map(|(id, _)| id)
+            .map_err(|e| e.to_string())
+    }
+
+    fn register_as(hub: &Hub, slot: Option<u32>) -> Result<(u32, u32), RegisterError> {
         hub.register(&proto::RegisterRequest {
             env: "maze2d-medium-v1".into(),
             obs_dim: 4,
@@ -607,6 +758,39 @@ mod tests {
         });
         hub.begin_collection(0, 1);
         hub
+    }
+
+    #[test]
+    fn the_learner_gives_free_slots_and_refuses_one_a_live_actor_holds() {
+        let hub = collecting(facts(2, 100));
+        let (a, slot_a) = register_as(&hub, None).unwrap();
+        let (b, slot_b) = register_as(&hub, None).unwrap();
+        assert_eq!((slot_a, slot_b), (0, 1));
+        assert_ne!(a, b);
+        // Both lockstep slots are held (registered moments ago, watch not open yet).
+        assert!(matches!(
+            register_as(&hub, None),
+            Err(RegisterError::NoFreeSlot { last: 1 })
+        ));
+        let held = register_as(&hub, Some(0)).unwrap_err();
+        assert!(matches!(held, RegisterError::SlotHeld { slot: 0, actor_id, .. } if actor_id == a));
+        assert!(held.is_transient());
+        // Actor a's watch stream opens, then ends (it died): its slot is free again, and the
+        // next actor asking for no slot in particular gets it.
+        hub.watch_started(a);
+        assert!(register_as(&hub, Some(0)).is_err());
+        hub.watch_ended(a);
+        let (c, slot_c) = register_as(&hub, None).unwrap();
+        assert_eq!(slot_c, 0);
+        let status = hub.status();
+        let live: Vec<(u32, bool)> = status.actors.iter().map(|x| (x.actor_id, x.live)).collect();
+        assert_eq!(live, vec![(a, false), (b, true), (c, true)]);
+        // Without lockstep, the lowest free slot of any number.
+        let open = collecting(facts(0, 100));
+        for want in 0..3 {
+            assert_eq!(register_as(&open, None).unwrap().1, want);
+        }
+        assert!(!RegisterError::NoQuota { slot: 3, last: 1 }.is_transient());
     }
 
     #[test]

@@ -38,6 +38,25 @@ fn refusal(r: Reject, sub: &Subtrajectory) -> Status {
     }
 }
 
+/// Actor `id`'s open watch stream, as the hub counts it.
+struct Watcher {
+    hub: Arc<Hub>,
+    id: u32,
+}
+
+impl Watcher {
+    fn new(hub: Arc<Hub>, id: u32) -> Self {
+        hub.watch_started(id);
+        Self { hub, id }
+    }
+}
+
+impl Drop for Watcher {
+    fn drop(&mut self) {
+        self.hub.watch_ended(self.id);
+    }
+}
+
 #[tonic::async_trait]
 impl Learner for LearnerService {
     async fn register(
@@ -45,13 +64,17 @@ impl Learner for LearnerService {
         req: Request<proto::RegisterRequest>,
     ) -> Result<Response<proto::RegisterReply>, Status> {
         let req = req.into_inner();
-        let id = self
-            .hub
-            .register(&req)
-            .map_err(Status::failed_precondition)?;
+        let (id, slot) = self.hub.register(&req).map_err(|e| {
+            tracing::warn!(host = %req.host, pid = req.pid, "registration refused: {e}");
+            if e.is_transient() {
+                Status::resource_exhausted(e.to_string())
+            } else {
+                Status::failed_precondition(e.to_string())
+            }
+        })?;
         tracing::info!(
             actor = id,
-            slot = req.slot,
+            slot,
             host = %req.host,
             pid = req.pid,
             transport = %req.transport,
@@ -67,7 +90,8 @@ impl Learner for LearnerService {
             normalizer_json: f.normalizer_json.clone(),
             max_subtrajectory_len: f.max_subtrajectory_len as u32,
             shm_prefix: f.shm_prefix.clone(),
-            quota: f.quota(req.slot),
+            quota: f.quota(slot),
+            slot,
         }))
     }
 
@@ -148,7 +172,11 @@ impl Learner for LearnerService {
         let mut snap_rx = self.hub.subscribe_snapshots();
         let chunk_bytes = self.chunk_bytes;
         let (tx, rx) = mpsc::channel(8);
+        // An actor holds its slot while this stream is open; the guard lets it go however the
+        // task ends (the actor left, its connection dropped, the run finished).
+        let watcher = (req.actor_id != 0).then(|| Watcher::new(self.hub.clone(), req.actor_id));
         tokio::spawn(async move {
+            let _watcher = watcher;
             let mut have = req.have_version;
             loop {
                 let state = *state_rx.borrow_and_update();

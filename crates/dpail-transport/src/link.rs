@@ -43,7 +43,8 @@ pub struct ActorInfo {
     pub act_dim: usize,
     pub transport: TransportKind,
     pub num_envs: usize,
-    pub slot: u32,
+    /// The slot to ask for; `None`: the learner gives a free one ([`Registration::slot`]).
+    pub slot: Option<u32>,
     /// Shared-memory sizes (only used with [`TransportKind::Shm`]).
     pub shm_limits: ShmLimits,
     /// The learner's bearer token, attached to every call (registration and the watch stream
@@ -63,6 +64,8 @@ pub struct Registration {
     pub shm_prefix: String,
     /// Transitions owed per snapshot version in a lockstep run (0: none, send freely).
     pub quota: u64,
+    /// The slot this actor holds; its seeds derive from it.
+    pub slot: u32,
 }
 
 /// One actor's link to the learner.
@@ -187,6 +190,7 @@ impl GrpcLink {
             max_subtrajectory_len: reply.max_subtrajectory_len as usize,
             shm_prefix: reply.shm_prefix,
             quota: reply.quota,
+            slot: reply.slot,
         };
         let shared = Arc::new(Mutex::new(Shared::default()));
         let fail = |shared: &Arc<Mutex<Shared>>, why: String| {
