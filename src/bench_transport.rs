@@ -82,6 +82,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         slot: Some(a.slot),
         shm_limits: cfg.shm_limits(),
         token: None,
+        tls: None,
     };
     let mut link = connect(&a.addr, &info)?;
     let id = link.registration().actor_id;
@@ -176,6 +177,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 shm,
                 1 << 20,
                 dpail_transport::auth::RequireToken::new(None),
+                None,
                 async {
                     let _ = stop_rx.await;
                 },

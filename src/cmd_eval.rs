@@ -52,6 +52,8 @@ pub struct EvalArgs {
     /// environment variable).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: dpail_actor::cli::TlsClientFlags,
 }
 
 fn rows_of(eps: &[EpisodeRecord], o: usize, a: usize) -> Vec<f32> {
@@ -267,10 +269,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .enable_all()
             .build()?;
         let sent = rt.block_on(async {
-            let url = dpail_transport::link::endpoint(addr);
-            let channel = tonic::transport::Endpoint::from_shared(url)?
-                .connect()
-                .await?;
+            let channel =
+                dpail_transport::tls::connect(addr, args.tls.client_tls().as_ref()).await?;
             let token = dpail_transport::auth::Token::resolve(args.token_file.as_deref())?;
             let mut c = dpail_transport::auth::learner_client(channel, token.as_ref());
             c.report_evaluation(report).await?;

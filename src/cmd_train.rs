@@ -15,7 +15,7 @@ use dpail_launch::{
 };
 use dpail_proto as proto;
 use dpail_transport::auth::Token;
-use dpail_transport::link::endpoint;
+use dpail_transport::tls::ClientTls;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -53,6 +53,20 @@ pub struct TrainArgs {
     /// inherit). Required with --allow-remote.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Serve TLS with this certificate chain (PEM), with --tls-key; the actors, the
+    /// evaluations and this command's own status calls trust --tls-ca (default: this
+    /// certificate, as for a self-signed one). Required with --allow-remote.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// The CA certificate the clients trust (default: --tls-cert).
+    #[arg(long, requires = "tls_cert")]
+    tls_ca: Option<PathBuf>,
+    /// The name the clients check in the certificate (default: the listen address's host).
+    #[arg(long, requires = "tls_cert")]
+    tls_domain: Option<String>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -67,13 +81,18 @@ pub struct StatusArgs {
     /// variable; neither: no token).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: dpail_actor::cli::TlsClientFlags,
 }
 
-pub async fn fetch_status(addr: &str, token: Option<&Token>) -> anyhow::Result<proto::StatusReply> {
-    let channel = tonic::transport::Endpoint::from_shared(endpoint(addr))?
-        .connect()
+pub async fn fetch_status(
+    addr: &str,
+    token: Option<&Token>,
+    tls: Option<&ClientTls>,
+) -> anyhow::Result<proto::StatusReply> {
+    let channel = dpail_transport::tls::connect(addr, tls)
         .await
-        .with_context(|| format!("connecting to the learner at {addr}"))?;
+        .map_err(|e| anyhow::anyhow!(dpail_transport::link::error_chain(&e)))?;
     let mut c = dpail_transport::auth::learner_client(channel, token);
     Ok(c.status(proto::StatusRequest {}).await?.into_inner())
 }
@@ -150,7 +169,8 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     let token = Token::resolve(args.token_file.as_deref())?;
-    let s = rt.block_on(fetch_status(&args.addr, token.as_ref()))?;
+    let tls = args.tls.client_tls();
+    let s = rt.block_on(fetch_status(&args.addr, token.as_ref(), tls.as_ref()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
         return Ok(());
@@ -347,6 +367,27 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         None => Vec::new(),
     };
     learner_spec = learner_spec.args(&token_args);
+    // TLS: the learner gets the certificate and key, every client the CA (and the name).
+    let mut tls_client_args: Vec<std::ffi::OsString> = Vec::new();
+    let client_tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => {
+            learner_spec = learner_spec
+                .arg("--tls-cert")
+                .arg(cert)
+                .arg("--tls-key")
+                .arg(key);
+            let ca = args.tls_ca.clone().unwrap_or_else(|| cert.clone());
+            tls_client_args.extend(["--tls-ca".into(), ca.clone().into_os_string()]);
+            if let Some(d) = &args.tls_domain {
+                tls_client_args.extend(["--tls-domain".into(), d.into()]);
+            }
+            Some(ClientTls {
+                ca,
+                domain: args.tls_domain.clone(),
+            })
+        }
+        _ => None,
+    };
     let mut learner = learner_spec.spawn()?;
     tracing::info!(run_dir = %run_dir.display(), pid = learner.id(), "learner started");
 
@@ -355,7 +396,10 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         .build()?;
     // The learner writes learner.json once its listener is bound (it holds the real port).
     // It serves from then on, a Diffusion-BC warm start included (actors wait for its
-    // snapshot), so only the data set-up comes before: a fixed limit is enough.
+    // snapshot), so only the data set-up comes before: a fixed limit is enough. A learner that
+    // is bound but refuses the status call (a certificate the clients do not trust, a token
+    // mismatch) is reported every 10 s with the reason, not waited on in silence.
+    let mut last_said = Instant::now();
     let addr = wait_until_serving(
         &learner_spec,
         &mut learner,
@@ -364,9 +408,16 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             let text = std::fs::read_to_string(run_dir.join("learner.json")).ok()?;
             let v: serde_json::Value = serde_json::from_str(&text).ok()?;
             let a = v.get("listen")?.as_str()?.to_string();
-            rt.block_on(fetch_status(&a, token.as_ref()))
-                .is_ok()
-                .then_some(a)
+            match rt.block_on(fetch_status(&a, token.as_ref(), client_tls.as_ref())) {
+                Ok(_) => Some(a),
+                Err(e) => {
+                    if last_said.elapsed() > Duration::from_secs(10) {
+                        tracing::warn!("the learner at {a} does not answer status yet: {e:#}");
+                        last_said = Instant::now();
+                    }
+                    None
+                }
+            }
         },
     )?;
     tracing::info!(%addr, "learner serving");
@@ -384,6 +435,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             .args(["--learner", &addr, "--slot", &slot.to_string()])
             .args(["--backend", &args.backend])
             .args(&token_args)
+            .args(&tls_client_args)
         })
         .collect();
     let mut actors = ActorPool::start(actor_specs, args.max_restarts)?;
@@ -400,6 +452,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         .arg(run_dir.join("evals.jsonl"))
         .args(["--report", &addr, "--backend", &args.backend])
         .args(&token_args)
+        .args(&tls_client_args)
         .nice(10);
     let mut schedule = EvalSchedule::new(config.eval.every);
     let mut evaluating: Option<Child> = None;
@@ -457,7 +510,11 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             evaluating = Some(eval_spec.spawn()?);
         }
         if let Ok(s) = rt.block_on(async {
-            tokio::time::timeout(Duration::from_secs(2), fetch_status(&addr, token.as_ref())).await
+            tokio::time::timeout(
+                Duration::from_secs(2),
+                fetch_status(&addr, token.as_ref(), client_tls.as_ref()),
+            )
+            .await
         }) && let Ok(s) = s
         {
             let st = s.state.unwrap_or_default();

@@ -802,3 +802,102 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
     assert!(out.status.success());
     assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
 }
+
+/// A self-signed certificate for the loopback names, as PEM files (cert, key) in `dir`.
+fn self_signed(dir: &Path, name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let c =
+        rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.1".into()]).unwrap();
+    let (cert, key) = (
+        dir.join(format!("{name}.pem")),
+        dir.join(format!("{name}.key")),
+    );
+    std::fs::write(&cert, c.cert.pem()).unwrap();
+    std::fs::write(&key, c.signing_key.serialize_pem()).unwrap();
+    (cert, key)
+}
+
+/// A learner serving TLS with a token: plaintext clients and clients trusting another CA are
+/// refused, a client with the CA and the token reads the status, an actor with both trains the
+/// run; serving other hosts in plaintext is refused before anything starts.
+#[test]
+fn a_tls_learner_refuses_plaintext_and_other_cas_and_trains_with_its_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let (cert, key) = self_signed(dir.path(), "learner");
+    let (other_ca, _) = self_signed(dir.path(), "other");
+    let token = dir.path().join("token");
+    std::fs::write(&token, "tls-test-token").unwrap();
+    let s = |p: &Path| p.display().to_string();
+    let secure: Vec<String> = vec![
+        "--tls-cert".into(),
+        s(&cert),
+        "--tls-key".into(),
+        s(&key),
+        "--token-file".into(),
+        s(&token),
+    ];
+    // Other hosts in plaintext: refused at once, with the reason.
+    let plain_remote = dpail()
+        .args([
+            "learner",
+            "--config",
+            CONFIG,
+            "--listen",
+            "0.0.0.0:0",
+            "--allow-remote",
+        ])
+        .arg("--run-dir")
+        .arg(dir.path().join("never"))
+        .args(["--token-file", &s(&token)])
+        .output()
+        .unwrap();
+    assert!(!plain_remote.status.success());
+    assert!(String::from_utf8_lossy(&plain_remote.stderr).contains("plaintext"));
+
+    let args = tiny("grpc", 1, 500);
+    let mut l = learner(&run_dir, &[args.clone(), secure].concat());
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let status = |extra: &[String]| {
+        dpail()
+            .args(["status", "--json", "--addr", &addr])
+            .args(extra)
+            .env_remove("DPAIL_TOKEN")
+            .output()
+            .unwrap()
+    };
+    let with_token = vec!["--token-file".to_string(), s(&token)];
+    let plaintext = status(&with_token);
+    assert!(!plaintext.status.success(), "plaintext to a TLS learner");
+    let wrong_ca = status(&[with_token.clone(), vec!["--tls-ca".into(), s(&other_ca)]].concat());
+    assert!(
+        !wrong_ca.status.success(),
+        "a CA that did not sign the learner's certificate"
+    );
+    let why = String::from_utf8_lossy(&wrong_ca.stderr).to_lowercase();
+    assert!(why.contains("certificate"), "{why}");
+    let trusted = vec!["--tls-ca".to_string(), s(&cert)];
+    let good = status(&[with_token.clone(), trusted.clone()].concat());
+    assert!(
+        good.status.success(),
+        "{}",
+        String::from_utf8_lossy(&good.stderr)
+    );
+    let v: Value = serde_json::from_slice(&good.stdout).unwrap();
+    assert_eq!(v["env"], "maze2d-medium-v1");
+    // The TLS handshakes that failed never reached the token check; only the plaintext one
+    // failed before it too (an HTTP/2 preface the TLS server cannot read).
+    assert_eq!(v["unauthenticated_calls"], 0, "{v}");
+    let a = dpail()
+        .args(["actor", "--config", CONFIG, "--learner", &addr])
+        .args(&args)
+        .args(&with_token)
+        .args(&trusted)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(a.status.success());
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+}

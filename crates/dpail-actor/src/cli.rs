@@ -25,6 +25,30 @@ pub struct ActorFlags {
     /// variable; neither: no token).
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsClientFlags,
+}
+
+/// How a client reaches a TLS learner (shared by the actor, `dpail status`, `dpail eval`).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct TlsClientFlags {
+    /// Connect with TLS, trusting this CA certificate (PEM); default: plaintext.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// The name the learner's certificate must hold (default: the host of the address).
+    #[arg(long, requires = "tls_ca")]
+    pub tls_domain: Option<String>,
+}
+
+impl TlsClientFlags {
+    pub fn client_tls(&self) -> Option<dpail_transport::tls::ClientTls> {
+        self.tls_ca
+            .as_ref()
+            .map(|ca| dpail_transport::tls::ClientTls {
+                ca: ca.clone(),
+                domain: self.tls_domain.clone(),
+            })
+    }
 }
 
 #[derive(clap::Parser, Debug)]
@@ -48,6 +72,7 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
         slot: flags.slot,
         backend: flags.backend,
         token: dpail_transport::auth::Token::resolve(flags.token_file.as_deref())?,
+        tls: flags.tls.client_tls(),
     };
     let summary = crate::run(&opts, stop)?;
     println!("{}", serde_json::to_string(&summary)?);

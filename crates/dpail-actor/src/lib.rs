@@ -48,6 +48,8 @@ pub struct ActorOptions {
     pub shm_limits: ShmLimits,
     /// The learner's bearer token, if it has one.
     pub token: Option<dpail_transport::auth::Token>,
+    /// TLS to the learner; `None`: plaintext.
+    pub tls: Option<dpail_transport::tls::ClientTls>,
 }
 
 /// What an actor did before it left.
@@ -99,6 +101,7 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
         slot: opts.slot,
         shm_limits: opts.shm_limits.clone(),
         token: opts.token.clone(),
+        tls: opts.tls.clone(),
     };
     let initial = Duration::from_secs_f64(cfg.actor.backoff_initial_s.max(0.01));
     let longest = Duration::from_secs_f64(cfg.actor.backoff_max_s.max(0.01));

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use dpail_config::RunConfig;
 use dpail_transport::auth::Token;
+use dpail_transport::tls::ServerTls;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct LearnerFlags {
@@ -34,6 +35,13 @@ pub struct LearnerFlags {
     /// DPAIL_TOKEN environment variable; neither: no token). Required with --allow-remote.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// Serve TLS with this certificate chain (PEM); with --tls-key. Required with
+    /// --allow-remote.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Seconds to keep serving after the run ends (final status, actors flushing).
     #[arg(long, default_value_t = 1.0)]
     pub linger_s: f64,
@@ -49,11 +57,13 @@ pub struct LearnerArgs {
     pub flags: LearnerFlags,
 }
 
-/// Refuses a non-loopback address unless explicitly allowed, and then only with a token.
+/// Refuses a non-loopback address unless explicitly allowed, and then only with TLS and a
+/// token.
 pub fn check_listen(
     addr: &SocketAddr,
     allow_remote: bool,
     token: Option<&Token>,
+    tls: bool,
 ) -> anyhow::Result<()> {
     if addr.ip().is_loopback() {
         return Ok(());
@@ -61,6 +71,11 @@ pub fn check_listen(
     if !allow_remote {
         anyhow::bail!(
             "refusing to listen on {addr}: not a loopback address; pass --allow-remote to serve other hosts"
+        );
+    }
+    if !tls {
+        anyhow::bail!(
+            "refusing to serve other hosts on {addr} in plaintext: give --tls-cert and --tls-key"
         );
     }
     if token.is_none() {
@@ -91,7 +106,14 @@ pub async fn shutdown_signal() {
 pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
     dpail_model::backend::init_cpu_threads();
     let token = Token::resolve(flags.token_file.as_deref())?;
-    check_listen(&flags.listen, flags.allow_remote, token.as_ref())?;
+    let tls = ServerTls::from_flags(flags.tls_cert.as_deref(), flags.tls_key.as_deref())
+        .map_err(anyhow::Error::msg)?;
+    check_listen(
+        &flags.listen,
+        flags.allow_remote,
+        token.as_ref(),
+        tls.is_some(),
+    )?;
     let config = RunConfig::load(&flags.config, &flags.overrides)?;
     let opts = crate::LearnerOptions {
         config,
@@ -100,6 +122,7 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
         backend: flags.backend.clone(),
         linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
         token,
+        tls,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

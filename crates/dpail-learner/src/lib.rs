@@ -63,6 +63,8 @@ pub enum LearnerError {
     Shm(#[from] dpail_transport::shm::ShmError),
     #[error("gRPC server: {0}")]
     Server(#[from] tonic::transport::Error),
+    #[error(transparent)]
+    Tls(#[from] dpail_transport::tls::TlsError),
     #[error("the training thread panicked")]
     Panicked,
 }
@@ -81,6 +83,8 @@ pub struct LearnerOptions {
     pub linger: Duration,
     /// Every call but health needs `authorization: Bearer <token>` when set.
     pub token: Option<dpail_transport::auth::Token>,
+    /// Serve TLS with this certificate and key; `None`: plaintext.
+    pub tls: Option<dpail_transport::tls::ServerTls>,
 }
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
@@ -369,8 +373,11 @@ pub async fn serve(
     shm: Option<ShmLimits>,
     chunk_bytes: usize,
     auth: RequireToken,
+    tls: Option<&dpail_transport::tls::ServerTls>,
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), LearnerError> {
+    // Read before anything starts, so a bad file fails the learner at once.
+    let tls = tls.map(|t| t.config()).transpose()?;
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_service_status(
@@ -441,7 +448,11 @@ pub async fn serve(
     let reflection_v1 = InterceptedService::new(reflection_v1, auth.clone());
     let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth);
 
-    let served = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = tls {
+        builder = builder.tls_config(t)?;
+    }
+    let served = builder
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -511,6 +522,7 @@ pub async fn run(
         shm,
         opts.config.learner.snapshot_chunk_bytes,
         RequireToken::new(opts.token.clone()),
+        opts.tls.as_ref(),
         stop,
     )
     .await?;

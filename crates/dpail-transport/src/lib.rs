@@ -12,6 +12,7 @@ pub mod shm;
 mod snapshot;
 mod state;
 mod subtrajectory;
+pub mod tls;
 
 pub use link::{ActorInfo, ActorLink, LinkError, Registration, connect};
 pub use snapshot::{Snapshot, SnapshotAssembler, SnapshotChunk, SnapshotError, chunk_snapshot};

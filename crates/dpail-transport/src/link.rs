@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tokio::runtime::Runtime;
 use tokio::sync::mpsc;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 
 use super::shm::{ShmActorEnd, ShmError, ShmLimits};
 use super::{LearnerState, Snapshot, SnapshotAssembler, Subtrajectory};
@@ -50,6 +50,8 @@ pub struct ActorInfo {
     /// The learner's bearer token, attached to every call (registration and the watch stream
     /// are gRPC on either transport).
     pub token: Option<crate::auth::Token>,
+    /// TLS to the learner: the CA to trust (and the name to check); `None`: plaintext.
+    pub tls: Option<crate::tls::ClientTls>,
 }
 
 /// What the learner answered.
@@ -124,13 +126,21 @@ pub struct GrpcLink {
     have: Option<u64>,
 }
 
-/// A gRPC URL for `host:port` (an address that already has a scheme is kept).
-pub fn endpoint(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
+/// A transport error with its causes (tonic's own message is only "transport error"; the
+/// cause says e.g. that the certificate is not trusted).
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        // Some errors repeat their source in their own message.
+        let text = c.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        cause = c.source();
     }
+    out
 }
 
 impl GrpcLink {
@@ -147,14 +157,12 @@ impl GrpcLink {
             addr: addr.into(),
             detail: e.to_string(),
         };
+        // A TLS file that cannot be read will not become readable by retrying.
+        let ep = crate::tls::endpoint(addr, info.tls.as_ref())
+            .map_err(|e| LinkError::Refused(e.to_string()))?;
         let channel: Channel = rt
-            .block_on(
-                Endpoint::from_shared(endpoint(addr))
-                    .map_err(|e| connect_err(&e))?
-                    .connect_timeout(Duration::from_secs(3))
-                    .connect(),
-            )
-            .map_err(|e| connect_err(&e))?;
+            .block_on(ep.connect_timeout(Duration::from_secs(3)).connect())
+            .map_err(|e| connect_err(&error_chain(&e)))?;
         let mut client = crate::auth::learner_client(channel, info.token.as_ref())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);
