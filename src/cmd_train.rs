@@ -67,6 +67,9 @@ pub struct TrainArgs {
     /// The name the clients check in the certificate (default: the listen address's host).
     #[arg(long, requires = "tls_cert")]
     tls_domain: Option<String>,
+    /// The learner serves Prometheus metrics (`GET /metrics`) here.
+    #[arg(long)]
+    metrics_listen: Option<SocketAddr>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -367,6 +370,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         None => Vec::new(),
     };
     learner_spec = learner_spec.args(&token_args);
+    if let Some(m) = args.metrics_listen {
+        learner_spec = learner_spec.args(["--metrics-listen".to_string(), m.to_string()]);
+    }
     // TLS: the learner gets the certificate and key, every client the CA (and the name).
     let mut tls_client_args: Vec<std::ffi::OsString> = Vec::new();
     let client_tls = match (&args.tls_cert, &args.tls_key) {

@@ -723,8 +723,17 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let args = tiny("grpc", 1, 500);
-    let mut l = learner(&run_dir, &args);
+    let with_metrics: Vec<String> = args
+        .iter()
+        .cloned()
+        .chain(["--metrics-listen".into(), "127.0.0.1:0".into()])
+        .collect();
+    let mut l = learner(&run_dir, &with_metrics);
     let addr = wait_for_learner(&run_dir, &mut l);
+    let learner_json: Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("learner.json")).unwrap())
+            .unwrap();
+    let metrics_addr = learner_json["metrics_listen"].as_str().unwrap().to_string();
     let request = |slot: Option<u32>| proto::RegisterRequest {
         env: "maze2d-medium-v1".into(),
         obs_dim: 4,
@@ -764,6 +773,10 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
         );
         let b = client.register(request(None)).await.unwrap().into_inner();
         assert_eq!(b.slot, 1, "the lowest slot no live actor holds");
+        // Prometheus sees both slot holders.
+        let m = scrape(&metrics_addr);
+        assert_eq!(m["dpail_learner_actors_connected"], 2.0, "{m:?}");
+        assert_eq!(m["dpail_learner_iteration"], 0.0);
         drop(watch);
         a.actor_id
     });
@@ -798,9 +811,51 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
         .clone();
     assert_eq!(mine["slot"], 0, "slot 0 came free: {s}");
     assert!(child.wait_with_output().unwrap().status.success());
+    // The finished run, as scraped while the learner lingers.
+    let m = scrape(&metrics_addr);
+    assert_eq!(m["dpail_learner_iteration"], 1.0, "{m:?}");
+    assert!(
+        m["dpail_learner_transitions_accepted_total"] >= 500.0,
+        "{m:?}"
+    );
+    assert_eq!(m["dpail_learner_phase"], 4.0, "finished");
+    assert!(m["dpail_learner_updates_per_second"] > 0.0);
     let out = l.wait_with_output().unwrap();
     assert!(out.status.success());
     assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+}
+
+/// One `GET /metrics` over plain HTTP/1.1; every sample line must parse as
+/// `name{labels} value`. Returns the samples by name with their labels.
+fn scrape(addr: &str) -> std::collections::BTreeMap<String, f64> {
+    use std::io::{Read, Write};
+    let mut conn = std::net::TcpStream::connect(addr).unwrap();
+    write!(
+        conn,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    conn.read_to_string(&mut text).unwrap();
+    let (head, body) = text.split_once("\r\n\r\n").unwrap();
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(
+        head.to_lowercase()
+            .contains("content-type: text/plain; version=0.0.4"),
+        "{head}"
+    );
+    body.lines()
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        .map(|l| {
+            let (name, value) = l
+                .rsplit_once(' ')
+                .unwrap_or_else(|| panic!("bad line {l:?}"));
+            let v: f64 = value
+                .parse()
+                .unwrap_or_else(|_| panic!("bad value in {l:?}"));
+            (name.to_string(), v)
+        })
+        .collect()
 }
 
 /// A self-signed certificate for the loopback names, as PEM files (cert, key) in `dir`.

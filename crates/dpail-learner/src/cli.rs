@@ -42,6 +42,10 @@ pub struct LearnerFlags {
     /// The private key (PEM) of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Serve Prometheus metrics (`GET /metrics`, text format) on this address (port 0: any
+    /// free one, named in RUN_DIR/learner.json); default: none.
+    #[arg(long)]
+    pub metrics_listen: Option<SocketAddr>,
     /// Seconds to keep serving after the run ends (final status, actors flushing).
     #[arg(long, default_value_t = 1.0)]
     pub linger_s: f64,
@@ -123,6 +127,7 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
         linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
         token,
         tls,
+        metrics_listen: flags.metrics_listen,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -8,6 +8,7 @@ pub mod bc;
 pub mod checkpoint;
 pub mod cli;
 pub mod hub;
+pub mod metrics;
 pub mod service;
 pub mod train;
 pub mod windows;
@@ -85,6 +86,8 @@ pub struct LearnerOptions {
     pub token: Option<dpail_transport::auth::Token>,
     /// Serve TLS with this certificate and key; `None`: plaintext.
     pub tls: Option<dpail_transport::tls::ServerTls>,
+    /// Serve Prometheus metrics (`GET /metrics`) here; `None`: no metrics port.
+    pub metrics_listen: Option<std::net::SocketAddr>,
 }
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
@@ -477,12 +480,26 @@ pub async fn run(
         .await
         .map_err(|_| LearnerError::Panicked)??;
     let hub = training.hub.clone();
+    let auth = RequireToken::new(opts.token.clone());
+    // The metrics port, bound before learner.json names it (port 0: any free one).
+    let metrics = match opts.metrics_listen {
+        Some(addr) => {
+            let l = TcpListener::bind(addr).await?;
+            let bound = l.local_addr()?;
+            let registry = metrics::registry(hub.clone(), auth.refused_counter());
+            let task = tokio::spawn(metrics::serve(l, registry, std::future::pending()));
+            tracing::info!(addr = %bound, "metrics served at /metrics");
+            Some((bound, task))
+        }
+        None => None,
+    };
     let record = serde_json::json!({
         "run_id": facts.run_id,
         "env": facts.env,
         "seed": facts.seed,
         "resumed": opts.resume,
         "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        "metrics_listen": metrics.as_ref().map(|(a, _)| a.to_string()),
         "shm_prefix": facts.shm_prefix,
         "backend": opts.backend,
         "dpail_version": env!("CARGO_PKG_VERSION"),
@@ -521,11 +538,14 @@ pub async fn run(
         hub.clone(),
         shm,
         opts.config.learner.snapshot_chunk_bytes,
-        RequireToken::new(opts.token.clone()),
+        auth,
         opts.tls.as_ref(),
         stop,
     )
     .await?;
+    if let Some((_, task)) = metrics {
+        task.abort();
+    }
     let result = tokio::task::spawn_blocking(move || trainer_thread.join())
         .await
         .map_err(|_| LearnerError::Panicked)?
