@@ -318,9 +318,20 @@ fn record_to<D: dpail_experts::Demonstrator>(
     let partial = PathBuf::from(format!("{}.partial", out.display()));
     let settings =
         serde_json::json!({ "generator": generator, "record": cfg, "experts": &sources });
+    // The number of tries may change between runs: more redo the kept tries that fell (the
+    // recorder checks that every recorded try is within the limit).
+    let without_tries = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        if let Some(r) = v.get_mut("record").and_then(|r| r.as_object_mut()) {
+            r.remove("max_attempts");
+        }
+        v
+    };
     let resume = if partial.exists() {
         let ds = Dataset::read(&partial)?;
-        if ds.meta.env != env || ds.meta.params.get("recording") != Some(&settings) {
+        if ds.meta.env != env
+            || ds.meta.params.get("recording").map(without_tries) != Some(without_tries(&settings))
+        {
             anyhow::bail!(
                 "{} holds a recording with other settings; remove it to start over",
                 partial.display()

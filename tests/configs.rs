@@ -26,6 +26,16 @@ fn shipped_configs_parse() {
         // The whole file as the launcher reads it, every section and field known.
         dpail_config::RunConfig::load(&path, &[]).unwrap();
         model.validate().unwrap();
+        // A config that names a dataset ships it (a fresh clone trains with nothing else).
+        let dataset = table["learner"]["dataset"].as_str().unwrap_or_default();
+        if !dataset.is_empty() {
+            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dataset);
+            assert!(
+                p.is_file(),
+                "{}: {dataset} is not in the repository",
+                path.display()
+            );
+        }
         let spec = dpail_env::spec_of(&demos.env).unwrap();
         assert_eq!(
             (model.obs_dim, model.act_dim),

@@ -177,6 +177,47 @@ pub fn record<D: Demonstrator>(
     let n = config.episodes_per_mode;
     let done = resume.len();
     let mut episodes = resume;
+    // Tries `first..tries` of episode `e`, until one does not end early (the last is kept).
+    let tries_from = |env: &mut dyn Env,
+                      expert: &mut D,
+                      e: usize,
+                      first: usize,
+                      progress: &mut dyn FnMut(RecordProgress)|
+     -> Result<(Episode, f64), RecordError> {
+        let mode = expert.mode();
+        let mut attempt = first;
+        loop {
+            let seed = attempt_seed(config.seed, mode, e, attempt);
+            let (ep, fell) = run_episode(env, expert, seed, &noise, config, &spec, &mut *progress)?;
+            let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
+            if !fell || attempt + 1 >= tries {
+                return Ok((ep, ret));
+            }
+            progress(RecordProgress::Retry {
+                mode,
+                attempt,
+                steps: ep.len(),
+                ret,
+            });
+            attempt += 1;
+        }
+    };
+    // A recording resumed with more tries than it had redoes, in place, each kept try that
+    // ended early, from the next try on: the earlier tries are the same seeded falls, so the
+    // dataset is the one a recording with this many tries from the start makes.
+    for i in 0..done {
+        let (mode, first) = plan[i];
+        let kept = attempt_of(episodes[i].seed, first).unwrap_or(0);
+        if kept + 1 >= tries || !ended_early(&episodes[i], env_name, spec.obs_dim) {
+            continue;
+        }
+        let expert = &mut experts[i / n];
+        let mut env = env::make(env_name, Some(mode))?;
+        let (ep, ret) = tries_from(env.as_mut(), expert, i % n, kept + 1, &mut progress)?;
+        episodes[i] = ep;
+        on_episode(&episodes)?;
+        progress(RecordProgress::Episode { done, ret });
+    }
     for (i, expert) in experts.iter_mut().enumerate() {
         if (i + 1) * n <= done {
             continue;
@@ -184,30 +225,7 @@ pub fn record<D: Demonstrator>(
         let mode = expert.mode();
         let mut env = env::make(env_name, Some(mode))?;
         for e in done.saturating_sub(i * n)..n {
-            let mut attempt = 0;
-            let (ep, ret) = loop {
-                let seed = attempt_seed(config.seed, mode, e, attempt);
-                let (ep, fell) = run_episode(
-                    env.as_mut(),
-                    expert,
-                    seed,
-                    &noise,
-                    config,
-                    &spec,
-                    &mut progress,
-                )?;
-                let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
-                if !fell || attempt + 1 >= tries {
-                    break (ep, ret);
-                }
-                progress(RecordProgress::Retry {
-                    mode,
-                    attempt,
-                    steps: ep.len(),
-                    ret,
-                });
-                attempt += 1;
-            };
+            let (ep, ret) = tries_from(env.as_mut(), expert, e, 0, &mut progress)?;
             episodes.push(ep);
             on_episode(&episodes)?;
             progress(RecordProgress::Episode {
@@ -247,6 +265,24 @@ pub fn record<D: Demonstrator>(
     Ok(ds)
 }
 
+/// Whether a recorded episode ended early: terminated, and not on AntGoal's goal (within
+/// `ANTGOAL_SUCCESS` of it at its last state), the same test [`run_episode`] makes as it runs.
+fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
+    if !ep.terminated || ep.next_observations.len() < obs_dim {
+        return false;
+    }
+    match env::LocomotionKind::by_name(env_name) {
+        Some(kind @ env::LocomotionKind::AntGoal) => {
+            let last = &ep.next_observations[ep.next_observations.len() - obs_dim..];
+            let at = kind.ground_position(&[f64::from(last[0]), f64::from(last[1])]);
+            env::antgoal_goals().get(ep.mode).is_none_or(|g| {
+                ((at[0] - g[0]).powi(2) + (at[1] - g[1]).powi(2)).sqrt() >= env::ANTGOAL_SUCCESS
+            })
+        }
+        _ => true,
+    }
+}
+
 /// One episode from the reset with `seed`; whether it ended early (a fall, not a goal).
 fn run_episode<D: Demonstrator>(
     env: &mut dyn Env,
@@ -255,7 +291,7 @@ fn run_episode<D: Demonstrator>(
     noise: &Normal<f64>,
     config: &RecordConfig,
     spec: &env::EnvSpec,
-    progress: &mut impl FnMut(RecordProgress),
+    progress: &mut dyn FnMut(RecordProgress),
 ) -> Result<(Episode, bool), RecordError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut obs = env.reset(Some(seed));

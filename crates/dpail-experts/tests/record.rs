@@ -279,6 +279,34 @@ fn episodes_that_end_early_are_recorded_again_up_to_the_limit() {
     .unwrap();
     assert_eq!(once.episodes[0].seed, attempt_seed(5, 1, 0, 0));
     assert!(once.meta.params.get("early_ends_redone").is_none());
+    // That one-try recording resumed with three tries redoes its kept falls in place, from the
+    // second try on: the dataset of a three-try recording from the start.
+    let mut redone = Vec::new();
+    let more = dpail_experts::record(
+        "walker2d-v3",
+        &mut walkers,
+        "test",
+        vec![],
+        &cfg,
+        once.episodes.clone(),
+        |_| Ok(()),
+        |p| {
+            if let RecordProgress::Retry { attempt, .. } = p {
+                redone.push(attempt);
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(more.episodes, ds.episodes);
+    assert_eq!(
+        more.meta.params["early_ends_redone"],
+        ds.meta.params["early_ends_redone"]
+    );
+    assert_eq!(
+        redone,
+        [1, 1],
+        "only the new tries ran (the first, seeded, fell before)"
+    );
     // A cheetah never ends early: its first tries are kept.
     let ds = one_episode("halfcheetah-v3", expert("halfcheetah-v3", 18, 6, 0, 1), cfg);
     assert_eq!(ds.episodes[0].seed, attempt_seed(5, 0, 0, 0));
