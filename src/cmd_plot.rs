@@ -326,19 +326,7 @@ pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
     register_font();
     let layout = MazeLayout::by_name(cfg.env()).context("not a maze")?;
     let expert = crate::cmd_eval::expert_for(run, cfg)?;
-    let o = cfg.model.obs_dim;
-    let expert_paths: Vec<(usize, Vec<(f64, f64)>)> = expert
-        .episodes
-        .iter()
-        .map(|e| {
-            let pts = e
-                .observations
-                .chunks_exact(o)
-                .map(|s| (s[0] as f64, s[1] as f64))
-                .collect();
-            (e.mode, pts)
-        })
-        .collect();
+    let expert_paths = episode_points(&expert, |s| (f64::from(s[0]), f64::from(s[1])));
     let policy_paths = eval_paths(run);
     let cols = layout.rows[0].len() as u32;
     let rows = layout.rows.len() as u32;
@@ -362,6 +350,18 @@ pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
     maze_panel(&halves[1], &layout, &title, &policy_paths).map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// One point per state of every episode of `ds`, with the episode's mode.
+fn episode_points(
+    ds: &dpail_data::Dataset,
+    point: impl Fn(&[f32]) -> (f64, f64),
+) -> Vec<(usize, Vec<(f64, f64)>)> {
+    let o = ds.meta.obs_dim;
+    ds.episodes
+        .iter()
+        .map(|e| (e.mode, e.observations.chunks_exact(o).map(&point).collect()))
+        .collect()
 }
 
 /// The x–y paths of the run's evaluation rollouts (`eval_trajectories.json`, written by
@@ -412,22 +412,13 @@ pub fn locomotion_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyho
         }
     };
     let expert = crate::cmd_eval::expert_for(run, cfg)?;
-    let o = cfg.model.obs_dim;
-    let expert_curves: Vec<(usize, Vec<(f64, f64)>)> = expert
-        .episodes
-        .iter()
-        .map(|e| {
-            let pts = e
-                .observations
-                .chunks_exact(o)
-                .map(|s| {
-                    let g = kind.ground_position(&[f64::from(s[0]), f64::from(s[1])]);
-                    (g[0], g[1])
-                })
-                .collect();
-            (e.mode, curve(pts))
-        })
-        .collect();
+    let expert_curves: Vec<(usize, Vec<(f64, f64)>)> = episode_points(&expert, |s| {
+        let g = kind.ground_position(&[f64::from(s[0]), f64::from(s[1])]);
+        (g[0], g[1])
+    })
+    .into_iter()
+    .map(|(m, pts)| (m, curve(pts)))
+    .collect();
     let policy_curves: Vec<(usize, Vec<(f64, f64)>)> = eval_paths(run)
         .into_iter()
         .map(|(m, pts)| (m, curve(pts)))
@@ -586,21 +577,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
     let title = |what: &str| format!("{}: {what}", ds.meta.env);
     if ant {
         // qpos = x, y, z, quaternion (w, x, y, z), 8 joints.
-        let paths: Vec<(usize, Vec<(f64, f64)>)> = ds
-            .episodes
-            .iter()
-            .map(|e| {
-                let pts = (0..e.len())
-                    .map(|t| {
-                        (
-                            e.observations[t * o] as f64,
-                            e.observations[t * o + 1] as f64,
-                        )
-                    })
-                    .collect();
-                (e.mode, pts)
-            })
-            .collect();
+        let paths = episode_points(ds, |s| (f64::from(s[0]), f64::from(s[1])));
         let goals: Vec<(f64, f64)> = if ds.meta.env == "antgoal-v3" {
             dpail_env::antgoal_goals()
                 .iter()

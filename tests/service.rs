@@ -435,6 +435,19 @@ fn sub(actor_id: u32, version: u64, t: usize) -> proto::SubtrajectoryMessage {
     }
 }
 
+/// A registration for the test config's task (maze2d-medium) over gRPC, asking for `slot`.
+fn maze_registration(slot: Option<u32>) -> proto::RegisterRequest {
+    proto::RegisterRequest {
+        env: "maze2d-medium-v1".into(),
+        obs_dim: 4,
+        act_dim: 2,
+        transport: "grpc".into(),
+        pid: 4242,
+        slot,
+        ..Default::default()
+    }
+}
+
 /// Pushes one subtrajectory on a fresh stream; returns the refusal status, if any.
 async fn push_one(
     client: &mut LearnerClient<tonic::transport::Channel>,
@@ -531,13 +544,7 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
             .unwrap_err();
         assert_eq!(wrong_env.code(), tonic::Code::FailedPrecondition);
         let reg = client
-            .register(proto::RegisterRequest {
-                env: "maze2d-medium-v1".into(),
-                obs_dim: 4,
-                act_dim: 2,
-                transport: "grpc".into(),
-                ..Default::default()
-            })
+            .register(maze_registration(None))
             .await
             .unwrap()
             .into_inner();
@@ -638,16 +645,7 @@ fn a_learner_with_a_token_refuses_and_counts_calls_without_it_while_actors_train
         let mut bare = LearnerClient::new(channel.clone());
         let none = bare.status(proto::StatusRequest {}).await.unwrap_err();
         assert_eq!(none.code(), tonic::Code::Unauthenticated, "{none:?}");
-        let reg = bare
-            .register(proto::RegisterRequest {
-                env: "maze2d-medium-v1".into(),
-                obs_dim: 4,
-                act_dim: 2,
-                transport: "grpc".into(),
-                ..Default::default()
-            })
-            .await
-            .unwrap_err();
+        let reg = bare.register(maze_registration(None)).await.unwrap_err();
         assert_eq!(reg.code(), tonic::Code::Unauthenticated);
         let wrong = dpail_transport::auth::Token::from_file(&wrong_file).unwrap();
         let mut imposter = dpail_transport::auth::learner_client(channel, Some(&wrong));
@@ -734,15 +732,6 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("learner.json")).unwrap())
             .unwrap();
     let metrics_addr = learner_json["metrics_listen"].as_str().unwrap().to_string();
-    let request = |slot: Option<u32>| proto::RegisterRequest {
-        env: "maze2d-medium-v1".into(),
-        obs_dim: 4,
-        act_dim: 2,
-        transport: "grpc".into(),
-        pid: 4242,
-        slot,
-        ..Default::default()
-    };
     let rt = tokio::runtime::Runtime::new().unwrap();
     let first = rt.block_on(async {
         let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
@@ -751,7 +740,11 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
             .await
             .unwrap();
         let mut client = LearnerClient::new(channel);
-        let a = client.register(request(None)).await.unwrap().into_inner();
+        let a = client
+            .register(maze_registration(None))
+            .await
+            .unwrap()
+            .into_inner();
         assert_eq!(a.slot, 0);
         // Actor a watches, so it holds slot 0 for as long as the stream is open.
         let watch = client
@@ -763,7 +756,10 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
             .await
             .unwrap()
             .into_inner();
-        let held = client.register(request(Some(0))).await.unwrap_err();
+        let held = client
+            .register(maze_registration(Some(0)))
+            .await
+            .unwrap_err();
         assert_eq!(held.code(), tonic::Code::ResourceExhausted, "{held:?}");
         assert!(
             held.message()
@@ -771,7 +767,11 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
             "{}",
             held.message()
         );
-        let b = client.register(request(None)).await.unwrap().into_inner();
+        let b = client
+            .register(maze_registration(None))
+            .await
+            .unwrap()
+            .into_inner();
         assert_eq!(b.slot, 1, "the lowest slot no live actor holds");
         // Prometheus sees both slot holders.
         let m = scrape(&metrics_addr);
