@@ -352,6 +352,18 @@ pub fn maze_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
     Ok(())
 }
 
+/// The goals to mark on a locomotion picture: AntGoal's eight, none for the others.
+fn goal_marks(env: &str) -> Vec<(f64, f64)> {
+    if env == "antgoal-v3" {
+        dpail_env::antgoal_goals()
+            .iter()
+            .map(|g| (g[0], g[1]))
+            .collect()
+    } else {
+        Vec::new()
+    }
+}
+
 /// One point per state of every episode of `ds`, with the episode's mode.
 fn episode_points(
     ds: &dpail_data::Dataset,
@@ -423,14 +435,7 @@ pub fn locomotion_trajectories(run: &Path, cfg: &RunConfig, out: &Path) -> anyho
         .into_iter()
         .map(|(m, pts)| (m, curve(pts)))
         .collect();
-    let goals: Vec<(f64, f64)> = if kind == dpail_env::LocomotionKind::AntGoal {
-        dpail_env::antgoal_goals()
-            .iter()
-            .map(|g| (g[0], g[1]))
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let goals = goal_marks(cfg.env());
     let labels = if planar {
         ("time (s)", "x (m)")
     } else {
@@ -578,14 +583,7 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
     if ant {
         // qpos = x, y, z, quaternion (w, x, y, z), 8 joints.
         let paths = episode_points(ds, |s| (f64::from(s[0]), f64::from(s[1])));
-        let goals: Vec<(f64, f64)> = if ds.meta.env == "antgoal-v3" {
-            dpail_env::antgoal_goals()
-                .iter()
-                .map(|g| (g[0], g[1]))
-                .collect()
-        } else {
-            Vec::new()
-        };
+        let goals = goal_marks(&ds.meta.env);
         episodes_panel(
             &panels[0],
             &title("x–y paths"),
