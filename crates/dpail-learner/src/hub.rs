@@ -2,7 +2,7 @@
 //! subtrajectories, counters for status, and the channels snapshots and state go out on.
 
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -221,6 +221,8 @@ pub struct Hub {
     state_tx: watch::Sender<LearnerState>,
     snapshot_tx: watch::Sender<Option<Arc<Snapshot>>>,
     pub started: Instant,
+    /// Calls the token check refused (the interceptor in front of the service counts here).
+    unauthenticated: Arc<AtomicU64>,
 }
 
 impl Hub {
@@ -257,6 +259,7 @@ impl Hub {
             state_tx: watch::channel(state).0,
             snapshot_tx: watch::channel(None).0,
             started: now,
+            unauthenticated: Arc::default(),
         })
     }
 
@@ -330,6 +333,11 @@ impl Hub {
     pub fn request_stop(&self) {
         self.stop.store(true, Ordering::SeqCst);
         self.full.notify_all();
+    }
+
+    /// The counter the token check adds its refusals to.
+    pub fn unauthenticated_counter(&self) -> Arc<AtomicU64> {
+        self.unauthenticated.clone()
     }
 
     pub fn stopping(&self) -> bool {
@@ -660,8 +668,7 @@ impl Hub {
             updates_per_iteration: f.updates_per_iteration,
             warm_start: s.warm_start,
             lockstep_actors: f.lockstep_actors,
-            // Filled in by the service, which holds the token check's counter.
-            unauthenticated_calls: 0,
+            unauthenticated_calls: self.unauthenticated.load(Ordering::Relaxed),
         }
     }
 }

@@ -442,7 +442,6 @@ pub async fn serve(
     let learner = LearnerServer::new(service::LearnerService {
         hub: hub.clone(),
         chunk_bytes,
-        unauthenticated: auth.refused_counter(),
     })
     .max_decoding_message_size(max_msg)
     .max_encoding_message_size(chunk_bytes + 64 * 1024);
@@ -480,14 +479,13 @@ pub async fn run(
         .await
         .map_err(|_| LearnerError::Panicked)??;
     let hub = training.hub.clone();
-    let auth = RequireToken::new(opts.token.clone());
+    let auth = RequireToken::counting_into(opts.token.clone(), hub.unauthenticated_counter());
     // The metrics port, bound before learner.json names it (port 0: any free one).
     let metrics = match opts.metrics_listen {
         Some(addr) => {
             let l = TcpListener::bind(addr).await?;
             let bound = l.local_addr()?;
-            let registry = metrics::registry(hub.clone(), auth.refused_counter());
-            let task = tokio::spawn(metrics::serve(l, registry, std::future::pending()));
+            let task = tokio::spawn(metrics::serve(l, metrics::registry(hub.clone())));
             tracing::info!(addr = %bound, "metrics served at /metrics");
             Some((bound, task))
         }

@@ -5,7 +5,6 @@
 
 use std::fmt;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use prometheus_client::collector::Collector;
 use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric};
@@ -19,7 +18,6 @@ use crate::hub::Hub;
 /// Reads the hub's status at each scrape.
 struct HubCollector {
     hub: Arc<Hub>,
-    unauthenticated: Arc<AtomicU64>,
 }
 
 impl fmt::Debug for HubCollector {
@@ -40,6 +38,20 @@ where
 fn counter(enc: &mut DescriptorEncoder, name: &str, help: &str, v: u64) -> fmt::Result {
     let c = ConstCounter::new(v);
     c.encode(enc.encode_descriptor(name, help, None, c.metric_type())?)
+}
+
+/// A counter with one sample per label set (the encoder appends `_total` to the name).
+fn counter_family(
+    enc: &mut DescriptorEncoder,
+    name: &str,
+    help: &str,
+    rows: impl Iterator<Item = (Vec<(&'static str, String)>, u64)>,
+) -> fmt::Result {
+    let mut fam = enc.encode_descriptor(name, help, None, ConstCounter::new(0u64).metric_type())?;
+    for (labels, v) in rows {
+        ConstCounter::new(v).encode(fam.encode_family(&labels)?)?;
+    }
+    Ok(())
 }
 
 impl Collector for HubCollector {
@@ -83,24 +95,19 @@ impl Collector for HubCollector {
             "Valid transitions that came after their iteration was full",
             s.surplus_transitions,
         )?;
-        {
-            let c = ConstCounter::new(0u64);
-            let mut fam = e.encode_descriptor(
-                "dpail_learner_subtrajectories_refused",
-                "Subtrajectories refused, by reason",
-                None,
-                c.metric_type(),
-            )?;
-            for r in &s.rejected {
-                ConstCounter::new(r.count)
-                    .encode(fam.encode_family(&[("reason", r.reason.as_str())])?)?;
-            }
-        }
+        counter_family(
+            e,
+            "dpail_learner_subtrajectories_refused",
+            "Subtrajectories refused, by reason",
+            s.rejected
+                .iter()
+                .map(|r| (vec![("reason", r.reason.clone())], r.count)),
+        )?;
         counter(
             e,
             "dpail_learner_unauthenticated_calls",
             "Calls refused for a missing or wrong bearer token",
-            self.unauthenticated.load(Ordering::Relaxed),
+            s.unauthenticated_calls,
         )?;
         gauge(
             e,
@@ -133,21 +140,18 @@ impl Collector for HubCollector {
             "Actors holding a slot (watch stream open)",
             live,
         )?;
-        {
-            let c = ConstCounter::new(0u64);
-            let mut fam = e.encode_descriptor(
-                "dpail_learner_actor_transitions",
-                "Transitions accepted per actor",
-                None,
-                c.metric_type(),
-            )?;
-            for a in s.actors.iter().filter(|a| a.live) {
-                let (id, slot) = (a.actor_id.to_string(), a.slot.to_string());
-                ConstCounter::new(a.transitions).encode(
-                    fam.encode_family(&[("actor_id", id.as_str()), ("slot", slot.as_str())])?,
-                )?;
-            }
-        }
+        counter_family(
+            e,
+            "dpail_learner_actor_transitions",
+            "Transitions accepted per actor",
+            s.actors.iter().filter(|a| a.live).map(|a| {
+                let labels = vec![
+                    ("actor_id", a.actor_id.to_string()),
+                    ("slot", a.slot.to_string()),
+                ];
+                (labels, a.transitions)
+            }),
+        )?;
         if let Some(u) = s.last_update {
             gauge(
                 e,
@@ -172,12 +176,9 @@ fn phase_code(p: i32) -> i64 {
 }
 
 /// The registry a scrape encodes.
-pub fn registry(hub: Arc<Hub>, unauthenticated: Arc<AtomicU64>) -> Registry {
+pub fn registry(hub: Arc<Hub>) -> Registry {
     let mut r = Registry::default();
-    r.register_collector(Box::new(HubCollector {
-        hub,
-        unauthenticated,
-    }));
+    r.register_collector(Box::new(HubCollector { hub }));
     r
 }
 
@@ -191,12 +192,8 @@ pub fn scrape(registry: &Registry) -> String {
     out
 }
 
-/// Serves `GET /metrics` on `listener` until `stop` resolves.
-pub async fn serve(
-    listener: TcpListener,
-    registry: Registry,
-    stop: impl Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
+/// Serves `GET /metrics` on `listener` (until its task is aborted with the learner's end).
+pub async fn serve(listener: TcpListener, registry: Registry) -> std::io::Result<()> {
     let registry = Arc::new(registry);
     let app = axum::Router::new().route(
         "/metrics",
@@ -213,7 +210,5 @@ pub async fn serve(
             }
         }),
     );
-    axum::serve(listener, app)
-        .with_graceful_shutdown(stop)
-        .await
+    axum::serve(listener, app).await
 }

@@ -16,8 +16,6 @@ use crate::hub::{Hub, Offer};
 pub struct LearnerService {
     pub hub: Arc<Hub>,
     pub chunk_bytes: usize,
-    /// Calls the token check refused (counted by the interceptor in front of this service).
-    pub unauthenticated: Arc<std::sync::atomic::AtomicU64>,
 }
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
@@ -245,10 +243,6 @@ impl Learner for LearnerService {
         &self,
         _req: Request<proto::StatusRequest>,
     ) -> Result<Response<proto::StatusReply>, Status> {
-        let mut reply = self.hub.status();
-        reply.unauthenticated_calls = self
-            .unauthenticated
-            .load(std::sync::atomic::Ordering::Relaxed);
-        Ok(Response::new(reply))
+        Ok(Response::new(self.hub.status()))
     }
 }

@@ -96,20 +96,18 @@ pub struct RequireToken {
 
 impl RequireToken {
     pub fn new(token: Option<Token>) -> Self {
-        Self {
-            token,
-            refused: Arc::default(),
-        }
+        Self::counting_into(token, Arc::default())
+    }
+
+    /// The same, counting refusals into `refused` (a counter its owner reports, e.g. the
+    /// learner's status).
+    pub fn counting_into(token: Option<Token>, refused: Arc<AtomicU64>) -> Self {
+        Self { token, refused }
     }
 
     /// Calls refused so far (shared by every clone).
     pub fn refused(&self) -> u64 {
         self.refused.load(Ordering::Relaxed)
-    }
-
-    /// The counter itself, for a status report that outlives this interceptor's clones.
-    pub fn refused_counter(&self) -> Arc<AtomicU64> {
-        self.refused.clone()
     }
 }
 
