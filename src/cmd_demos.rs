@@ -48,6 +48,13 @@ pub enum DemosCommand {
         /// mazes retry one that misses its goal (default: [demos] max_attempts, 20).
         #[arg(long)]
         max_attempts: Option<usize>,
+        /// Locomotion: a try whose torso tilts further than this from upright (rad) failed
+        /// like a fall (flipped onto its back) and is recorded again, within --max-attempts.
+        #[arg(long)]
+        max_tilt: Option<f64>,
+        /// The dataset written. If it exists, it must be this very recording (a partial
+        /// `OUT.partial` likewise): the run goes on from it, redoing in place kept tries that
+        /// a larger --max-attempts or a --max-tilt now fails.
         #[arg(long)]
         out: PathBuf,
     },
@@ -104,6 +111,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             overrides,
             modes,
             max_attempts,
+            max_tilt,
             out,
         } => {
             let record_cfg = || {
@@ -112,8 +120,12 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
                 cfg.seed = seed.unwrap_or(cfg.seed);
                 cfg.action_noise = action_noise.unwrap_or(cfg.action_noise);
                 cfg.max_attempts = max_attempts.unwrap_or(cfg.max_attempts);
+                cfg.max_tilt = max_tilt;
                 cfg
             };
+            if max_tilt.is_some() && !mpc && expert.is_empty() {
+                anyhow::bail!("--max-tilt is for locomotion recordings (--mpc or --expert)");
+            }
             if mpc {
                 let env = env.ok_or_else(|| anyhow::anyhow!("--env is needed with --mpc"))?;
                 return generate_mpc(
@@ -306,7 +318,8 @@ fn generate_mpc(
 
 /// Records with `experts` into `out`, saving every finished episode to `<out>.partial` so
 /// that the same command, run again after a stop, goes on from there; the partial file is
-/// removed once the dataset is written.
+/// removed once the dataset is written. Run again on its finished dataset, it redoes the kept
+/// tries that new `max_attempts` / `max_tilt` settings fail.
 fn record_to<D: dpail_experts::Demonstrator>(
     env: &str,
     experts: &mut [D],
@@ -318,33 +331,34 @@ fn record_to<D: dpail_experts::Demonstrator>(
     let partial = PathBuf::from(format!("{}.partial", out.display()));
     let settings =
         serde_json::json!({ "generator": generator, "record": cfg, "experts": &sources });
-    // The number of tries may change between runs: more redo the kept tries that fell (the
-    // recorder checks that every recorded try is within the limit).
-    let without_tries = |v: &serde_json::Value| {
-        let mut v = v.clone();
-        if let Some(r) = v.get_mut("record").and_then(|r| r.as_object_mut()) {
-            r.remove("max_attempts");
-        }
-        v
-    };
-    let resume = if partial.exists() {
-        let ds = Dataset::read(&partial)?;
-        if ds.meta.env != env
-            || ds.meta.params.get("recording").map(without_tries) != Some(without_tries(&settings))
-        {
-            anyhow::bail!(
-                "{} holds a recording with other settings; remove it to start over",
-                partial.display()
+    // A run goes on from the partial file or, finished, the dataset itself when they are this
+    // recording: the same settings but for the tries and the tilt limit, which may change (the
+    // recorder checks every recorded try is within the limit and redoes those that now fail).
+    let resumable = serde_json::json!({
+        "generator": generator, "episodes_per_mode": cfg.episodes_per_mode,
+        "action_noise": cfg.action_noise, "seed": cfg.seed, "experts": &sources,
+    });
+    let from = [&partial, &out.to_path_buf()]
+        .into_iter()
+        .find(|p| p.exists())
+        .cloned();
+    let resume = match from {
+        Some(from) => {
+            let ds = Dataset::read(&from)?;
+            if ds.meta.env != env || recording_of(&ds) != resumable {
+                anyhow::bail!(
+                    "{} holds a recording with other settings; remove it (or choose another --out) to start over",
+                    from.display()
+                );
+            }
+            tracing::info!(
+                "going on from {} ({} episodes recorded)",
+                from.display(),
+                ds.episodes.len()
             );
+            ds.episodes
         }
-        tracing::info!(
-            "resuming from {} ({} episodes recorded)",
-            partial.display(),
-            ds.episodes.len()
-        );
-        ds.episodes
-    } else {
-        Vec::new()
+        None => Vec::new(),
     };
     let spec = dpail_env::spec_of(env)?;
     let total = cfg.episodes_per_mode * experts.len();
@@ -368,6 +382,10 @@ fn record_to<D: dpail_experts::Demonstrator>(
         params: serde_json::json!({ "recording": settings }),
     };
     let mut last_log = std::time::Instant::now();
+    // The log's rate and ETA count this run only: episodes that reach a goal end early, so
+    // the ETA goes by finished episodes once there is one.
+    let (started, first_done) = (std::time::Instant::now(), resume.len());
+    let (mut steps_run, mut done_now) = (0u64, first_done);
     let ds = dpail_experts::record(
         env,
         experts,
@@ -386,21 +404,26 @@ fn record_to<D: dpail_experts::Demonstrator>(
         |p| match p {
             dpail_experts::record::RecordProgress::Step => {
                 bar.inc(1);
+                steps_run += 1;
                 // Without a terminal (a log file) progress goes out as a line a minute.
                 if bar.is_hidden() && last_log.elapsed() > std::time::Duration::from_secs(60) {
                     last_log = std::time::Instant::now();
-                    let rate = bar.per_sec();
+                    let secs = started.elapsed().as_secs_f64();
+                    let rate = steps_run as f64 / secs.max(1e-9);
+                    let left = total.saturating_sub(done_now);
+                    let eta_s = if done_now > first_done {
+                        left as f64 * secs / (done_now - first_done) as f64
+                    } else {
+                        (left * spec.max_episode_steps) as f64 / rate.max(1e-9)
+                    };
                     tracing::info!(
-                        "step {}/{} ({rate:.1} steps/s, eta {:.0} min)",
-                        bar.position(),
-                        bar.length().unwrap_or(0),
-                        bar.length().unwrap_or(0).saturating_sub(bar.position()) as f64
-                            / rate.max(1e-9)
-                            / 60.0
+                        "{done_now}/{total} episodes, {steps_run} steps this run ({rate:.1} steps/s, eta {:.0} min)",
+                        eta_s / 60.0
                     );
                 }
             }
             dpail_experts::record::RecordProgress::Episode { done, ret } => {
+                done_now = done;
                 // Episodes that end early leave their remaining steps uncounted: skip them.
                 bar.set_position((done * spec.max_episode_steps) as u64);
                 bar.set_message(format!("{done}/{total} episodes, last return {ret:.0}"));
@@ -413,10 +436,11 @@ fn record_to<D: dpail_experts::Demonstrator>(
                 attempt,
                 steps,
                 ret,
+                why,
             } => {
                 bar.set_position(bar.position().saturating_sub(steps as u64));
                 tracing::info!(
-                    "mode {mode}: try {} ended early after {steps} steps (return {ret:.0}); recording it again from another reset",
+                    "mode {mode}: try {} {why} after {steps} steps (return {ret:.0}); recording it again from another reset",
                     attempt + 1
                 );
             }
@@ -428,6 +452,23 @@ fn record_to<D: dpail_experts::Demonstrator>(
     let _ = std::fs::remove_file(&partial);
     println!("{}", serde_json::to_string(&summary(&ds, out))?);
     Ok(())
+}
+
+/// The settings a recording in `ds` was made with, as [`record_to`] compares them: from the
+/// `recording` a partial file keeps, or a finished dataset's own metadata.
+fn recording_of(ds: &Dataset) -> serde_json::Value {
+    let p = &ds.meta.params;
+    match p.get("recording") {
+        Some(r) => serde_json::json!({
+            "generator": r["generator"], "episodes_per_mode": r["record"]["episodes_per_mode"],
+            "action_noise": r["record"]["action_noise"], "seed": r["record"]["seed"],
+            "experts": r["experts"],
+        }),
+        None => serde_json::json!({
+            "generator": ds.meta.generator, "episodes_per_mode": p["episodes_per_mode"],
+            "action_noise": p["action_noise"], "seed": ds.meta.seed, "experts": p["experts"],
+        }),
+    }
 }
 
 /// `demos replay`: each episode's actions from its first recorded state, in this project's

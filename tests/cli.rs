@@ -331,16 +331,34 @@ fn demos_generate_with_the_planner_records_and_guards_its_partial_file() {
         !dir.path().join("hc-mpc.safetensors.partial").exists(),
         "the partial file is removed once the dataset is written"
     );
-    // A partial file from another recording: refused with its name, nothing written.
+    // A partial file from another recording (another seed): refused with its name, nothing
+    // written.
     let other = dir.path().join("other.safetensors");
     std::fs::copy(&out, dir.path().join("other.safetensors.partial")).unwrap();
-    let o = args(&other).output().unwrap();
+    let o = args(&other).args(["--seed", "1"]).output().unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("other.safetensors.partial") && err.contains("other settings"),
         "{err}"
     );
+    // A finished dataset of another recording is refused too, and left as it was.
+    let before = std::fs::read(&out).unwrap();
+    let o = args(&out).args(["--seed", "1"]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"));
+    assert_eq!(std::fs::read(&out).unwrap(), before);
+    // The same recording run again with a tilt limit its kept tries pass (a planning cheetah
+    // pitches by more than 0.001 rad) redoes them in place with the next try.
+    let s: serde_json::Value = serde_json::from_str(&run_ok(args(&out).args([
+        "--max-tilt",
+        "0.001",
+        "--max-attempts",
+        "2",
+    ])))
+    .unwrap();
+    assert_eq!(s["params"]["max_tilt"], 0.001);
+    assert_eq!(s["params"]["early_ends_redone"], serde_json::json!([1, 1]));
     assert!(!other.exists());
     // Settings outside [mpc] are refused.
     let o = dpail()

@@ -33,6 +33,11 @@ pub struct RecordConfig {
     /// try's seed says which try it is ([`attempt_seed`]), so the dataset shows how many
     /// episodes were recorded again. 1: every episode as it comes.
     pub max_attempts: usize,
+    /// A try whose torso tilts further than this from upright (rad) at any step has failed
+    /// like a fall and is recorded again (within `max_attempts`): an Ant that flips onto its
+    /// back crawls on, and the environment does not end its episode. `None`: only falls.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_tilt: Option<f64>,
 }
 
 impl Default for RecordConfig {
@@ -42,6 +47,7 @@ impl Default for RecordConfig {
             action_noise: 0.01,
             seed: 0,
             max_attempts: 1,
+            max_tilt: None,
         }
     }
 }
@@ -110,6 +116,24 @@ fn attempt_of(seed: u64, first: u64) -> Option<usize> {
     (d & ((1 << ATTEMPT_SHIFT) - 1) == 0).then_some((d >> ATTEMPT_SHIFT) as usize)
 }
 
+/// Why a try is recorded again.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Failure {
+    /// The environment ended it early (a fall), not on a reached goal.
+    Fell,
+    /// The torso tilted past [`RecordConfig::max_tilt`].
+    Flipped,
+}
+
+impl std::fmt::Display for Failure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Fell => "ended early (a fall)",
+            Self::Flipped => "tilted past max_tilt (flipped)",
+        })
+    }
+}
+
 /// How far a recording is, for progress displays.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RecordProgress {
@@ -117,13 +141,14 @@ pub enum RecordProgress {
     Step,
     /// An episode ended with this return; `done` episodes are recorded in all.
     Episode { done: usize, ret: f64 },
-    /// Try `attempt` (0: the first) of an episode ended early after `steps` steps and is
-    /// recorded again.
+    /// Try `attempt` (0: the first) of an episode failed after `steps` steps and is recorded
+    /// again.
     Retry {
         mode: usize,
         attempt: usize,
         steps: usize,
         ret: f64,
+        why: Failure,
     },
 }
 
@@ -177,7 +202,7 @@ pub fn record<D: Demonstrator>(
     let n = config.episodes_per_mode;
     let done = resume.len();
     let mut episodes = resume;
-    // Tries `first..tries` of episode `e`, until one does not end early (the last is kept).
+    // Tries `first..tries` of episode `e`, until one does not fail (the last is kept).
     let tries_from = |env: &mut dyn Env,
                       expert: &mut D,
                       e: usize,
@@ -188,27 +213,30 @@ pub fn record<D: Demonstrator>(
         let mut attempt = first;
         loop {
             let seed = attempt_seed(config.seed, mode, e, attempt);
-            let (ep, fell) = run_episode(env, expert, seed, &noise, config, &spec, &mut *progress)?;
+            let (ep, failed) =
+                run_episode(env, expert, seed, &noise, config, &spec, &mut *progress)?;
             let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
-            if !fell || attempt + 1 >= tries {
+            let Some(why) = failed.filter(|_| attempt + 1 < tries) else {
                 return Ok((ep, ret));
-            }
+            };
             progress(RecordProgress::Retry {
                 mode,
                 attempt,
                 steps: ep.len(),
                 ret,
+                why,
             });
             attempt += 1;
         }
     };
-    // A recording resumed with more tries than it had redoes, in place, each kept try that
-    // ended early, from the next try on: the earlier tries are the same seeded falls, so the
-    // dataset is the one a recording with this many tries from the start makes.
+    // A recording resumed with more tries than it had (or a tilt limit) redoes, in place,
+    // each kept try that failed, from the next try on: the earlier tries are the same seeded
+    // failures, so the dataset is the one a recording with these settings from the start
+    // makes (where the earlier tries also fail the new test).
     for i in 0..done {
         let (mode, first) = plan[i];
         let kept = attempt_of(episodes[i].seed, first).unwrap_or(0);
-        if kept + 1 >= tries || !ended_early(&episodes[i], env_name, spec.obs_dim) {
+        if kept + 1 >= tries || failure(&episodes[i], env_name, spec.obs_dim, config).is_none() {
             continue;
         }
         let expert = &mut experts[i / n];
@@ -262,11 +290,31 @@ pub fn record<D: Demonstrator>(
         ds.meta.params["max_attempts"] = tries.into();
         ds.meta.params["early_ends_redone"] = retried.into();
     }
+    if let Some(m) = config.max_tilt {
+        ds.meta.params["max_tilt"] = m.into();
+    }
     Ok(ds)
 }
 
+/// Why a recorded episode failed, if it did, by the test [`run_episode`] makes as it runs:
+/// it ended early ([`ended_early`]) or, with `config.max_tilt`, some state's torso tilts past it.
+fn failure(ep: &Episode, env_name: &str, obs_dim: usize, config: &RecordConfig) -> Option<Failure> {
+    if ended_early(ep, env_name, obs_dim) {
+        return Some(Failure::Fell);
+    }
+    let (kind, limit) = (env::LocomotionKind::by_name(env_name)?, config.max_tilt?);
+    // The observation begins with qpos, which is what the tilt reads.
+    ep.next_observations
+        .chunks_exact(obs_dim)
+        .any(|s| {
+            let q: Vec<f64> = s.iter().take(7).map(|&v| f64::from(v)).collect();
+            kind.tilt(&q) > limit
+        })
+        .then_some(Failure::Flipped)
+}
+
 /// Whether a recorded episode ended early: terminated, and not on AntGoal's goal (within
-/// `ANTGOAL_SUCCESS` of it at its last state), the same test [`run_episode`] makes as it runs.
+/// `ANTGOAL_SUCCESS` of it at its last state).
 fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
     if !ep.terminated || ep.next_observations.len() < obs_dim {
         return false;
@@ -283,7 +331,8 @@ fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
     }
 }
 
-/// One episode from the reset with `seed`; whether it ended early (a fall, not a goal).
+/// One episode from the reset with `seed`; why it failed, if it did: it ended early (a fall,
+/// not a goal), or with `config.max_tilt` its torso tilted past that.
 fn run_episode<D: Demonstrator>(
     env: &mut dyn Env,
     expert: &mut D,
@@ -292,11 +341,12 @@ fn run_episode<D: Demonstrator>(
     config: &RecordConfig,
     spec: &env::EnvSpec,
     progress: &mut dyn FnMut(RecordProgress),
-) -> Result<(Episode, bool), RecordError> {
+) -> Result<(Episode, Option<Failure>), RecordError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut obs = env.reset(Some(seed));
     expert.begin_episode(seed);
     let mut ep = Episode::new(expert.mode(), seed);
+    let mut flipped = false;
     loop {
         let action: Vec<f64> = expert
             .act(env, &obs)?
@@ -313,10 +363,16 @@ fn run_episode<D: Demonstrator>(
         let step = env.step(&action)?;
         progress(RecordProgress::Step);
         ep.push(&obs, &action, step.reward, &step.obs);
+        flipped |= config.max_tilt.is_some_and(|m| step.info.tilt > m);
         if step.done() {
             ep.terminated = step.terminated;
             ep.truncated = step.truncated;
-            return Ok((ep, step.terminated && !step.info.success));
+            let why = if step.terminated && !step.info.success {
+                Some(Failure::Fell)
+            } else {
+                flipped.then_some(Failure::Flipped)
+            };
+            return Ok((ep, why));
         }
         obs = step.obs;
     }

@@ -211,6 +211,7 @@ fn episodes_that_end_early_are_recorded_again_up_to_the_limit() {
         action_noise: 0.0,
         seed: 5,
         max_attempts: 3,
+        max_tilt: None,
     };
     // An untrained walker falls within a few hundred steps, every time.
     let mut walkers = vec![expert("walker2d-v3", 18, 6, 1, 3)];
@@ -314,4 +315,86 @@ fn episodes_that_end_early_are_recorded_again_up_to_the_limit() {
         ds.meta.params["early_ends_redone"],
         serde_json::json!([0, 0])
     );
+}
+
+/// With `max_tilt`, a try whose torso tilts past it failed like a fall and is recorded again,
+/// and a finished recording resumed with the limit redoes in place the kept tries that pass it.
+#[test]
+fn tries_that_tilt_past_the_limit_are_recorded_again() {
+    use dpail_experts::record::{Failure, attempt_seed};
+    let cfg = RecordConfig {
+        episodes_per_mode: 1,
+        action_noise: 0.0,
+        seed: 2,
+        max_attempts: 2,
+        max_tilt: None,
+    };
+    // An untrained cheetah's pitch wanders well past 0.01 rad and never ends its episode.
+    let mut cheetahs = vec![expert("halfcheetah-v3", 18, 6, 0, 4)];
+    let plain = record("halfcheetah-v3", &mut cheetahs, vec![], &cfg, |_| {}).unwrap();
+    assert_eq!(plain.episodes[0].seed, attempt_seed(2, 0, 0, 0));
+    let pitch = |ep: &Episode| {
+        ep.next_observations
+            .chunks_exact(18)
+            .map(|s| f64::from(s[2]).abs())
+            .fold(0.0, f64::max)
+    };
+    let limit = pitch(&plain.episodes[0]) / 2.0;
+    let tilted = RecordConfig {
+        max_tilt: Some(limit),
+        ..cfg.clone()
+    };
+    let mut why = Vec::new();
+    let fresh = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut cheetahs,
+        "test",
+        vec![],
+        &tilted,
+        Vec::new(),
+        |_| Ok(()),
+        |p| {
+            if let RecordProgress::Retry { why: w, steps, .. } = p {
+                why.push((w, steps));
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(
+        why,
+        [(Failure::Flipped, 1000)],
+        "the first try tilted past the limit"
+    );
+    assert_eq!(fresh.episodes[0].seed, attempt_seed(2, 0, 0, 1));
+    assert_eq!(
+        fresh.meta.params["early_ends_redone"],
+        serde_json::json!([1, 0])
+    );
+    assert_eq!(fresh.meta.params["max_tilt"], serde_json::json!(limit));
+    // Resuming the plain recording with the limit redoes its kept try: the same dataset.
+    let redone = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut cheetahs,
+        "test",
+        vec![],
+        &tilted,
+        plain.episodes.clone(),
+        |_| Ok(()),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(redone.episodes, fresh.episodes);
+    // Without the limit the kept try stands.
+    let again = dpail_experts::record(
+        "halfcheetah-v3",
+        &mut cheetahs,
+        "test",
+        vec![],
+        &cfg,
+        plain.episodes.clone(),
+        |_| Ok(()),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(again.episodes, plain.episodes);
 }

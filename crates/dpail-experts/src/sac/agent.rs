@@ -270,6 +270,11 @@ pub struct Sac {
     squashed: Squashed,
     x: Vec<f32>,
     eps: Vec<f32>,
+    // The actor's pass at the next states (the critics' targets), kept apart from the one at
+    // the replayed states so that the two can run side by side.
+    next_tape: Tape,
+    next_squashed: Squashed,
+    next_eps: Vec<f32>,
 }
 
 impl Sac {
@@ -292,6 +297,9 @@ impl Sac {
             squashed: Squashed::default(),
             x: Vec::new(),
             eps: Vec::new(),
+            next_tape: Tape::default(),
+            next_squashed: Squashed::default(),
+            next_eps: Vec::new(),
         }
     }
 
@@ -305,15 +313,16 @@ impl Sac {
 
     /// Samples the actor at `obs` (n rows) into `self.squashed`, drawing ε from `rng`.
     fn sample(&mut self, obs: &[f32], rng: &mut impl Rng) {
-        let n = obs.len() / self.obs_dim;
-        fill(self.actor_tape.input_mut(), obs);
-        self.actor.forward(&mut self.actor_tape, n);
-        self.eps.clear();
-        self.eps
-            .extend((0..n * self.act_dim).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        draw_eps(&mut self.eps, obs.len() / self.obs_dim * self.act_dim, rng);
         let bounds = self.bounds();
-        self.squashed
-            .compute(self.actor_tape.output(), self.act_dim, &self.eps, bounds);
+        sample_actor(
+            &self.actor,
+            &mut self.actor_tape,
+            &mut self.squashed,
+            obs,
+            &self.eps,
+            bounds,
+        );
     }
 
     /// Actions for `obs` (n rows): sampled, or tanh(μ) when `deterministic` (draws nothing).
@@ -332,16 +341,48 @@ impl Sac {
         let alpha = self.log_alpha.exp();
         let gamma = self.config.gamma;
 
+        // The actor at s' (for the critics' targets) and at s (for its own step, through the
+        // critics once updated) does not depend on the critics: both passes at once, their ε
+        // drawn in that order.
+        draw_eps(&mut self.next_eps, n * ad, rng);
+        draw_eps(&mut self.eps, n * ad, rng);
+        let (actor, bounds) = (&self.actor, self.bounds());
+        let mut at_next = || {
+            sample_actor(
+                actor,
+                &mut self.next_tape,
+                &mut self.next_squashed,
+                b.next_obs,
+                &self.next_eps,
+                bounds,
+            )
+        };
+        let mut at_obs = || {
+            sample_actor(
+                actor,
+                &mut self.actor_tape,
+                &mut self.squashed,
+                b.obs,
+                &self.eps,
+                bounds,
+            )
+        };
+        if parallel {
+            rayon::join(at_next, at_obs);
+        } else {
+            at_next();
+            at_obs();
+        }
+
         // Critic targets: y = r + γ(1 − d)(min Q'(s', a') − α log π(a'|s')), a' ~ π(·|s').
-        self.sample(b.next_obs, rng);
-        concat(b.next_obs, &self.squashed.action, od, ad, &mut self.x);
+        concat(b.next_obs, &self.next_squashed.action, od, ad, &mut self.x);
         let x = std::mem::take(&mut self.x);
         let [t1, t2] = both(&mut self.critics, parallel, |_, c| {
             c.target_values(&x, n).to_vec()
         });
         let y: Vec<f32> = (0..n)
             .map(|i| {
-                let soft = t1[i].min(t2[i]) - alpha * self.squashed.logp[i];
+                let soft = t1[i].min(t2[i]) - alpha * self.next_squashed.logp[i];
                 b.rew[i] + gamma * (1.0 - b.done[i]) * soft
             })
             .collect();
@@ -353,7 +394,6 @@ impl Sac {
 
         // Actor step: mean(α log π(a|s) − min Q(s, a)), a ~ π(·|s) reparameterised, through
         // the critics just updated.
-        self.sample(b.obs, rng);
         concat(b.obs, &self.squashed.action, od, ad, &mut x);
         let [q1, q2] = both(&mut self.critics, parallel, |_, c| c.values(&x, n).to_vec());
         let first_min: Vec<bool> = q1.iter().zip(&q2).map(|(a, b)| a <= b).collect();
@@ -390,11 +430,12 @@ impl Sac {
             }
         }
         self.actor_grads.iter_mut().for_each(|g| *g = 0.0);
-        self.actor.backward(
+        self.actor.backward_with(
             &mut self.actor_tape,
             &g_out,
             Some(&mut self.actor_grads),
             None,
+            parallel,
         );
         self.actor_opt
             .step(&mut self.actor.params, &self.actor_grads);
@@ -425,6 +466,27 @@ impl Sac {
     }
 }
 
+/// `len` standard normal draws from `rng` into `eps`.
+fn draw_eps(eps: &mut Vec<f32>, len: usize, rng: &mut impl Rng) {
+    eps.clear();
+    eps.extend((0..len).map(|_| rng.sample::<f32, _>(StandardNormal)));
+}
+
+/// The actor's squashed sample at `obs` with noise `eps` into `out`, its pass kept on `tape`.
+fn sample_actor(
+    actor: &Mlp,
+    tape: &mut Tape,
+    out: &mut Squashed,
+    obs: &[f32],
+    eps: &[f32],
+    bounds: (f32, f32),
+) {
+    let act_dim = actor.output_dim() / 2;
+    fill(tape.input_mut(), obs);
+    actor.forward(tape, obs.len() / actor.input_dim());
+    out.compute(tape.output(), act_dim, eps, bounds);
+}
+
 /// tanh(μ(obs)) for `obs` (n rows): the expert's action when recording demonstrations.
 pub fn deterministic_action(actor: &Mlp, obs: &[f32], act_dim: usize, tape: &mut Tape) -> Vec<f32> {
     let n = obs.len() / actor.input_dim();
@@ -434,4 +496,54 @@ pub fn deterministic_action(actor: &Mlp, obs: &[f32], act_dim: usize, tape: &mut
         .chunks_exact(2 * act_dim)
         .flat_map(|row| row[..act_dim].iter().map(|m| m.tanh()))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// Two threads run the same products as one, side by side: every parameter after a few
+    /// updates is bit-identical, and the updates did move them.
+    #[test]
+    fn two_threads_update_exactly_as_one() {
+        let (od, ad, n) = (5, 2, 32);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut row =
+            |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let (obs, act, rew, next_obs) = (row(n * od), row(n * ad), row(n), row(n * od));
+        let done: Vec<f32> = (0..n).map(|i| (i % 7 == 0) as u8 as f32).collect();
+        let batch = Batch {
+            n,
+            obs: &obs,
+            act: &act,
+            rew: &rew,
+            next_obs: &next_obs,
+            done: &done,
+        };
+        let agent = |threads: usize| {
+            let cfg = SacConfig {
+                hidden: vec![16, 16],
+                threads,
+                ..SacConfig::default()
+            };
+            Sac::new(cfg, od, ad, &mut rand_chacha::ChaCha8Rng::seed_from_u64(2))
+        };
+        let (mut one, mut two) = (agent(1), agent(2));
+        let start = one.actor.params.clone();
+        let (mut r1, mut r2) = (
+            rand_chacha::ChaCha8Rng::seed_from_u64(3),
+            rand_chacha::ChaCha8Rng::seed_from_u64(3),
+        );
+        for _ in 0..3 {
+            assert_eq!(one.update(&batch, &mut r1), two.update(&batch, &mut r2));
+        }
+        assert_ne!(one.actor.params, start);
+        assert_eq!(one.actor.params, two.actor.params);
+        assert_eq!(one.log_alpha, two.log_alpha);
+        for (a, b) in one.critics.iter().zip(&two.critics) {
+            assert_eq!(a.net.params, b.net.params);
+            assert_eq!(a.target.params, b.target.params);
+        }
+    }
 }

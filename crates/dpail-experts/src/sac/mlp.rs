@@ -149,8 +149,22 @@ impl Mlp {
         &self,
         tape: &mut Tape,
         g_out: &[f32],
+        grads: Option<&mut [f32]>,
+        g_in: Option<&mut Vec<f32>>,
+    ) {
+        self.backward_with(tape, g_out, grads, g_in, false);
+    }
+
+    /// [`Self::backward`], with each layer's weight gradient and input gradient (independent
+    /// products of the same output gradient) side by side on rayon's pool when `parallel`.
+    /// Every product is the same either way, so the results are bit-identical.
+    pub fn backward_with(
+        &self,
+        tape: &mut Tape,
+        g_out: &[f32],
         mut grads: Option<&mut [f32]>,
         g_in: Option<&mut Vec<f32>>,
+        parallel: bool,
     ) {
         let layers = self.sizes.len() - 1;
         let batch = tape.batch;
@@ -168,14 +182,15 @@ impl Mlp {
         g.resize_with(layers + 1, Vec::new);
         g[layers].clear();
         g[layers].extend_from_slice(g_out);
+        let want_g_in = g_in.is_some();
         for l in (0..layers).rev() {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let (w, b) = self.offsets(l);
             let x = &tape.acts[l];
             let (below, above) = g.split_at_mut(l + 1);
             let cur = &above[0];
-            if let Some(gp) = grads.as_deref_mut() {
-                // ∂W = xᵀ·g, ∂b = Σ_rows g.
+            // ∂W = xᵀ·g, ∂b = Σ_rows g.
+            let weight_grad = |gp: &mut [f32]| {
                 sgemm(
                     x,
                     true,
@@ -189,26 +204,38 @@ impl Mlp {
                 for row in cur.chunks_exact(n_out) {
                     gb.iter_mut().zip(row).for_each(|(s, v)| *s += v);
                 }
-            }
-            if l == 0 && g_in.is_none() {
-                break;
-            }
+            };
             // ∂x = g·Wᵀ, then through the previous layer's ReLU (x > 0 where it passed).
-            let next = &mut below[l];
-            next.resize(batch * n_in, 0.0);
-            sgemm(
-                cur,
-                false,
-                &self.params[w..b],
-                true,
-                next,
-                [batch, n_out, n_in],
-                0.0,
-            );
-            if l > 0 {
-                next.iter_mut()
-                    .zip(x)
-                    .for_each(|(g, &a)| *g = if a > 0.0 { *g } else { 0.0 });
+            let input_grad = |next: &mut Vec<f32>| {
+                next.resize(batch * n_in, 0.0);
+                sgemm(
+                    cur,
+                    false,
+                    &self.params[w..b],
+                    true,
+                    next,
+                    [batch, n_out, n_in],
+                    0.0,
+                );
+                if l > 0 {
+                    next.iter_mut()
+                        .zip(x)
+                        .for_each(|(g, &a)| *g = if a > 0.0 { *g } else { 0.0 });
+                }
+            };
+            let next = (l > 0 || want_g_in).then_some(&mut below[l]);
+            match (grads.as_deref_mut(), next) {
+                (Some(gp), Some(next)) if parallel => {
+                    rayon::join(|| weight_grad(gp), || input_grad(next));
+                }
+                (gp, next) => {
+                    if let Some(gp) = gp {
+                        weight_grad(gp);
+                    }
+                    if let Some(next) = next {
+                        input_grad(next);
+                    }
+                }
             }
         }
         if let Some(g_in) = g_in {
