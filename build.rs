@@ -7,6 +7,9 @@ fn main() {
     if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
     }
+    // A relocated install (the container image: bin/dpail beside lib/libmujoco.so.*) finds
+    // it next to the executable; the loader tries the build's folder first.
+    println!("cargo::rustc-link-arg=-Wl,-rpath,$ORIGIN/../lib");
     let assets = std::env::var("DPAIL_ASSETS_DIR").unwrap_or_default();
     let font = std::path::Path::new(&assets).join("DejaVuSans.ttf");
     if !font.is_file() {

@@ -173,6 +173,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
             let shm = (cfg.actor.transport == TransportKind::Shm).then(|| cfg.shm_limits());
             let server = rt.spawn(dpail_learner::serve(
                 listener,
+                None,
                 hub.clone(),
                 shm,
                 1 << 20,

@@ -74,9 +74,9 @@ pub struct TrainArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct StatusArgs {
-    /// The learner's gRPC address.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    addr: String,
+    /// The learner's gRPC address (as the actor's `--learner`; `--addr` is the older name).
+    #[arg(long, visible_alias = "addr", default_value = "127.0.0.1:50051")]
+    learner: String,
     /// Print the reply as JSON.
     #[arg(long)]
     json: bool,
@@ -173,7 +173,7 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         .build()?;
     let token = Token::resolve(args.token_file.as_deref())?;
     let tls = args.tls.client_tls();
-    let s = rt.block_on(fetch_status(&args.addr, token.as_ref(), tls.as_ref()))?;
+    let s = rt.block_on(fetch_status(&args.learner, token.as_ref(), tls.as_ref()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
         return Ok(());

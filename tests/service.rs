@@ -910,8 +910,42 @@ fn a_tls_learner_refuses_plaintext_and_other_cas_and_trains_with_its_own() {
     assert!(String::from_utf8_lossy(&plain_remote.stderr).contains("plaintext"));
 
     let args = tiny("grpc", 1, 500);
-    let mut l = learner(&run_dir, &[args.clone(), secure].concat());
+    // As the Kubernetes manifests start it: health alone, plaintext, on a probe port, and a
+    // resume only if the run folder has a checkpoint (it has none yet).
+    let probe = ["--health-listen", "127.0.0.1:0", "--resume-if-present"].map(String::from);
+    let mut l = learner(
+        &run_dir,
+        &[args.clone(), secure.clone(), probe.to_vec()].concat(),
+    );
     let addr = wait_for_learner(&run_dir, &mut l);
+    let record = || -> Value {
+        serde_json::from_slice(&std::fs::read(run_dir.join("learner.json")).unwrap()).unwrap()
+    };
+    assert_eq!(record()["resumed"], false);
+    let health_addr = record()["health_listen"].as_str().unwrap().to_string();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let check = |service: &str| {
+        rt.block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared(format!("http://{health_addr}"))
+                .unwrap()
+                .connect()
+                .await
+                .unwrap();
+            let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+            health
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: service.into(),
+                })
+                .await
+                .map(|r| r.into_inner().status)
+        })
+    };
+    let serving = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+    assert_eq!(check("liveness").unwrap(), serving, "alive while it serves");
+    assert!(
+        check("dpail.v1.Learner").is_ok(),
+        "the probe port needs no token"
+    );
     let status = |extra: &[String]| {
         dpail()
             .args(["status", "--json", "--addr", &addr])
@@ -954,5 +988,13 @@ fn a_tls_learner_refuses_plaintext_and_other_cas_and_trains_with_its_own() {
     assert!(a.status.success());
     let out = l.wait_with_output().unwrap();
     assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+    // Started again the same way, the learner finds the checkpoint and resumes from it: the
+    // run is already at its end.
+    let mut again = learner(&run_dir, &[args, secure, probe.to_vec()].concat());
+    let _ = wait_for_learner(&run_dir, &mut again);
+    let out = again.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(record()["resumed"], true);
     assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
 }

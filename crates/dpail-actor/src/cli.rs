@@ -25,6 +25,14 @@ pub struct ActorFlags {
     /// variable; neither: no token).
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// When the run ends, stay up and idle until stopped instead of exiting: a Deployment
+    /// restarts replicas that exit, which would register them again and again.
+    #[arg(long)]
+    pub idle_when_finished: bool,
+    /// A learner that stops before its run's last iteration is waited for (reconnecting with
+    /// backoff), not taken as the end: a StatefulSet's learner pod comes back and resumes.
+    #[arg(long)]
+    pub follow_resumes: bool,
     #[command(flatten)]
     pub tls: TlsClientFlags,
 }
@@ -73,9 +81,16 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
         backend: flags.backend,
         token: dpail_transport::auth::Token::resolve(flags.token_file.as_deref())?,
         tls: flags.tls.client_tls(),
+        follow_resumes: flags.follow_resumes,
     };
-    let summary = crate::run(&opts, stop)?;
+    let summary = crate::run(&opts, stop.clone())?;
     println!("{}", serde_json::to_string(&summary)?);
+    if flags.idle_when_finished && summary.finished {
+        tracing::info!("the run has ended; idle until stopped");
+        while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        }
+    }
     Ok(())
 }
 

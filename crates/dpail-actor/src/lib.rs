@@ -50,6 +50,9 @@ pub struct ActorOptions {
     pub token: Option<dpail_transport::auth::Token>,
     /// TLS to the learner; `None`: plaintext.
     pub tls: Option<dpail_transport::tls::ClientTls>,
+    /// A learner that stops before its run's last iteration may come back (a pod restarted
+    /// on its volume resumes): wait for it, reconnecting with backoff, instead of leaving.
+    pub follow_resumes: bool,
 }
 
 /// What an actor did before it left.
@@ -223,6 +226,13 @@ fn rollouts(
             }
         };
         if state.phase == Phase::Finished {
+            if opts.follow_resumes && state.iteration < state.iterations {
+                return Err(LinkError::Disconnected(format!(
+                    "the learner stopped at iteration {} of {}",
+                    state.iteration, state.iterations
+                ))
+                .into());
+            }
             summary.finished = true;
             return Ok(());
         }

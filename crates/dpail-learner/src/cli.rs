@@ -28,6 +28,10 @@ pub struct LearnerFlags {
     /// Continue from the newest checkpoint in RUN_DIR/checkpoints.
     #[arg(long)]
     pub resume: bool,
+    /// Continue from the newest checkpoint if RUN_DIR/checkpoints holds one, else start the
+    /// run: the one command for a pod that restarts on its volume.
+    #[arg(long, conflicts_with = "resume")]
+    pub resume_if_present: bool,
     /// burn backend: flex (CPU), or wgpu when built with that feature.
     #[arg(long, default_value = "flex")]
     pub backend: String,
@@ -46,6 +50,10 @@ pub struct LearnerFlags {
     /// free one, named in RUN_DIR/learner.json); default: none.
     #[arg(long)]
     pub metrics_listen: Option<SocketAddr>,
+    /// Serve grpc.health.v1 alone on this address too, plaintext and without the token:
+    /// Kubernetes' gRPC probes speak neither TLS nor tokens. Default: none.
+    #[arg(long)]
+    pub health_listen: Option<SocketAddr>,
     /// Seconds to keep serving after the run ends (final status, actors flushing).
     #[arg(long, default_value_t = 1.0)]
     pub linger_s: f64,
@@ -122,12 +130,19 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
     let opts = crate::LearnerOptions {
         config,
         run_dir: flags.run_dir.clone(),
-        resume: flags.resume,
+        // A damaged newest checkpoint is not "none": the resume reports it.
+        resume: flags.resume
+            || (flags.resume_if_present
+                && !matches!(
+                    crate::checkpoint::Checkpoint::newest(&flags.run_dir.join("checkpoints")),
+                    Ok(None)
+                )),
         backend: flags.backend.clone(),
         linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
         token,
         tls,
         metrics_listen: flags.metrics_listen,
+        health_listen: flags.health_listen,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

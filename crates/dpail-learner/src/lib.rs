@@ -54,6 +54,13 @@ pub enum LearnerError {
     Policy(#[from] dpail_model::CheckpointError),
     #[error("{0}")]
     Io(#[from] std::io::Error),
+    /// A file of the run folder could not be made or written.
+    #[error("{}: {source}", path.display())]
+    RunFile {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("resume: {0}")]
     Resume(String),
     #[error("resume: {0}")]
@@ -88,6 +95,9 @@ pub struct LearnerOptions {
     pub tls: Option<dpail_transport::tls::ServerTls>,
     /// Serve Prometheus metrics (`GET /metrics`) here; `None`: no metrics port.
     pub metrics_listen: Option<std::net::SocketAddr>,
+    /// Serve grpc.health.v1 alone here as well, plaintext and open (for probes that speak
+    /// neither TLS nor tokens); `None`: health only on the main port.
+    pub health_listen: Option<std::net::SocketAddr>,
 }
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
@@ -155,7 +165,10 @@ pub struct Setup {
 /// initialises the model from the seeds.
 pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, LearnerError> {
     cfg.validate()?;
-    std::fs::create_dir_all(run_dir)?;
+    std::fs::create_dir_all(run_dir).map_err(|source| LearnerError::RunFile {
+        path: run_dir.to_path_buf(),
+        source,
+    })?;
     let device = dpail_model::backend::device(backend)?;
     let dataset = expert_dataset(cfg, run_dir)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
@@ -367,11 +380,19 @@ fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::Atom
     }
 }
 
+/// The grpc.health.v1 service name that is SERVING for as long as the learner serves, ended
+/// run included: what a liveness probe asks, while readiness asks for "" or the learner
+/// service, which serve only while the run takes data.
+pub const LIVENESS_SERVICE: &str = "liveness";
+
 /// Serves a hub until `stop` resolves: the learner service, grpc.health.v1 (NOT_SERVING until
-/// the first snapshot and again once the run ends), reflection v1 and v1alpha, and, with
-/// `shm`, the shared-memory ingest.
+/// the first snapshot and again once the run ends; [`LIVENESS_SERVICE`] SERVING throughout),
+/// reflection v1 and v1alpha, and, with `shm`, the shared-memory ingest. With
+/// `health_listener`, health alone is served there too, plaintext and without the token.
+#[allow(clippy::too_many_arguments)]
 pub async fn serve(
     listener: TcpListener,
+    health_listener: Option<TcpListener>,
     hub: Arc<Hub>,
     shm: Option<ShmLimits>,
     chunk_bytes: usize,
@@ -390,6 +411,9 @@ pub async fn serve(
         .await;
     health
         .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    health
+        .set_service_status(LIVENESS_SERVICE, tonic_health::ServingStatus::Serving)
         .await;
     {
         // SERVING once a snapshot exists, NOT_SERVING again when the run ends or stops.
@@ -450,6 +474,15 @@ pub async fn serve(
     let reflection_v1 = InterceptedService::new(reflection_v1, auth.clone());
     let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth);
 
+    // The probe port ends with the main one (aborted once it returns).
+    let probe_port = health_listener.map(|l| {
+        let service = health_service.clone();
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming(TcpListenerStream::new(l)),
+        )
+    });
     let mut builder = tonic::transport::Server::builder();
     if let Some(t) = tls {
         builder = builder.tls_config(t)?;
@@ -461,6 +494,9 @@ pub async fn serve(
         .add_service(learner)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
         .await;
+    if let Some(p) = probe_port {
+        p.abort();
+    }
     pump_done.store(true, std::sync::atomic::Ordering::SeqCst);
     if let Some(p) = pump {
         let _ = p.join();
@@ -491,6 +527,14 @@ pub async fn run(
         }
         None => None,
     };
+    let health_listener = match opts.health_listen {
+        Some(addr) => Some(TcpListener::bind(addr).await?),
+        None => None,
+    };
+    let health_listen = health_listener
+        .as_ref()
+        .and_then(|l| l.local_addr().ok())
+        .map(|a| a.to_string());
     let record = serde_json::json!({
         "run_id": facts.run_id,
         "env": facts.env,
@@ -498,14 +542,12 @@ pub async fn run(
         "resumed": opts.resume,
         "listen": listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
         "metrics_listen": metrics.as_ref().map(|(a, _)| a.to_string()),
+        "health_listen": health_listen,
         "shm_prefix": facts.shm_prefix,
         "backend": opts.backend,
         "dpail_version": env!("CARGO_PKG_VERSION"),
     });
-    dpail_io::atomic_write(
-        &opts.run_dir.join("learner.json"),
-        serde_json::to_string_pretty(&record).unwrap().as_bytes(),
-    )?;
+    write_run_file(&opts.run_dir.join("learner.json"), &record)?;
 
     let (done_tx, done_rx) = tokio::sync::oneshot::channel();
     let trainer_thread = std::thread::Builder::new()
@@ -519,20 +561,32 @@ pub async fn run(
     let stop_hub = hub.clone();
     let linger = opts.linger;
     let stop = async move {
-        tokio::select! {
-            _ = shutdown => {
+        tokio::pin!(shutdown);
+        let completed = tokio::select! {
+            _ = &mut shutdown => {
                 tracing::info!("shutting down");
                 stop_hub.request_stop();
+                false
             }
-            _ = done_rx => {}
-        }
+            _ = done_rx => true,
+        };
         stop_hub.finish();
-        // Let watchers see the final state (and actors flush) before connections close.
-        tokio::time::sleep(linger).await;
+        // Let watchers see the final state (and actors flush) before connections close: the
+        // whole linger after the run's end unless told to stop, a second at most when told to
+        // stop (a pod being replaced must not outlive its grace period).
+        if completed {
+            tokio::select! {
+                _ = tokio::time::sleep(linger) => {}
+                _ = &mut shutdown => tracing::info!("shutting down"),
+            }
+        } else {
+            tokio::time::sleep(linger.min(Duration::from_secs(1))).await;
+        }
     };
     let shm = opts.config.learner.shm.then(|| opts.config.shm_limits());
     serve(
         listener,
+        health_listener,
         hub.clone(),
         shm,
         opts.config.learner.snapshot_chunk_bytes,
@@ -549,9 +603,15 @@ pub async fn run(
         .map_err(|_| LearnerError::Panicked)?
         .map_err(|_| LearnerError::Panicked)?;
     let summary = result?;
-    dpail_io::atomic_write(
-        &opts.run_dir.join("summary.json"),
-        serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
-    )?;
+    write_run_file(&opts.run_dir.join("summary.json"), &summary)?;
     Ok(summary)
+}
+
+/// Writes `value` as pretty JSON to `path`, atomically; an error names the file.
+fn write_run_file(path: &Path, value: &impl serde::Serialize) -> Result<(), LearnerError> {
+    let json = serde_json::to_string_pretty(value).expect("serialises");
+    dpail_io::atomic_write(path, json.as_bytes()).map_err(|source| LearnerError::RunFile {
+        path: path.to_path_buf(),
+        source,
+    })
 }

@@ -86,14 +86,47 @@ mod openblas {
 
     static LIB: OnceLock<Option<Lib>> = OnceLock::new();
 
-    /// Where the library is: `DPAIL_OPENBLAS` (a path, or `off`), else what scripts/setup.sh
-    /// installed for this build.
-    fn path() -> Option<std::path::PathBuf> {
+    /// The library's file name in scripts/setup.sh's install and in the container image.
+    const FILE: &str = "libscipy_openblas.so";
+
+    /// Where the library may be, in order: `DPAIL_OPENBLAS` (a path, or `off`: none), else
+    /// beside the executable (`FILE` in its folder or in `../lib`, as the container image
+    /// and any relocated install lay it out), else what scripts/setup.sh installed for this
+    /// build.
+    fn candidates() -> Vec<std::path::PathBuf> {
         match std::env::var_os("DPAIL_OPENBLAS") {
-            Some(v) if v == "off" => None,
-            Some(v) => Some(v.into()),
-            None => Some(env!("DPAIL_OPENBLAS_LIB").into()),
+            Some(v) if v == "off" => Vec::new(),
+            Some(v) => vec![v.into()],
+            None => {
+                let mut c = Vec::new();
+                if let Some(dir) = std::env::current_exe()
+                    .ok()
+                    .and_then(|e| e.parent().map(std::path::Path::to_path_buf))
+                {
+                    c.push(dir.join(FILE));
+                    c.push(dir.join("../lib").join(FILE));
+                }
+                c.push(env!("DPAIL_OPENBLAS_LIB").into());
+                c
+            }
         }
+    }
+
+    /// The first candidate that exists (the explicit one even if it does not, so that its
+    /// load error names it; none when turned off), and every place looked when none does.
+    fn path() -> Result<Option<std::path::PathBuf>, String> {
+        let c = candidates();
+        if std::env::var_os("DPAIL_OPENBLAS").is_some() {
+            return Ok(c.into_iter().next());
+        }
+        c.iter()
+            .find(|p| p.is_file())
+            .cloned()
+            .map(Some)
+            .ok_or_else(|| {
+                let looked: Vec<String> = c.iter().map(|p| p.display().to_string()).collect();
+                format!("{FILE} in none of {}", looked.join(", "))
+            })
     }
 
     /// `name` with the scipy-openblas32 wheel's `scipy_` prefix, else plain (a stock build).
@@ -109,7 +142,17 @@ mod openblas {
     }
 
     fn load() -> Option<Lib> {
-        let path = path()?;
+        let path = match path() {
+            Ok(Some(p)) => p,
+            Ok(None) => return None,
+            Err(looked) => {
+                // Results are the same without it, only slower: say so, and where it looked.
+                tracing::warn!(
+                    "OpenBLAS not found ({looked}; set DPAIL_OPENBLAS to its path); the model uses burn-flex's matrix products"
+                );
+                return None;
+            }
+        };
         // SAFETY: loading runs the library's initialisers (OpenBLAS's: CPU detection, buffer
         // set-up), and the symbols are looked up with the C signatures of the CBLAS and OpenBLAS
         // headers. The scipy-openblas32 wheel prefixes them with `scipy_`; a stock libopenblas
@@ -118,7 +161,7 @@ mod openblas {
             let lib = match libloading::Library::new(&path) {
                 Ok(lib) => lib,
                 Err(e) => {
-                    tracing::info!(
+                    tracing::warn!(
                         "OpenBLAS not loaded ({}: {e}); the model uses burn-flex's matrix products",
                         path.display()
                     );
