@@ -787,13 +787,18 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
             .iter()
             .any(|x| x["actor_id"] == first && x["live"] == false)
     });
-    let child = dpail()
+    // This actor serves its own metrics, and stays up once the run is over so that its final
+    // figures can be read.
+    let mut child = dpail()
         .args(["actor", "--config", CONFIG, "--learner", &addr])
+        .args(["--metrics-listen", "127.0.0.1:0", "--idle-when-finished"])
         .args(&args)
+        .env("RUST_LOG", "info")
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    let actor_metrics = logged_metrics_addr(child.stderr.take().unwrap());
     let pid = child.id();
     let s = wait_until(&addr, "the actor without --slot", |s| {
         s["actors"]
@@ -810,6 +815,29 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
         .unwrap()
         .clone();
     assert_eq!(mine["slot"], 0, "slot 0 came free: {s}");
+    wait_until(&addr, "the run's end", |s| s["phase"] == "finished");
+    let start = Instant::now();
+    let am = loop {
+        let am = scrape(&actor_metrics);
+        if am["dpail_actor_finished"] == 1.0 {
+            break am;
+        }
+        assert!(start.elapsed() < Duration::from_secs(20), "{am:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(am["dpail_actor_transitions_sent_total"] >= 500.0, "{am:?}");
+    assert!(am["dpail_actor_env_steps_total"] >= am["dpail_actor_transitions_sent_total"]);
+    assert!(am["dpail_actor_windows_sampled_total"] > 0.0, "{am:?}");
+    assert!(am["dpail_actor_env_steps_per_second"] > 0.0, "{am:?}");
+    assert!(
+        am["dpail_actor_windows_per_sampling_second"] > 0.0,
+        "{am:?}"
+    );
+    // Version 0 rolled out, then the final version 1 loaded as the run ended.
+    assert_eq!(am["dpail_actor_snapshot_version"], 1.0, "{am:?}");
+    assert_eq!(am["dpail_actor_snapshots_total"], 2.0, "{am:?}");
+    assert_eq!(am["dpail_actor_connections_total"], 1.0, "{am:?}");
+    signal(child.id(), "-TERM");
     assert!(child.wait_with_output().unwrap().status.success());
     // The finished run, as scraped while the learner lingers.
     let m = scrape(&metrics_addr);
@@ -823,6 +851,33 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
     let out = l.wait_with_output().unwrap();
     assert!(out.status.success());
     assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+}
+
+/// The address an actor logs for its metrics port (`--metrics-listen 127.0.0.1:0`), read from
+/// its stderr; the rest of the log is drained in the background.
+fn logged_metrics_addr(stderr: std::process::ChildStderr) -> String {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if let Some(i) = line
+                .contains("metrics served at /metrics")
+                .then(|| line.find("127.0.0.1:"))
+                .flatten()
+            {
+                let port: String = line[i + 10..]
+                    .chars()
+                    .take_while(char::is_ascii_digit)
+                    .collect();
+                let _ = tx.send(format!("127.0.0.1:{port}"));
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(60))
+        .expect("the actor logs its metrics address")
 }
 
 /// One `GET /metrics` over plain HTTP/1.1; every sample line must parse as

@@ -19,6 +19,10 @@ spec:
       labels:
         app.kubernetes.io/name: dpail
         app.kubernetes.io/component: actor
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
+        prometheus.io/path: /metrics
     spec:
       securityContext:
         runAsUser: 1000
@@ -35,6 +39,10 @@ spec:
             - --token-file=/etc/dpail/secret/token
             - --tls-ca=/etc/dpail/secret/ca.pem
             - --tls-domain=dpail-learner
+            - --metrics-listen=0.0.0.0:9100
+          ports:
+            - name: metrics
+              containerPort: 9100
           resources:
             requests:
               cpu: "1"

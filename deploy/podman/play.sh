@@ -4,7 +4,8 @@
 # config.yaml over gRPC with TLS and the token; `dpail status` reads the run from the host;
 # one actor pod is deleted (the run goes on with the other); the learner pod is deleted and
 # played again, as the StatefulSet would recreate it (it resumes from its volume); the run
-# must end at its last iteration and version, and the metrics port is scraped. Prints one JSON
+# must end at its last iteration and version, and the learner's and the remaining actor's
+# metrics ports are scraped (the actor reconnected to the new learner). Prints one JSON
 # line of what it saw; exits non-zero if any check fails. Cleans up what it made.
 #
 #   deploy/podman/play.sh                  (PORT=50151 IMAGE=localhost/dpail:latest)
@@ -75,10 +76,15 @@ play "$work/yaml/learner.yaml"
 log "learner pod played again on its volume"
 s=$(wait_for "s['phase'] == 'finished'" 900)
 metrics=$(curl -sf "http://localhost:$((PORT + 1))/metrics")
+# The remaining actor's own page, at its pod's address on the podman network.
+ip=$(podman inspect -f '{{(index .NetworkSettings.Networks "dpail").IPAddress}}' \
+  "$(podman pod inspect -f '{{.InfraContainerID}}' dpail-actors-pod-0)")
+actor_metrics=$(curl -sf "http://$ip:9100/metrics" || true)
 resumed=$(podman volume inspect -f '{{.Mountpoint}}' dpail-learner-run)/run/learner.json
-python3 - "$s" "$metrics" "$resumed" "$before" "$((SECONDS - start))" <<'PY'
+python3 - "$s" "$metrics" "$resumed" "$before" "$((SECONDS - start))" "$actor_metrics" <<'PY'
 import json, sys
 s, metrics, learner_json, before, wall = json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+actor = {l.split()[0]: float(l.split()[1]) for l in sys.argv[6].splitlines() if l and not l.startswith("#")}
 learner = json.load(open(learner_json))
 iteration = [l for l in metrics.splitlines() if l.startswith("dpail_learner_iteration ")]
 out = {
@@ -86,10 +92,13 @@ out = {
     "snapshot_version": s["snapshot_version"], "transitions_total": s["transitions_total"],
     "resumed": learner["resumed"], "learner_deleted_at_iteration": before,
     "actors_registered": len(s["actors"]), "unauthenticated_calls": s["unauthenticated_calls"],
-    "metrics_iteration": iteration[0].split()[1] if iteration else None, "wall_s": wall,
+    "metrics_iteration": iteration[0].split()[1] if iteration else None,
+    "actor_transitions_sent": actor.get("dpail_actor_transitions_sent_total"),
+    "actor_connections": actor.get("dpail_actor_connections_total"), "wall_s": wall,
 }
 print(json.dumps(out))
 ok = (s["iteration"] == s["iterations"] and s["snapshot_version"] == s["iterations"]
-      and learner["resumed"] and iteration and float(iteration[0].split()[1]) == s["iterations"])
+      and learner["resumed"] and iteration and float(iteration[0].split()[1]) == s["iterations"]
+      and actor.get("dpail_actor_connections_total", 0) >= 2)
 sys.exit(0 if ok else 1)
 PY

@@ -10,6 +10,9 @@ Podman 4.3 lacks three things the manifests use, so this writes equivalents into
 - Services are not played: pods on one podman network find each other by pod name, so the
   learner Pod keeps the Service's name; its gRPC port is published on the host at HOST_PORT
   for `dpail status`, its metrics port at HOST_PORT + 1.
+- A containerPort without a hostPort is published on the host anyway, so the actor
+  replicas' metrics ports (all 9100) would collide: the actors' `ports` are dropped (the
+  port still listens inside each pod).
 Everything else (args, ports, the ConfigMap, the Deployment's replicas, resources, probes,
 which podman keeps or ignores) passes through unchanged.
 
@@ -82,8 +85,13 @@ def main(manifests, secrets_dir, host_port, image, out):
     with open(os.path.join(manifests, "actors.yaml")) as f:
         actors = [d for d in yaml.safe_load_all(f) if d]
     for d in actors:
-        secret_to_host_path(d["spec"]["template"]["spec"], secrets_dir)
-        set_image(d["spec"]["template"]["spec"], image)
+        spec = d["spec"]["template"]["spec"]
+        secret_to_host_path(spec, secrets_dir)
+        set_image(spec, image)
+        # Podman publishes a containerPort on the host even without a hostPort, and the
+        # replicas cannot all have the same one: their metrics stay inside the pod network.
+        for c in spec["containers"]:
+            c.pop("ports", None)
     with open(os.path.join(out, "actors.yaml"), "w") as f:
         yaml.safe_dump_all(actors, f, sort_keys=False)
 

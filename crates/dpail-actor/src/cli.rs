@@ -33,6 +33,10 @@ pub struct ActorFlags {
     /// backoff), not taken as the end: a StatefulSet's learner pod comes back and resumes.
     #[arg(long)]
     pub follow_resumes: bool,
+    /// Serve Prometheus metrics (`GET /metrics`, text format) on this address (port 0: any
+    /// free one, named in the log); default: none.
+    #[arg(long)]
+    pub metrics_listen: Option<std::net::SocketAddr>,
     #[command(flatten)]
     pub tls: TlsClientFlags,
 }
@@ -82,6 +86,7 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
         token: dpail_transport::auth::Token::resolve(flags.token_file.as_deref())?,
         tls: flags.tls.client_tls(),
         follow_resumes: flags.follow_resumes,
+        metrics_listen: flags.metrics_listen,
     };
     let summary = crate::run(&opts, stop.clone())?;
     println!("{}", serde_json::to_string(&summary)?);

@@ -4,6 +4,7 @@
 //! the learner. Reconnects with backoff when the learner goes away.
 
 pub mod cli;
+pub mod metrics;
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -33,6 +34,12 @@ pub enum ActorError {
     },
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
+    /// The metrics port could not be opened.
+    #[error("metrics port {addr}: {source}")]
+    MetricsPort {
+        addr: std::net::SocketAddr,
+        source: std::io::Error,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -53,11 +60,17 @@ pub struct ActorOptions {
     /// A learner that stops before its run's last iteration may come back (a pod restarted
     /// on its volume resumes): wait for it, reconnecting with backoff, instead of leaving.
     pub follow_resumes: bool,
+    /// Serve Prometheus metrics (`GET /metrics`) here; `None`: no metrics port.
+    pub metrics_listen: Option<std::net::SocketAddr>,
 }
 
 /// What an actor did before it left.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct ActorSummary {
+    /// Environment steps taken, over all environments.
+    pub env_steps: u64,
+    /// Windows sampled from the snapshot (one per environment whose plan ran out).
+    pub windows_sampled: u64,
     pub transitions_sent: u64,
     pub subtrajectories_sent: u64,
     pub snapshots: u64,
@@ -110,6 +123,17 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
     let longest = Duration::from_secs_f64(cfg.actor.backoff_max_s.max(0.01));
     let mut backoff = initial;
     let mut summary = ActorSummary::default();
+    let view = opts.metrics_listen.map(|_| metrics::View::default());
+    if let (Some(addr), Some(v)) = (opts.metrics_listen, &view) {
+        let bound = metrics::start(addr, v.clone())
+            .map_err(|source| ActorError::MetricsPort { addr, source })?;
+        tracing::info!(addr = %bound, "metrics served at /metrics");
+    }
+    let publish = |s: &ActorSummary| {
+        if let Some(v) = &view {
+            *v.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
+        }
+    };
     while !stop.load(Ordering::SeqCst) {
         let mut link = match connect(&opts.learner, &info) {
             Ok(l) => l,
@@ -132,7 +156,10 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
             transport = cfg.actor.transport.name(),
             "connected to the learner"
         );
-        match rollouts(opts, link.as_mut(), &stop, &mut summary) {
+        publish(&summary);
+        let r = rollouts(opts, link.as_mut(), &stop, &mut summary, view.as_ref());
+        publish(&summary);
+        match r {
             Ok(()) => {
                 link.close();
                 return Ok(summary);
@@ -171,7 +198,9 @@ fn rollouts(
     link: &mut dyn ActorLink,
     stop: &AtomicBool,
     summary: &mut ActorSummary,
+    view: Option<&metrics::View>,
 ) -> Result<(), ActorError> {
+    let mut published = Instant::now();
     let cfg = &opts.config.actor;
     let reg = link.registration().clone();
     let device = dpail_model::backend::device(&opts.backend)?;
@@ -255,6 +284,7 @@ fn rollouts(
             let t = Instant::now();
             let plans = policy.plan(&obs, &need, execute, cfg.temperature, &mut rng);
             summary.sample_s += t.elapsed().as_secs_f64();
+            summary.windows_sampled += need.len() as u64;
             for (&i, plan) in need.iter().zip(plans) {
                 tracks[i].plan = plan;
             }
@@ -274,6 +304,13 @@ fn rollouts(
         let t = Instant::now();
         let step = venv.step(&actions)?;
         summary.env_s += t.elapsed().as_secs_f64();
+        summary.env_steps += actions.len() as u64;
+        if let Some(view) = view
+            && published.elapsed() > Duration::from_millis(100)
+        {
+            *view.lock().unwrap() = summary.clone();
+            published = Instant::now();
+        }
         obs = step.obs;
         for (i, t) in tracks.iter_mut().enumerate() {
             if step.steps[i].done() {

@@ -6,12 +6,10 @@
 use std::fmt;
 use std::sync::Arc;
 
+use dpail_metrics::{counter, counter_family, gauge};
 use prometheus_client::collector::Collector;
-use prometheus_client::encoding::{DescriptorEncoder, EncodeMetric};
-use prometheus_client::metrics::counter::ConstCounter;
-use prometheus_client::metrics::gauge::ConstGauge;
+use prometheus_client::encoding::DescriptorEncoder;
 use prometheus_client::registry::Registry;
-use tokio::net::TcpListener;
 
 use crate::hub::Hub;
 
@@ -24,34 +22,6 @@ impl fmt::Debug for HubCollector {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("HubCollector").finish_non_exhaustive()
     }
-}
-
-fn gauge<N>(enc: &mut DescriptorEncoder, name: &str, help: &str, v: N) -> fmt::Result
-where
-    ConstGauge<N>: EncodeMetric,
-{
-    let g = ConstGauge::new(v);
-    g.encode(enc.encode_descriptor(name, help, None, g.metric_type())?)
-}
-
-/// A counter (the encoder appends `_total` to the name).
-fn counter(enc: &mut DescriptorEncoder, name: &str, help: &str, v: u64) -> fmt::Result {
-    let c = ConstCounter::new(v);
-    c.encode(enc.encode_descriptor(name, help, None, c.metric_type())?)
-}
-
-/// A counter with one sample per label set (the encoder appends `_total` to the name).
-fn counter_family(
-    enc: &mut DescriptorEncoder,
-    name: &str,
-    help: &str,
-    rows: impl Iterator<Item = (Vec<(&'static str, String)>, u64)>,
-) -> fmt::Result {
-    let mut fam = enc.encode_descriptor(name, help, None, ConstCounter::new(0u64).metric_type())?;
-    for (labels, v) in rows {
-        ConstCounter::new(v).encode(fam.encode_family(&labels)?)?;
-    }
-    Ok(())
 }
 
 impl Collector for HubCollector {
@@ -182,33 +152,4 @@ pub fn registry(hub: Arc<Hub>) -> Registry {
     r
 }
 
-/// The text of one scrape.
-pub fn scrape(registry: &Registry) -> String {
-    let mut out = String::new();
-    // Writing into a String cannot fail; a collector error would leave a partial page.
-    if let Err(e) = prometheus_client::encoding::prometheus_text::encode(&mut out, registry) {
-        tracing::warn!("encoding the metrics: {e}");
-    }
-    out
-}
-
-/// Serves `GET /metrics` on `listener` (until its task is aborted with the learner's end).
-pub async fn serve(listener: TcpListener, registry: Registry) -> std::io::Result<()> {
-    let registry = Arc::new(registry);
-    let app = axum::Router::new().route(
-        "/metrics",
-        axum::routing::get(move || {
-            let registry = registry.clone();
-            async move {
-                (
-                    [(
-                        axum::http::header::CONTENT_TYPE,
-                        "text/plain; version=0.0.4; charset=utf-8",
-                    )],
-                    scrape(&registry),
-                )
-            }
-        }),
-    );
-    axum::serve(listener, app).await
-}
+pub use dpail_metrics::{scrape, serve};
