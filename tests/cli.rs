@@ -284,6 +284,36 @@ fn experts_train_resume_and_record_demonstrations() {
     );
     let ret = |m: usize| w["expert_return"][m].as_f64().unwrap();
     assert!(ret(0) >= 3500.0 && ret(1) >= 3000.0, "{w}");
+    // Ant's: every direction's mean return ≥ 2500 and ≥ 100 m travelled in it, 1000 steps each.
+    let info_of = |name: &str| -> serde_json::Value {
+        let f = shipped.with_file_name(name);
+        serde_json::from_str(&run_ok(dpail().args(["demos", "info"]).arg(&f))).unwrap()
+    };
+    let ant = info_of("ant-v3.safetensors");
+    for m in 0..4 {
+        assert_eq!(ant["episodes_per_mode"][m.to_string()], 10, "{ant}");
+        assert!(ant["expert_return"][m].as_f64().unwrap() >= 2500.0, "{ant}");
+        assert!(
+            ant["reached"][m.to_string()]["mean_travelled"]
+                .as_f64()
+                .unwrap()
+                >= 100.0
+        );
+    }
+    assert!(
+        ant["episode_lengths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|l| l == 1000)
+    );
+    // AntGoal's: each goal reached within 0.5 in at least 9 of its 10 episodes.
+    let goal = info_of("antgoal-v3.safetensors");
+    for m in 0..8 {
+        let r = &goal["reached"][m.to_string()];
+        assert_eq!(r["episodes"], 10, "{goal}");
+        assert!(r["goal_reached"].as_u64().unwrap() >= 9, "{goal}");
+    }
     // Its picture: a PNG of 1500 × 460 pixels.
     let png = dir.path().join("halfcheetah.png");
     run_ok(
