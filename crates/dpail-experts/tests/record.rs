@@ -372,29 +372,22 @@ fn tries_that_tilt_past_the_limit_are_recorded_again() {
     );
     assert_eq!(fresh.meta.params["max_tilt"], serde_json::json!(limit));
     // Resuming the plain recording with the limit redoes its kept try: the same dataset.
-    let redone = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut cheetahs,
-        "test",
-        vec![],
-        &tilted,
-        plain.episodes.clone(),
-        |_| Ok(()),
-        |_| {},
-    )
-    .unwrap();
-    assert_eq!(redone.episodes, fresh.episodes);
+    let mut resume = |cfg: &RecordConfig| {
+        let from = plain.episodes.clone();
+        dpail_experts::record(
+            "halfcheetah-v3",
+            &mut cheetahs,
+            "test",
+            vec![],
+            cfg,
+            from,
+            |_| Ok(()),
+            |_| {},
+        )
+        .unwrap()
+    };
+    assert_eq!(resume(&tilted).episodes, fresh.episodes);
     // Without the limit the kept try stands.
-    let again = dpail_experts::record(
-        "halfcheetah-v3",
-        &mut cheetahs,
-        "test",
-        vec![],
-        &cfg,
-        plain.episodes.clone(),
-        |_| Ok(()),
-        |_| {},
-    )
-    .unwrap();
+    let again = resume(&cfg);
     assert_eq!(again.episodes, plain.episodes);
 }
