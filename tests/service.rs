@@ -9,7 +9,7 @@ use dpail_proto::{self as proto, learner_client::LearnerClient};
 use serde_json::Value;
 
 mod support;
-use support::{CONFIG, dpail, signal, train_command};
+use support::{CONFIG, Reaped, dpail, signal, train_command};
 
 /// A model and budget small enough for a test to train in seconds.
 fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
@@ -800,6 +800,7 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
         .unwrap();
     let actor_metrics = logged_metrics_addr(child.stderr.take().unwrap());
     let pid = child.id();
+    let mut child = Reaped(Some(child));
     let s = wait_until(&addr, "the actor without --slot", |s| {
         s["actors"]
             .as_array()
@@ -837,7 +838,8 @@ fn a_slot_held_by_a_live_actor_is_refused_and_free_slots_are_given() {
     assert_eq!(am["dpail_actor_snapshot_version"], 1.0, "{am:?}");
     assert_eq!(am["dpail_actor_snapshots_total"], 2.0, "{am:?}");
     assert_eq!(am["dpail_actor_connections_total"], 1.0, "{am:?}");
-    signal(child.id(), "-TERM");
+    signal(pid, "-TERM");
+    let child = child.0.take().unwrap();
     assert!(child.wait_with_output().unwrap().status.success());
     // The finished run, as scraped while the learner lingers.
     let m = scrape(&metrics_addr);

@@ -39,3 +39,17 @@ pub fn signal(pid: impl std::fmt::Display, sig: &str) {
             .success()
     );
 }
+
+/// A child process killed when dropped, so that a test failing half-way leaves none behind
+/// (an actor started with `--idle-when-finished` would otherwise wait for ever).
+#[allow(dead_code)] // each test binary compiles this module; not all of them use it
+pub struct Reaped(pub Option<std::process::Child>);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}

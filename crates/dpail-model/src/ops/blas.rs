@@ -89,12 +89,13 @@ mod openblas {
     /// The library's file name in scripts/setup.sh's install and in the container image.
     const FILE: &str = "libscipy_openblas.so";
 
-    /// Where the library may be, in order: `DPAIL_OPENBLAS` (a path, or `off`: none), else
+    /// Where the library may be, in order: `DPAIL_OPENBLAS` (a path, or `off`: none; empty
+    /// counts as unset), else
     /// beside the executable (`FILE` in its folder or in `../lib`, as the container image
     /// and any relocated install lay it out), else what scripts/setup.sh installed for this
     /// build.
     fn candidates() -> Vec<std::path::PathBuf> {
-        match std::env::var_os("DPAIL_OPENBLAS") {
+        match std::env::var_os("DPAIL_OPENBLAS").filter(|v| !v.is_empty()) {
             Some(v) if v == "off" => Vec::new(),
             Some(v) => vec![v.into()],
             None => {
@@ -116,7 +117,7 @@ mod openblas {
     /// load error names it; none when turned off), and every place looked when none does.
     fn path() -> Result<Option<std::path::PathBuf>, String> {
         let c = candidates();
-        if std::env::var_os("DPAIL_OPENBLAS").is_some() {
+        if std::env::var_os("DPAIL_OPENBLAS").is_some_and(|v| !v.is_empty()) {
             return Ok(c.into_iter().next());
         }
         c.iter()
