@@ -19,14 +19,13 @@ PORT=${PORT:-50151}
 DPAIL=${DPAIL:-target/release/dpail}
 work=$(mktemp -d)
 log() { echo "[play $(date -u +%H:%M:%S)] $*" >&2; }
-cleanup() {
+# The pods and the run's volume, before (a run that stopped half-way) and after.
+remove_deployment() {
   podman pod rm -f -i -t 2 dpail-learner dpail-actors-pod-0 dpail-actors-pod-1 >/dev/null 2>&1 || true
   podman volume rm -f dpail-learner-run >/dev/null 2>&1 || true
-  rm -rf "$work"
 }
-trap cleanup EXIT
-cleanup_before() { podman pod rm -f -i -t 2 dpail-learner dpail-actors-pod-0 dpail-actors-pod-1 >/dev/null 2>&1 || true; podman volume rm -f dpail-learner-run >/dev/null 2>&1 || true; }
-cleanup_before
+trap 'remove_deployment; rm -rf "$work"' EXIT
+remove_deployment
 
 [ -x "$DPAIL" ] || { scripts/setup.sh; cargo build --release --locked --bin dpail; }
 # The image of this build (8 s when the binary is built).

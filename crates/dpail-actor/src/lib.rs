@@ -129,11 +129,6 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
             .map_err(|source| ActorError::MetricsPort { addr, source })?;
         tracing::info!(addr = %bound, "metrics served at /metrics");
     }
-    let publish = |s: &ActorSummary| {
-        if let Some(v) = &view {
-            *v.lock().unwrap_or_else(|e| e.into_inner()) = s.clone();
-        }
-    };
     while !stop.load(Ordering::SeqCst) {
         let mut link = match connect(&opts.learner, &info) {
             Ok(l) => l,
@@ -156,9 +151,9 @@ pub fn run(opts: &ActorOptions, stop: Arc<AtomicBool>) -> Result<ActorSummary, A
             transport = cfg.actor.transport.name(),
             "connected to the learner"
         );
-        publish(&summary);
+        metrics::publish(view.as_ref(), &summary);
         let r = rollouts(opts, link.as_mut(), &stop, &mut summary, view.as_ref());
-        publish(&summary);
+        metrics::publish(view.as_ref(), &summary);
         match r {
             Ok(()) => {
                 link.close();
@@ -305,10 +300,8 @@ fn rollouts(
         let step = venv.step(&actions)?;
         summary.env_s += t.elapsed().as_secs_f64();
         summary.env_steps += actions.len() as u64;
-        if let Some(view) = view
-            && published.elapsed() > Duration::from_millis(100)
-        {
-            *view.lock().unwrap() = summary.clone();
+        if view.is_some() && published.elapsed() > Duration::from_millis(100) {
+            metrics::publish(view, summary);
             published = Instant::now();
         }
         obs = step.obs;

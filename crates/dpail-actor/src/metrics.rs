@@ -16,6 +16,13 @@ use crate::ActorSummary;
 /// What the rollout loop publishes and a scrape reads.
 pub type View = Arc<Mutex<ActorSummary>>;
 
+/// Puts `summary` where a scrape reads it (nothing without a metrics port).
+pub fn publish(view: Option<&View>, summary: &ActorSummary) {
+    if let Some(v) = view {
+        *v.lock().unwrap_or_else(|e| e.into_inner()) = summary.clone();
+    }
+}
+
 struct ActorCollector {
     view: View,
     started: Instant,

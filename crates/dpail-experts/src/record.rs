@@ -303,11 +303,11 @@ fn failure(ep: &Episode, env_name: &str, obs_dim: usize, config: &RecordConfig) 
         return Some(Failure::Fell);
     }
     let (kind, limit) = (env::LocomotionKind::by_name(env_name)?, config.max_tilt?);
-    // The observation begins with qpos, which is what the tilt reads.
+    // The observation begins with qpos, whose first 7 entries are all the tilt reads.
     ep.next_observations
         .chunks_exact(obs_dim)
         .any(|s| {
-            let q: Vec<f64> = s.iter().take(7).map(|&v| f64::from(v)).collect();
+            let q: [f64; 7] = std::array::from_fn(|k| s.get(k).map_or(0.0, |&v| f64::from(v)));
             kind.tilt(&q) > limit
         })
         .then_some(Failure::Flipped)

@@ -130,6 +130,17 @@ impl Checkpoint {
     /// The newest checkpoint in `dir` (by iteration in the name). A damaged newest file is an
     /// error, not silently skipped: the user decides whether to fall back.
     pub fn newest(dir: &Path) -> Result<Option<(PathBuf, Self)>, CheckpointError> {
+        match Self::files(dir)?.pop() {
+            Some(p) => {
+                let c = Self::read(&p)?;
+                Ok(Some((p, c)))
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// The checkpoint files in `dir`, oldest first (none when `dir` does not exist), unread.
+    pub fn files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         let mut found: Vec<PathBuf> = match std::fs::read_dir(dir) {
             Ok(rd) => rd
                 .filter_map(|e| e.ok().map(|e| e.path()))
@@ -139,17 +150,11 @@ impl Checkpoint {
                         .is_some_and(|n| n.starts_with("iter-") && n.ends_with(".ckpt"))
                 })
                 .collect(),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(e.into()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(e),
         };
         found.sort();
-        match found.pop() {
-            Some(p) => {
-                let c = Self::read(&p)?;
-                Ok(Some((p, c)))
-            }
-            None => Ok(None),
-        }
+        Ok(found)
     }
 }
 

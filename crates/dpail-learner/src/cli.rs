@@ -130,13 +130,12 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
     let opts = crate::LearnerOptions {
         config,
         run_dir: flags.run_dir.clone(),
-        // A damaged newest checkpoint is not "none": the resume reports it.
+        // Only whether one is there (an unreadable folder counts as there): the resume reads
+        // the newest and reports a damaged one.
         resume: flags.resume
             || (flags.resume_if_present
-                && !matches!(
-                    crate::checkpoint::Checkpoint::newest(&flags.run_dir.join("checkpoints")),
-                    Ok(None)
-                )),
+                && !crate::checkpoint::Checkpoint::files(&flags.run_dir.join("checkpoints"))
+                    .is_ok_and(|f| f.is_empty())),
         backend: flags.backend.clone(),
         linger: std::time::Duration::from_secs_f64(flags.linger_s.max(0.0)),
         token,

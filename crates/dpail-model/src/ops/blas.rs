@@ -89,15 +89,15 @@ mod openblas {
     /// The library's file name in scripts/setup.sh's install and in the container image.
     const FILE: &str = "libscipy_openblas.so";
 
-    /// Where the library may be, in order: `DPAIL_OPENBLAS` (a path, or `off`: none; empty
-    /// counts as unset), else
-    /// beside the executable (`FILE` in its folder or in `../lib`, as the container image
-    /// and any relocated install lay it out), else what scripts/setup.sh installed for this
-    /// build.
-    fn candidates() -> Vec<std::path::PathBuf> {
+    /// Where the library is: `DPAIL_OPENBLAS` (a path, used even if missing so that its load
+    /// error names it; `off`: none; empty counts as unset), else the first that exists of
+    /// `FILE` beside the executable (in its folder or in `../lib`, as the container image and
+    /// any relocated install lay it out) and what scripts/setup.sh installed for this build.
+    /// When none exists, the error lists every place looked.
+    fn path() -> Result<Option<std::path::PathBuf>, String> {
         match std::env::var_os("DPAIL_OPENBLAS").filter(|v| !v.is_empty()) {
-            Some(v) if v == "off" => Vec::new(),
-            Some(v) => vec![v.into()],
+            Some(v) if v == "off" => Ok(None),
+            Some(v) => Ok(Some(v.into())),
             None => {
                 let mut c = Vec::new();
                 if let Some(dir) = std::env::current_exe()
@@ -108,26 +108,16 @@ mod openblas {
                     c.push(dir.join("../lib").join(FILE));
                 }
                 c.push(env!("DPAIL_OPENBLAS_LIB").into());
-                c
+                match c.iter().find(|p| p.is_file()) {
+                    Some(p) => Ok(Some(p.clone())),
+                    None => {
+                        let looked: Vec<String> =
+                            c.iter().map(|p| p.display().to_string()).collect();
+                        Err(format!("{FILE} in none of {}", looked.join(", ")))
+                    }
+                }
             }
         }
-    }
-
-    /// The first candidate that exists (the explicit one even if it does not, so that its
-    /// load error names it; none when turned off), and every place looked when none does.
-    fn path() -> Result<Option<std::path::PathBuf>, String> {
-        let c = candidates();
-        if std::env::var_os("DPAIL_OPENBLAS").is_some_and(|v| !v.is_empty()) {
-            return Ok(c.into_iter().next());
-        }
-        c.iter()
-            .find(|p| p.is_file())
-            .cloned()
-            .map(Some)
-            .ok_or_else(|| {
-                let looked: Vec<String> = c.iter().map(|p| p.display().to_string()).collect();
-                format!("{FILE} in none of {}", looked.join(", "))
-            })
     }
 
     /// `name` with the scipy-openblas32 wheel's `scipy_` prefix, else plain (a stock build).
