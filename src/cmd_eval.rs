@@ -155,6 +155,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         batch: args.episodes.min(64),
         modes: modes_present,
     };
+    let action_error = expert_action_error(&policy, &expert, &rollout, args.seed)?;
     let bandwidths = eval::mmd_bandwidths();
     let bar = indicatif::ProgressBar::new(args.episodes as u64 * args.seeds).with_style(
         indicatif::ProgressStyle::with_template(
@@ -218,6 +219,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "env": cfg.env(),
         "checkpoint": policy_path.display().to_string(),
+        "num_params": policy.num_params(),
         "version": meta.get("version"),
         "iteration": meta.get("iteration"),
         "episodes": args.episodes,
@@ -231,6 +233,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "mmd_points": args.mmd_points,
         "per_seed": per_seed,
         "sampler": {"execute": rollout.execute, "temperature": rollout.temperature},
+        "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
     });
     let out = args
@@ -289,6 +292,77 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         }))?
     );
     Ok(())
+}
+
+/// How closely the policy reproduces the expert on the expert's own states, apart from any
+/// drift of its rollouts: for up to 1024 expert transitions (drawn with `seed`), the mean
+/// squared error between the first action the sampler plans from that state and the expert's
+/// action, beside the error of always answering the expert's mean action (the variance of its
+/// actions). A policy whose rollouts fail while this is small fails by compounding error; one
+/// for which it is near the baseline has not learned the expert's actions.
+fn expert_action_error(
+    policy: &dpail_model::DiffusionPolicy,
+    expert: &Dataset,
+    rollout: &RolloutSpec,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
+    use rand::seq::index::sample;
+    let (o, a) = (expert.meta.obs_dim, expert.meta.act_dim);
+    let index: Vec<(usize, usize)> = expert
+        .episodes
+        .iter()
+        .enumerate()
+        .flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t)))
+        .collect();
+    if index.is_empty() {
+        return Ok(serde_json::Value::Null);
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xac7e_5eed);
+    let picked: Vec<(usize, usize)> = sample(&mut rng, index.len(), index.len().min(1024))
+        .into_iter()
+        .map(|i| index[i])
+        .collect();
+    let mut states = Vec::with_capacity(picked.len() * o);
+    let mut actions = Vec::with_capacity(picked.len() * a);
+    for &(e, t) in &picked {
+        let ep = &expert.episodes[e];
+        states.extend_from_slice(&ep.observations[t * o..(t + 1) * o]);
+        actions.extend_from_slice(&ep.actions[t * a..(t + 1) * a]);
+    }
+    let h = policy.config.horizon;
+    let mut planned = Vec::with_capacity(actions.len());
+    for chunk in states.chunks(256 * o) {
+        let acts = policy.sample_actions(chunk, rollout.temperature, &mut rng);
+        for w in acts.chunks_exact(h * a) {
+            planned.extend_from_slice(&w[..a]);
+        }
+    }
+    let n = picked.len() as f64;
+    let mean: Vec<f64> = (0..a)
+        .map(|k| {
+            actions
+                .iter()
+                .skip(k)
+                .step_by(a)
+                .map(|&x| x as f64)
+                .sum::<f64>()
+                / n
+        })
+        .collect();
+    let sq = |x: f64| x * x;
+    let mse = planned
+        .iter()
+        .zip(&actions)
+        .map(|(&p, &x)| sq(p as f64 - x as f64))
+        .sum::<f64>()
+        / (n * a as f64);
+    let baseline = actions
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| sq(x as f64 - mean[i % a]))
+        .sum::<f64>()
+        / (n * a as f64);
+    Ok(serde_json::json!({"transitions": picked.len(), "mse": mse, "baseline_mse": baseline}))
 }
 
 /// Per-mode Σ progress of the expert data, the paper's score normaliser: the dataset's

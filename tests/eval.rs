@@ -335,6 +335,17 @@ fn a_locomotion_run_is_scored_by_progress_and_drawn_over_time() {
     let score = e["score"]["mean"].as_f64().unwrap();
     // The best of +x and −x never moved backwards; an untrained policy is far below the expert.
     assert!((0.0..0.5).contains(&score), "{e}");
+    // On the expert's own states an untrained policy's first actions are no closer to the
+    // expert's than its mean action is; that baseline is the actions' variance (0.67 for
+    // these SAC experts, whose actions alternate near ±1).
+    let ae = &e_full["action_error"];
+    assert_eq!(ae["transitions"], 1024, "{ae}");
+    let (mse, base) = (
+        ae["mse"].as_f64().unwrap(),
+        ae["baseline_mse"].as_f64().unwrap(),
+    );
+    assert!((0.6..0.75).contains(&base), "{ae}");
+    assert!(mse > 0.5 * base, "{ae}");
     let counts = &e_full["per_seed"][0]["mode_counts"];
     assert_eq!(counts.as_array().unwrap().len(), 2);
     assert_eq!(counts[0].as_u64().unwrap() + counts[1].as_u64().unwrap(), 2);

@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use dpail_model::policy::normal_vec;
-use dpail_model::{DiffusionPolicy, ModelConfig, Schedule, TemporalUnet};
+use dpail_model::{DiffusionPolicy, ModelConfig, Prediction, Schedule, TemporalUnet};
 
 /// What stands for θ_old's error on generated windows.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -324,6 +324,25 @@ impl Trainer {
         })
     }
 
+    /// Diffusion-BC's per-entry weights: the condition mask with the first transition's
+    /// actions weighted by `action_weight`; `None` when every weight would be 1.
+    fn bc_weights(&self, b: usize, action_weight: f32) -> Option<Tensor<3>> {
+        if action_weight == 1.0 {
+            return self.condition_mask(b);
+        }
+        let (h, d, o) = (
+            self.model.horizon,
+            self.model.transition_dim(),
+            self.model.obs_dim,
+        );
+        let mut m = vec![1f32; h * d];
+        if self.config.mask_condition {
+            m[..o].iter_mut().for_each(|v| *v = 0.0);
+        }
+        m[o..d].iter_mut().for_each(|v| *v = action_weight);
+        Some(Tensor::<3>::from_data(TensorData::new(m, [1, h, d]), &self.device).repeat_dim(0, b))
+    }
+
     /// Draws the diffusion steps and noise for a batch of expert then generated windows:
     /// everything random about one surrogate evaluation, drawn before any shard runs so the
     /// stream does not depend on `threads`.
@@ -380,17 +399,43 @@ impl Trainer {
             Some((x, e)) => (part(x), part(e)),
             None => (part(&draw.xt), part(&draw.eps)),
         };
+        let steps = &draw.steps[rows.clone()];
         let e_theta = window_error(
             tens(part(&draw.eps), &ad),
-            theta.forward(tens(part(&draw.xt), &ad), t_ad),
+            self.implied_noise(
+                theta.forward(tens(part(&draw.xt), &ad), t_ad),
+                tens(part(&draw.xt), &ad),
+                steps,
+            ),
             mask.clone().map(|m| m.to_device(&ad)),
         );
         let e_old = window_error(
             tens(eps_old, plain),
-            self.snapshot.forward(tens(xt_old, plain), t_plain),
+            self.implied_noise(
+                self.snapshot.forward(tens(xt_old.clone(), plain), t_plain),
+                tens(xt_old, plain),
+                steps,
+            ),
             mask,
         );
         (e_theta, e_old)
+    }
+
+    /// The noise the network's output `out` on `xt` implies (its output itself when it
+    /// predicts ε; from its x0 estimate when it predicts the sample), per window's step.
+    fn implied_noise(&self, out: Tensor<3>, xt: Tensor<3>, steps: &[usize]) -> Tensor<3> {
+        if self.model.prediction == Prediction::Epsilon {
+            return out;
+        }
+        let dev = out.device();
+        let coef = |f: &dyn Fn(usize) -> f64| {
+            let v: Vec<f32> = steps.iter().map(|&s| f(s) as f32).collect();
+            Tensor::<3>::from_data(TensorData::new(v, [steps.len(), 1, 1]), &dev)
+        };
+        let s = &self.schedule;
+        let a = coef(&|i| s.sqrt_acp[i]);
+        let inv = coef(&|i| 1.0 / s.sqrt_1m_acp[i]);
+        (xt - out * a) * inv
     }
 
     /// κ_G, the generated-window term's κ.
@@ -592,9 +637,10 @@ impl Trainer {
         }
     }
 
-    /// One Diffusion-BC step (Eq. 3, mean squared noise error on expert windows). Returns
-    /// (loss, gradient norm).
-    pub fn bc_step(&mut self, expert: Windows<'_>) -> (f64, f64) {
+    /// One Diffusion-BC step (Eq. 3, mean squared noise error on expert windows), the first
+    /// transition's action entries weighted by `action_weight` (Diffuser's; 1: Eq. 3 as
+    /// written). Returns (loss, gradient norm).
+    pub fn bc_step(&mut self, expert: Windows<'_>, action_weight: f32) -> (f64, f64) {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let w = h * d;
         let b = expert.count;
@@ -608,13 +654,19 @@ impl Trainer {
             let n = rows.len();
             let t: Vec<f32> = steps[rows.clone()].iter().map(|&s| s as f32).collect();
             let slice = |v: &[f32]| v[rows.start * w..rows.end * w].to_vec();
+            // Eq. 3 in the network's own terms: the noise error, or the x0 error when it
+            // predicts the sample (Diffuser's loss for its locomotion configs).
+            let target = match self.model.prediction {
+                Prediction::Epsilon => slice(&eps),
+                Prediction::Sample => slice(expert.data),
+            };
             let pred = theta.forward(
                 Tensor::<3>::from_data(TensorData::new(slice(&xt), [n, h, d]), &ad),
                 Tensor::<1>::from_data(TensorData::new(t, [n]), &ad),
             );
-            let mask = self.condition_mask(n).map(|m| m.to_device(&ad));
+            let mask = self.bc_weights(n, action_weight).map(|m| m.to_device(&ad));
             let loss = window_error(
-                Tensor::<3>::from_data(TensorData::new(slice(&eps), [n, h, d]), &ad),
+                Tensor::<3>::from_data(TensorData::new(target, [n, h, d]), &ad),
                 pred,
                 mask,
             )

@@ -3,7 +3,7 @@
 use burn::prelude::*;
 use dpail_algo::objective::Windows;
 use dpail_algo::{DpailConfig, GeneratedOldError, Trainer};
-use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, load_policy, save_policy};
+use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, Prediction, load_policy, save_policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -390,9 +390,19 @@ fn mode_samples(rng: &mut ChaCha8Rng, modes: &[[f32; 2]], n: usize, std: f64) ->
 
 #[test]
 fn diffusion_bc_covers_four_separated_modes() {
+    bc_covers_four_separated_modes(Prediction::Epsilon);
+}
+
+#[test]
+fn diffusion_bc_predicting_the_sample_covers_four_separated_modes() {
+    bc_covers_four_separated_modes(Prediction::Sample);
+}
+
+fn bc_covers_four_separated_modes(prediction: Prediction) {
     let h = 4;
     let cfg = ModelConfig {
         steps: 50,
+        prediction,
         ..small(1, 2, h)
     };
     let p = policy(&cfg, 12);
@@ -408,10 +418,13 @@ fn diffusion_bc_covers_four_separated_modes() {
     );
     for _ in 0..2500 {
         let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
-        t.bc_step(Windows {
-            data: &batch,
-            count: 64,
-        });
+        t.bc_step(
+            Windows {
+                data: &batch,
+                count: 64,
+            },
+            1.0,
+        );
     }
     let mut trained = p.clone();
     trained.net = t.theta_plain();
@@ -458,11 +471,23 @@ fn near_mode_counts(points: &[[f32; 2]], modes: &[[f32; 2]], r: f32) -> Vec<usiz
 
 #[test]
 fn dpail_iterations_move_samples_toward_two_expert_modes() {
+    dpail_moves_samples_toward_two_modes(Prediction::Epsilon);
+}
+
+#[test]
+fn dpail_predicting_the_sample_moves_samples_toward_two_expert_modes() {
+    // The same task with a network that predicts x0: the surrogate's noise errors come from
+    // the ε its x0 implies.
+    dpail_moves_samples_toward_two_modes(Prediction::Sample);
+}
+
+fn dpail_moves_samples_toward_two_modes(prediction: Prediction) {
     // A one-step task: the "environment" returns the sampled action, so generated windows are
     // the policy's own samples.
     let h = 4;
     let cfg = ModelConfig {
         steps: 20,
+        prediction,
         ..small(1, 2, h)
     };
     let p = policy(&cfg, 21);
@@ -609,10 +634,13 @@ fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
     let mut t = Trainer::new(&policy(&cfg, 4), DpailConfig::default(), &Device::flex());
     let batch = random_windows(16, 8 * 5, 9);
     for _ in 0..3 {
-        t.bc_step(Windows {
-            data: &batch,
-            count: 16,
-        });
+        t.bc_step(
+            Windows {
+                data: &batch,
+                count: 16,
+            },
+            1.0,
+        );
     }
     let (old, theta) = (flat_params(&t.snapshot), flat_params(&t.theta_plain()));
     assert_ne!(
@@ -632,10 +660,13 @@ fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
     t.theta_from_snapshot();
     assert_eq!(flat_params(&t.theta_plain()), avg);
     // Adam keeps working on the handed-back weights.
-    t.bc_step(Windows {
-        data: &batch,
-        count: 16,
-    });
+    t.bc_step(
+        Windows {
+            data: &batch,
+            count: 16,
+        },
+        1.0,
+    );
     assert_ne!(flat_params(&t.theta_plain()), avg);
 }
 
@@ -670,10 +701,13 @@ fn an_update_split_over_threads_matches_one_graph() {
             ));
             t.update_snapshot();
         }
-        let (bc, _) = t.bc_step(Windows {
-            data: &generated,
-            count: 3,
-        });
+        let (bc, _) = t.bc_step(
+            Windows {
+                data: &generated,
+                count: 3,
+            },
+            1.0,
+        );
         (stats, bc, flat_params(&t.theta_plain()))
     };
     let (s1, bc1, p1) = run(1);
@@ -723,4 +757,31 @@ fn sampling_split_over_threads_matches_one_batch() {
     p.sample_threads = 1;
     p.sample_windows(&states, 1.0, &mut again);
     assert_eq!(rng.random::<u64>(), again.random::<u64>());
+}
+
+#[test]
+fn bc_action_weight_scales_only_the_first_action_entries() {
+    // The BC loss is (Σ other entries + w · Σ first-action entries) / (B·H·D) at the same θ
+    // and noise, so it is affine in w: L(3) − L(1) = 2 (L(2) − L(1)), with a positive slope.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 33);
+    let batch = random_windows(5, 8 * 5, 4);
+    let loss = |w: f32| {
+        let mut t = Trainer::new(&p, DpailConfig::default(), &Device::flex());
+        t.bc_step(
+            Windows {
+                data: &batch,
+                count: 5,
+            },
+            w,
+        )
+        .0
+    };
+    let (l1, l2, l3) = (loss(1.0), loss(2.0), loss(3.0));
+    let slope = l2 - l1;
+    assert!(slope > 1e-6, "the first actions carry error: {l1} {l2}");
+    assert!(
+        ((l3 - l1) - 2.0 * slope).abs() <= 1e-4 * (1.0 + l1.abs()),
+        "{l1} {l2} {l3}"
+    );
 }

@@ -55,6 +55,12 @@ pub struct LearnerConfig {
     /// saves the average as its policy and the warm start hands it to DPAIL. 0: no average,
     /// the last θ is the policy.
     pub bc_ema: f64,
+    /// Diffusion-BC's weight on the first transition's action in the noise error (Diffuser's
+    /// `action_weight`: 10 for locomotion, 1 for the mazes). The first action is the one the
+    /// sampler executes from the given state; expert actions that alternate from step to step
+    /// (SAC's HalfCheetah) are learned late when it weighs as little as any other entry.
+    /// DPAIL's surrogate is unweighted, as in the paper and the authors' code.
+    pub bc_action_weight: f64,
     /// Start θ = θ_old from this policy file (e.g. a `dpail bc` run's policy.safetensors,
     /// with the same [model]) instead of random weights; its normaliser is kept. Empty: the
     /// paper's random initialisation (then `warm_start_steps` may warm-start it).
@@ -104,6 +110,7 @@ impl Default for LearnerConfig {
             warm_start_steps: 0,
             bc_lr: 0.0,
             bc_ema: 0.0,
+            bc_action_weight: 1.0,
             init_policy: String::new(),
             checkpoint_every: 5,
             keep_checkpoints: 3,
@@ -245,6 +252,12 @@ impl RunConfig {
         let l = &self.learner;
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
             return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());
+        }
+        if !(l.bc_action_weight.is_finite() && l.bc_action_weight > 0.0) {
+            return bad(format!(
+                "[learner] bc_action_weight {} must be a positive number (1: unweighted)",
+                l.bc_action_weight
+            ));
         }
         if !(0.0..1.0).contains(&l.bc_ema) {
             return bad(format!(
@@ -399,6 +412,8 @@ mod tests {
         assert!(RunConfig::from_toml("", &["iterations=1".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["actor.execute=99".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_ema=1.0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["learner.bc_action_weight=0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["learner.bc_action_weight=10".into()], "t").is_ok());
         assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);

@@ -47,10 +47,13 @@ pub fn steps(
             break;
         }
         expert.sample(batch_size, batch_rng, &mut buf);
-        let (loss, _) = trainer.bc_step(Windows {
-            data: &buf,
-            count: buf.len() / width,
-        });
+        let (loss, _) = trainer.bc_step(
+            Windows {
+                data: &buf,
+                count: buf.len() / width,
+            },
+            cfg.bc_action_weight as f32,
+        );
         sum += loss;
         n += 1;
         if ema > 0.0 {

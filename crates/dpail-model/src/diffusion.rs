@@ -12,6 +12,21 @@ pub enum BetaSchedule {
     Linear,
 }
 
+/// What the network's output is. Everything outside the network speaks ε (the DPAIL bound is
+/// written in noise errors), so with `Sample` the ε the network implies is derived from its
+/// x0, ε̂ = (x_t − √ᾱ·x̂0) / √(1 − ᾱ), and a noise error is the x0 error times ᾱ / (1 − ᾱ).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Prediction {
+    /// The noise ε (DDPM; the DPAIL authors' code).
+    #[default]
+    Epsilon,
+    /// The clean window x0 (Diffuser's configs, `predict_epsilon = False`): each denoising
+    /// step regresses the window itself, so the first action is a direct function of the given
+    /// state at every noise level, which expert actions that alternate from step to step need.
+    Sample,
+}
+
 /// Per-step constants, computed in f64.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Schedule {

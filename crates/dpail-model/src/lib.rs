@@ -13,7 +13,7 @@ pub mod policy;
 pub mod unet;
 
 pub use checkpoint::{CheckpointError, load_policy, save_policy};
-pub use diffusion::{BetaSchedule, Schedule};
+pub use diffusion::{BetaSchedule, Prediction, Schedule};
 pub use normalizer::Normalizer;
 pub use policy::DiffusionPolicy;
 pub use unet::TemporalUnet;
@@ -50,6 +50,9 @@ pub struct ModelConfig {
     /// N, diffusion steps.
     pub steps: usize,
     pub schedule: BetaSchedule,
+    /// What the network predicts: the noise (`epsilon`, default) or the clean window
+    /// (`sample`).
+    pub prediction: Prediction,
     /// Clamp the x0 estimate to [-1, 1] while sampling (data are normalised to that range).
     pub clip_denoised: bool,
 }
@@ -67,6 +70,7 @@ impl Default for ModelConfig {
             attention: false,
             steps: 50,
             schedule: BetaSchedule::Cosine,
+            prediction: Prediction::Epsilon,
             clip_denoised: true,
         }
     }

@@ -115,8 +115,11 @@ impl DiffusionPolicy {
         let s = &self.schedule;
         for (k, i) in (0..s.len()).rev().enumerate() {
             let t = Tensor::<1>::full([b], i as f32, &device);
-            let eps = net.forward(x.clone(), t);
-            let mut x0 = x.clone() * s.recip[i] - eps * s.recipm1[i];
+            let out = net.forward(x.clone(), t);
+            let mut x0 = match cfg.prediction {
+                crate::Prediction::Epsilon => x.clone() * s.recip[i] - out * s.recipm1[i],
+                crate::Prediction::Sample => out,
+            };
             if cfg.clip_denoised {
                 x0 = x0.clamp(-1.0, 1.0);
             }
