@@ -2,7 +2,7 @@
 # What DPAIL's generated-window term contributes (issue 24), on maze2d-medium with the recipe of
 # docs/results-maze2d.md: per training seed, one 24 000-step EMA Diffusion-BC start, then from it
 # 40 DPAIL iterations (learner + 2 actors, actors at temperature 0.5) with each variant of the
-# generated term, and as the control Diffusion-BC continued for the same wall-clock. Every
+# generated term, and as the control Diffusion-BC continued for about the same wall-clock. Every
 # policy is evaluated as the paper does (5 seeds × 50 episodes) on seeds 0–4 and on fresh
 # seeds 5–9.
 #
@@ -13,6 +13,7 @@
 #   scripts/ablation-generated-term.sh            # seeds 0 1 2 3, into runs/ablation-24
 #   SEEDS="0 1" ROOT=/tmp/abl scripts/ablation-generated-term.sh
 #   scripts/ablation-generated-term.sh table      # the table so far (markdown, from eval files)
+#   scripts/ablation-generated-term.sh terms      # where each run's terms sat (from metrics.jsonl)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DPAIL=${DPAIL:-target/release/dpail}
@@ -21,6 +22,10 @@ SEEDS=${SEEDS:-0 1 2 3}
 CONFIG=configs/maze2d-medium-quick.toml
 BC_STEPS=${BC_STEPS:-24000}
 ITERATIONS=${ITERATIONS:-40}
+# The control's extra BC steps: the wall-clock of seed 0's clip run alone on the 2 cores
+# (374 s) at seed 0's BC rate (13.0 steps/s), rounded to 1000. A fixed count, because a run's
+# wall-clock depends on what else shares the machine.
+BC_MORE_STEPS=${BC_MORE_STEPS:-5000}
 TEMPERATURE=0.5
 # The variants: a name and its overrides. `kappa-g` is added per seed from the clip run's
 # instrumented arguments (below), so it must come after `clip`.
@@ -82,7 +87,7 @@ def score(run, s):
     p = os.path.join(root, run, f"eval-s{s}.json")
     return json.load(open(p))["score"]["mean"] if os.path.exists(p) else None
 seeds = sorted({d.split("-")[0] for d in os.listdir(root) if d.startswith("s")})
-names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "bc-more"]
+names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "bc-more", "bc-more-40k"]
 print("| variant | " + " | ".join(f"{s} (0–4 / 5–9)" for s in seeds) + " | mean change vs start, 0–4 / 5–9 |")
 print("|---" * (len(seeds) + 2) + "|")
 for n in names:
@@ -98,7 +103,31 @@ for n in names:
 EOF
 }
 
+# Where the terms sit, per run: means over its iterations of the generated term's median
+# sigmoid argument, its saturated fraction and both terms' gradient norms.
+terms() {
+  python3 - "$ROOT" <<'EOF'
+import json, os, statistics, sys
+root = sys.argv[1]
+print("| run | median argument, generated | saturated generated | ‖g‖ expert | ‖g‖ generated |")
+print("|---|---|---|---|---|")
+for run in sorted(os.listdir(root)):
+    p = os.path.join(root, run, "metrics.jsonl")
+    if "bc" in run or not os.path.exists(p):
+        continue
+    rows = [json.loads(l) for l in open(p)]
+    rows = [r for r in rows if "grad_norm_expert" in r]
+    if not rows:
+        continue
+    m = lambda f: statistics.mean(f(r) for r in rows)
+    med = m(lambda r: (r.get("arg_generated") or [0, 0, 0])[1])
+    print(f"| {run} | {med:.2f} | {m(lambda r: r.get('saturated_generated') or 0):.2f} "
+          f"| {m(lambda r: r['grad_norm_expert']):.1f} | {m(lambda r: r['grad_norm_generated']):.1f} |")
+EOF
+}
+
 if [ "${1:-}" = table ]; then table; exit 0; fi
+if [ "${1:-}" = terms ]; then terms; exit 0; fi
 [ -x "$DPAIL" ] || { echo "build first: cargo build --release --locked --bin dpail" >&2; exit 1; }
 
 for seed in $SEEDS; do
@@ -116,22 +145,15 @@ for seed in $SEEDS; do
     dpail_run "$seed" "${v%%|*}" "${v#*|}" "$start"
   done
   dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip")" "$start"
-  # The control: the same start trained on by Diffusion-BC for the clip run's wall-clock.
+  # The control: the same start trained on by Diffusion-BC for about one DPAIL run's wall-clock.
   more="$ROOT/s$seed-bc-more"
   if [ ! -f "$more/eval-s5.json" ]; then
-    extra=$(python3 - "$bc/metrics.jsonl" "$ROOT/s$seed-clip/summary.json" <<'EOF'
-import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1])]
-rate = rows[-1]["step"] / rows[-1]["wall_s"]
-wall = json.load(open(sys.argv[2]))["wall_s"]
-print(int(round(rate * wall / 1000.0)) * 1000)
-EOF
-)
+    extra=$BC_MORE_STEPS
     if [ ! -d "$more" ]; then
       cp -r "$bc" "$more"
       rm -f "$more"/eval-s*.json
     fi
-    log "seed $seed: Diffusion-BC continued for $extra steps (the clip run's wall-clock)"
+    log "seed $seed: Diffusion-BC continued for $extra steps (a DPAIL run's wall-clock)"
     "$DPAIL" bc --config $CONFIG --resume --run-dir "$more" --steps $((BC_STEPS + extra)) \
       --save-every 1000 --set "learner.seed=$seed" --set "demos.seed=$seed" >/dev/null
     evaluate "$more"

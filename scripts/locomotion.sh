@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# DPAIL and Diffusion-BC on the locomotion tasks (issue 17), with the quick configs: per task and
+# training seed, one Diffusion-BC start (`dpail bc`), then DPAIL from it (`dpail train`, learner
+# + 2 actors), each policy evaluated as the paper does (5 seeds × 50 episodes) on evaluation
+# seeds 0–4 and on fresh seeds 5–9, and drawn (`dpail plot`).
+#
+# Resumable: each step is skipped when its output exists, and an unfinished run continues from
+# its checkpoint, so the same command picks up where a stopped one ended. One CPU-heavy job at a
+# time (the 2 actors and the learner share the cores).
+#
+#   scripts/locomotion.sh                          # every task, training seed 0, into runs/locomotion
+#   TASKS="halfcheetah" SEEDS="0 1" scripts/locomotion.sh
+#   BC_STEPS=16000 ITERATIONS=10 scripts/locomotion.sh   # the defaults
+#   scripts/locomotion.sh table                    # the results so far (markdown, from eval files)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DPAIL=${DPAIL:-target/release/dpail}
+ROOT=${ROOT:-runs/locomotion}
+TASKS=${TASKS:-halfcheetah walker2d ant antgoal}
+SEEDS=${SEEDS:-0}
+BC_STEPS=${BC_STEPS:-16000}
+ITERATIONS=${ITERATIONS:-10}
+EPISODES=${EPISODES:-50}
+mkdir -p "$ROOT"
+
+log() { echo "[locomotion $(date -u +%H:%M:%S)] $*" >&2; }
+
+# The paper's evaluation of a run folder's policy on seeds 5–9 and 0–4, then its pictures
+# (`dpail plot` draws the episodes of the last evaluation's first seed: seed 0).
+evaluate() {
+  local run=$1
+  for first in 5 0; do
+    [ -f "$run/eval-s$first.json" ] && continue
+    log "evaluating $run on seeds $first–$((first + 4))"
+    "$DPAIL" eval --run "$run" --episodes "$EPISODES" --seeds 5 --seed $first \
+      --out "$run/eval-s$first.json" >/dev/null
+  done
+  "$DPAIL" plot "$run" >/dev/null
+}
+
+table() {
+  python3 - "$ROOT" <<'EOF'
+import json, os, sys
+root = sys.argv[1]
+def cell(run, s):
+    p = os.path.join(root, run, f"eval-s{s}.json")
+    if not os.path.exists(p):
+        return "–"
+    d = json.load(open(p))
+    return f"{d['score']['mean']:.3f} ± {d['score']['stderr']:.3f} / {d['entropy']['mean']:.2f}"
+runs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+print("| run | seeds 0–4: score / entropy | seeds 5–9: score / entropy |")
+print("|---|---|---|")
+for r in runs:
+    print(f"| {r} | {cell(r, 0)} | {cell(r, 5)} |")
+EOF
+}
+
+if [ "${1:-}" = table ]; then table; exit 0; fi
+[ -x "$DPAIL" ] || { echo "build first: cargo build --release --locked --bin dpail" >&2; exit 1; }
+
+for task in $TASKS; do
+  config=configs/$task-quick.toml
+  [ -f "$config" ] || { echo "no $config" >&2; exit 1; }
+  for seed in $SEEDS; do
+    bc="$ROOT/$task-bc-s$seed"
+    if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
+      log "$task seed $seed: Diffusion-BC start, $BC_STEPS steps"
+      resume=()
+      [ -d "$bc/checkpoints" ] && resume=(--resume)
+      "$DPAIL" bc --config "$config" --run-dir "$bc" --steps "$BC_STEPS" --save-every 1000 \
+        --set "learner.seed=$seed" --set "demos.seed=$seed" --set "dpail.seed=$seed" \
+        "${resume[@]}" >/dev/null
+    fi
+    evaluate "$bc"
+    run="$ROOT/$task-dpail-s$seed"
+    if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
+      log "$task seed $seed: DPAIL, $ITERATIONS iterations from $bc"
+      if [ -d "$run/checkpoints" ]; then
+        "$DPAIL" train --resume --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet >/dev/null
+      else
+        "$DPAIL" train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
+          --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
+          --set "learner.iterations=$ITERATIONS" --set "learner.seed=$seed" \
+          --set "demos.seed=$seed" --set "dpail.seed=$seed" >/dev/null
+      fi
+    fi
+    evaluate "$run"
+  done
+done
+table
