@@ -147,6 +147,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .collect();
     let normaliser = score_normaliser(&expert, spec.num_modes, spec.dt);
     let mut expert_pts = expert.transition_rows();
+    let action_error =
+        expert_action_error(&policy, &expert_pts, d, cfg.actor.temperature, args.seed);
     policy.normalizer.normalize(&mut expert_pts, d);
     let rollout = RolloutSpec {
         env: cfg.env().to_string(),
@@ -155,7 +157,6 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         batch: args.episodes.min(64),
         modes: modes_present,
     };
-    let action_error = expert_action_error(&policy, &expert, &rollout, args.seed)?;
     let bandwidths = eval::mmd_bandwidths();
     let bar = indicatif::ProgressBar::new(args.episodes as u64 * args.seeds).with_style(
         indicatif::ProgressStyle::with_template(
@@ -295,44 +296,37 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// How closely the policy reproduces the expert on the expert's own states, apart from any
-/// drift of its rollouts: for up to 1024 expert transitions (drawn with `seed`), the mean
+/// drift of its rollouts: for up to 1024 of the expert's raw transition rows `[state, action]`
+/// (`d` wide, drawn with `seed`), the mean
 /// squared error between the first action the sampler plans from that state and the expert's
 /// action, beside the error of always answering the expert's mean action (the variance of its
 /// actions). A policy whose rollouts fail while this is small fails by compounding error; one
 /// for which it is near the baseline has not learned the expert's actions.
 fn expert_action_error(
     policy: &dpail_model::DiffusionPolicy,
-    expert: &Dataset,
-    rollout: &RolloutSpec,
+    rows: &[f32],
+    d: usize,
+    temperature: f64,
     seed: u64,
-) -> anyhow::Result<serde_json::Value> {
-    use rand::seq::index::sample;
-    let (o, a) = (expert.meta.obs_dim, expert.meta.act_dim);
-    let index: Vec<(usize, usize)> = expert
-        .episodes
-        .iter()
-        .enumerate()
-        .flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t)))
-        .collect();
-    if index.is_empty() {
-        return Ok(serde_json::Value::Null);
+) -> serde_json::Value {
+    let (o, a) = (policy.config.obs_dim, policy.config.act_dim);
+    let count = rows.len() / d;
+    if count == 0 {
+        return serde_json::Value::Null;
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xac7e_5eed);
-    let picked: Vec<(usize, usize)> = sample(&mut rng, index.len(), index.len().min(1024))
-        .into_iter()
-        .map(|i| index[i])
-        .collect();
+    let picked = rand::seq::index::sample(&mut rng, count, count.min(1024));
     let mut states = Vec::with_capacity(picked.len() * o);
     let mut actions = Vec::with_capacity(picked.len() * a);
-    for &(e, t) in &picked {
-        let ep = &expert.episodes[e];
-        states.extend_from_slice(&ep.observations[t * o..(t + 1) * o]);
-        actions.extend_from_slice(&ep.actions[t * a..(t + 1) * a]);
+    for i in picked.iter() {
+        let row = &rows[i * d..(i + 1) * d];
+        states.extend_from_slice(&row[..o]);
+        actions.extend_from_slice(&row[o..]);
     }
     let h = policy.config.horizon;
     let mut planned = Vec::with_capacity(actions.len());
     for chunk in states.chunks(256 * o) {
-        let acts = policy.sample_actions(chunk, rollout.temperature, &mut rng);
+        let acts = policy.sample_actions(chunk, temperature, &mut rng);
         for w in acts.chunks_exact(h * a) {
             planned.extend_from_slice(&w[..a]);
         }
@@ -362,7 +356,7 @@ fn expert_action_error(
         .map(|(i, &x)| sq(x as f64 - mean[i % a]))
         .sum::<f64>()
         / (n * a as f64);
-    Ok(serde_json::json!({"transitions": picked.len(), "mse": mse, "baseline_mse": baseline}))
+    serde_json::json!({"transitions": picked.len(), "mse": mse, "baseline_mse": baseline})
 }
 
 /// Per-mode Σ progress of the expert data, the paper's score normaliser: the dataset's

@@ -311,24 +311,13 @@ impl Trainer {
         (xt, eps)
     }
 
-    fn condition_mask(&self, b: usize) -> Option<Tensor<3>> {
-        let (h, d, o) = (
-            self.model.horizon,
-            self.model.transition_dim(),
-            self.model.obs_dim,
-        );
-        self.config.mask_condition.then(|| {
-            let mut m = vec![1f32; h * d];
-            m[..o].iter_mut().for_each(|v| *v = 0.0);
-            Tensor::<3>::from_data(TensorData::new(m, [1, h, d]), &self.device).repeat_dim(0, b)
-        })
-    }
-
-    /// Diffusion-BC's per-entry weights: the condition mask with the first transition's
-    /// actions weighted by `action_weight`; `None` when every weight would be 1.
-    fn bc_weights(&self, b: usize, action_weight: f32) -> Option<Tensor<3>> {
-        if action_weight == 1.0 {
-            return self.condition_mask(b);
+    /// The error's per-entry weights, B × H × D: the given first state left out when
+    /// `mask_condition` is set, the first transition's actions weighted by
+    /// `first_action_weight` (Diffusion-BC's action weight; 1 for the DPAIL surrogate).
+    /// `None` when every weight would be 1.
+    fn entry_weights(&self, b: usize, first_action_weight: f32) -> Option<Tensor<3>> {
+        if !self.config.mask_condition && first_action_weight == 1.0 {
+            return None;
         }
         let (h, d, o) = (
             self.model.horizon,
@@ -339,7 +328,7 @@ impl Trainer {
         if self.config.mask_condition {
             m[..o].iter_mut().for_each(|v| *v = 0.0);
         }
-        m[o..d].iter_mut().for_each(|v| *v = action_weight);
+        m[o..d].iter_mut().for_each(|v| *v = first_action_weight);
         Some(Tensor::<3>::from_data(TensorData::new(m, [1, h, d]), &self.device).repeat_dim(0, b))
     }
 
@@ -394,7 +383,7 @@ impl Trainer {
         let t_f: Vec<f32> = draw.steps[rows.clone()].iter().map(|&s| s as f32).collect();
         let t_ad = Tensor::<1>::from_data(TensorData::new(t_f.clone(), [b]), &ad);
         let t_plain = Tensor::<1>::from_data(TensorData::new(t_f, [b]), plain);
-        let mask = self.condition_mask(b);
+        let mask = self.entry_weights(b, 1.0);
         let (xt_old, eps_old) = match &draw.old {
             Some((x, e)) => (part(x), part(e)),
             None => (part(&draw.xt), part(&draw.eps)),
@@ -664,7 +653,9 @@ impl Trainer {
                 Tensor::<3>::from_data(TensorData::new(slice(&xt), [n, h, d]), &ad),
                 Tensor::<1>::from_data(TensorData::new(t, [n]), &ad),
             );
-            let mask = self.bc_weights(n, action_weight).map(|m| m.to_device(&ad));
+            let mask = self
+                .entry_weights(n, action_weight)
+                .map(|m| m.to_device(&ad));
             let loss = window_error(
                 Tensor::<3>::from_data(TensorData::new(target, [n, h, d]), &ad),
                 pred,
