@@ -87,7 +87,7 @@ def score(run, s):
     p = os.path.join(root, run, f"eval-s{s}.json")
     return json.load(open(p))["score"]["mean"] if os.path.exists(p) else None
 seeds = sorted({d.split("-")[0] for d in os.listdir(root) if d.startswith("s")})
-names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "bc-more", "bc-more-40k"]
+names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "kappa-g-auto", "bc-more", "bc-more-40k"]
 print("| variant | " + " | ".join(f"{s} (0–4 / 5–9)" for s in seeds) + " | mean change vs start, 0–4 / 5–9 |")
 print("|---" * (len(seeds) + 2) + "|")
 for n in names:
@@ -145,6 +145,9 @@ for seed in $SEEDS; do
     dpail_run "$seed" "${v%%|*}" "${v#*|}" "$start"
   done
   dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip")" "$start"
+  # The same aim set during the run itself: κ_G moves at each iteration's end so that the median
+  # argument is about 2 (dpail.generated_median_arg), no clip run needed.
+  dpail_run "$seed" kappa-g-auto "dpail.generated_median_arg=2" "$start"
   # The control: the same start trained on by Diffusion-BC for about one DPAIL run's wall-clock.
   more="$ROOT/s$seed-bc-more"
   if [ ! -f "$more/eval-s5.json" ]; then

@@ -151,6 +151,7 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
             "arg_expert": u.arg_expert, "arg_generated": u.arg_generated,
             "saturated_expert": u.saturated_expert, "saturated_generated": u.saturated_generated,
             "grad_norm_expert": u.grad_norm_expert, "grad_norm_generated": u.grad_norm_generated,
+            "kappa_generated": u.kappa_generated,
         },
         "transitions_per_s": s.transitions_per_s,
         "updates_per_s": s.updates_per_s,
@@ -222,9 +223,10 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         _ => "-".into(),
     };
     println!(
-        "terms: κ·gap 10/50/90 % expert {}, generated {}; saturated {:.0} % / {:.0} %; gradient norm {:.3} / {:.3}",
+        "terms: κ·gap 10/50/90 % expert {}, generated {} (κ_G {:.1}); saturated {:.0} % / {:.0} %; gradient norm {:.3} / {:.3}",
         q(&u.arg_expert),
         q(&u.arg_generated),
+        u.kappa_generated,
         100.0 * u.saturated_expert,
         100.0 * u.saturated_generated,
         u.grad_norm_expert,

@@ -7,8 +7,9 @@
 //!   L = mean_E log σ(κ·(e_old − e_θ)) + mean_G log σ(κ_G·(e_θ − ê_old)),
 //!
 //! with κ = N·C_i held constant (the authors' coef·N = 100), κ_G = κ unless
-//! `generated_kappa` says otherwise, and ê_old the snapshot's error on generated windows as
-//! configured ([`GeneratedOldError`]). `generated_term = false` leaves the second term out.
+//! `generated_kappa` says otherwise (or `generated_median_arg` adapts it during the run), and
+//! ê_old the snapshot's error on generated windows as configured ([`GeneratedOldError`]).
+//! `generated_term = false` leaves the second term out.
 //!
 //! Each step also reports where the two terms sit on their sigmoids ([`TermDiagnostics`]): a
 //! term whose argument is far right of 0 is saturated, log σ ≈ 0 with no gradient, and an
@@ -57,6 +58,13 @@ pub struct DpailConfig {
     /// zero ê_old, far into the sigmoid's flat part; a smaller κ_G brings it back.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub generated_kappa: Option<f64>,
+    /// When set, κ_G adapts during the run: at the end of each iteration it becomes this value
+    /// over the iteration's mean median gap e_θ − ê_old on generated windows, so that the
+    /// term's median argument sits near this value, on the sigmoid's slope rather than its
+    /// flat part (it starts at `generated_kappa`, or `kappa`). The rule the fixed `kappa-g`
+    /// ablation applied by hand from a clip run's medians (docs/results-generated-term.md).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub generated_median_arg: Option<f64>,
     /// The generated-window term (Eq. 10) in the objective; false: the expert term alone (an
     /// ablation: the rollouts then change nothing but θ_old's schedule).
     pub generated_term: bool,
@@ -83,6 +91,7 @@ impl Default for DpailConfig {
         Self {
             kappa: 100.0,
             generated_kappa: None,
+            generated_median_arg: None,
             generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
@@ -137,6 +146,8 @@ pub struct TermDiagnostics {
     pub grad_norm_expert: f64,
     /// Norm of the generated term's gradient.
     pub grad_norm_generated: f64,
+    /// κ_G, the generated term's κ, the step used (it moves with `generated_median_arg`).
+    pub kappa_generated: f64,
 }
 
 impl TermDiagnostics {
@@ -149,6 +160,7 @@ impl TermDiagnostics {
             saturated_generated: saturated(generated),
             grad_norm_expert: 0.0,
             grad_norm_generated: 0.0,
+            kappa_generated: 0.0,
         }
     }
 }
@@ -195,6 +207,7 @@ impl StepStats {
             t.saturated_generated += u.saturated_generated / n;
             t.grad_norm_expert += u.grad_norm_expert / n;
             t.grad_norm_generated += u.grad_norm_generated / n;
+            t.kappa_generated += u.kappa_generated / n;
         }
         m
     }
@@ -225,6 +238,9 @@ pub struct TrainerState {
     pub rng_stream: u64,
     pub rng_word_pos: u128,
     pub steps_done: u64,
+    /// κ_G as adapted so far (`generated_median_arg`); None: the config's (checkpoints
+    /// written before κ_G could adapt).
+    pub kappa_generated: Option<f64>,
 }
 
 /// θ under training, θ_old (the snapshot), Adam, and the noise stream.
@@ -240,7 +256,16 @@ pub struct Trainer {
     rng: ChaCha8Rng,
     device: Device,
     pub steps_done: u64,
+    /// κ_G now: the config's, moved at each iteration's end when `generated_median_arg` is set.
+    kappa_generated: f64,
+    /// The median gap e_θ − ê_old on generated windows of each step since the last iteration
+    /// ended (what the adaptive κ_G is set from).
+    median_gaps: Vec<f64>,
 }
+
+/// How far the adaptive κ_G may move from κ (a factor either way): one odd iteration cannot
+/// switch the term off or blow it up.
+pub const ADAPTIVE_KAPPA_RANGE: f64 = 100.0;
 
 /// Per-window error e = Σ_h mean_d (ε − ε̂)² (with the conditioned entries masked out when
 /// `mask` is given), shape (B,).
@@ -266,6 +291,8 @@ impl Trainer {
             snapshot: plain,
             theta,
             device: device.clone(),
+            kappa_generated: config.generated_kappa.unwrap_or(config.kappa),
+            median_gaps: Vec::new(),
             config,
             steps_done: 0,
         }
@@ -427,9 +454,28 @@ impl Trainer {
         (xt - out * a) * inv
     }
 
-    /// κ_G, the generated-window term's κ.
-    fn generated_kappa(&self) -> f64 {
-        self.config.generated_kappa.unwrap_or(self.config.kappa)
+    /// κ_G, the generated-window term's κ, as it stands now.
+    pub fn generated_kappa(&self) -> f64 {
+        self.kappa_generated
+    }
+
+    /// With `generated_median_arg` set: κ_G ← target / (the mean of the iteration's median
+    /// generated gaps), within [κ / ADAPTIVE_KAPPA_RANGE, κ · ADAPTIVE_KAPPA_RANGE]. A mean
+    /// gap at or below 0 leaves κ_G as it is: the term is on its slope already.
+    fn adapt_generated_kappa(&mut self) {
+        let gaps = std::mem::take(&mut self.median_gaps);
+        let Some(target) = self.config.generated_median_arg else {
+            return;
+        };
+        if gaps.is_empty() {
+            return;
+        }
+        let gap = gaps.iter().sum::<f64>() / gaps.len() as f64;
+        if gap > 0.0 && gap.is_finite() {
+            let k = self.config.kappa;
+            self.kappa_generated =
+                (target / gap).clamp(k / ADAPTIVE_KAPPA_RANGE, k * ADAPTIVE_KAPPA_RANGE);
+        }
     }
 
     /// The surrogate's share from windows `rows` of a drawn batch, with θ = `theta` (an
@@ -589,9 +635,15 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
-        let (grads, stats) = self.surrogate(&draw);
+        let (grads, mut stats) = self.surrogate(&draw);
         let grad_norm = self.apply(grads);
         self.steps_done += 1;
+        if draw.bg > 0 {
+            // The arguments' quantiles are the gaps' scaled by κ_G.
+            self.median_gaps
+                .push(stats.terms.arg_generated[1] / self.kappa_generated);
+        }
+        stats.terms.kappa_generated = self.kappa_generated;
         StepStats { grad_norm, ..stats }
     }
 
@@ -603,7 +655,9 @@ impl Trainer {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let draw = self.draw(&expert, &generated, &mut rng);
         let (_, share) = self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg);
-        Share::sum(&[share])
+        let mut stats = Share::sum(&[share]);
+        stats.terms.kappa_generated = self.kappa_generated;
+        stats
     }
 
     /// θ's and θ_old's error on every window of a batch, with the noise of `seed` (as
@@ -702,6 +756,7 @@ impl Trainer {
             rng_stream: self.rng.get_stream(),
             rng_word_pos: self.rng.get_word_pos(),
             steps_done: self.steps_done,
+            kappa_generated: Some(self.kappa_generated),
         }
     }
 
@@ -723,15 +778,20 @@ impl Trainer {
         rng.set_word_pos(state.rng_word_pos);
         self.rng = rng;
         self.steps_done = state.steps_done;
+        if let Some(k) = state.kappa_generated {
+            self.kappa_generated = k;
+        }
+        self.median_gaps.clear();
         Ok(())
     }
 
-    /// Ends an iteration: θ_old follows θ as configured.
+    /// Ends an iteration: θ_old follows θ as configured, and an adaptive κ_G moves.
     pub fn update_snapshot(&mut self) {
         match self.config.snapshot_update {
             SnapshotUpdate::Copy => self.snapshot = self.theta.valid(),
             SnapshotUpdate::Average { keep } => self.average_into_snapshot(keep),
         }
+        self.adapt_generated_kappa();
     }
 
     /// θ_old ← keep·θ_old + (1 − keep)·θ. Diffusion-BC uses the snapshot slot for its

@@ -104,6 +104,69 @@ fn log_sigmoid(x: f64) -> f64 {
 }
 
 #[test]
+fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
+    // κ_G ← target / mean over the iteration's steps of the median gap e_θ − ê_old; it holds
+    // within an iteration, survives a checkpoint, and stays put without the setting.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 1);
+    let d = cfg.transition_dim();
+    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
+    fn w(v: &[f32]) -> Windows<'_> {
+        Windows { data: v, count: 16 }
+    }
+    let target = 2.0;
+    let dcfg = DpailConfig {
+        generated_old_error: GeneratedOldError::Zero,
+        generated_median_arg: Some(target),
+        ..DpailConfig::default()
+    };
+    let mut t = Trainer::new(&p, dcfg.clone(), &Device::flex());
+    assert_eq!(t.generated_kappa(), 100.0);
+    let mut gaps = Vec::new();
+    for _ in 0..3 {
+        let s = t.dpail_step(w(&ex), w(&gen_));
+        assert_eq!(
+            s.terms.kappa_generated, 100.0,
+            "κ_G holds within an iteration"
+        );
+        gaps.push(s.terms.arg_generated[1] / 100.0);
+    }
+    let gap = gaps.iter().sum::<f64>() / 3.0;
+    assert!(
+        gap > 0.0,
+        "with ê_old = 0 the gaps are θ's errors: {gaps:?}"
+    );
+    t.update_snapshot();
+    let want = (target / gap).clamp(1.0, 10_000.0);
+    assert!(
+        (t.generated_kappa() - want).abs() < 1e-9 * want,
+        "{} vs {want}",
+        t.generated_kappa()
+    );
+    assert_ne!(t.generated_kappa(), 100.0);
+    let s = t.dpail_step(w(&ex), w(&gen_));
+    assert_eq!(s.terms.kappa_generated, t.generated_kappa());
+    // A resumed trainer carries the adapted κ_G.
+    let state = t.state();
+    let mut resumed = Trainer::new(&p, dcfg.clone(), &Device::flex());
+    resumed.restore(&state).unwrap();
+    assert_eq!(resumed.generated_kappa(), t.generated_kappa());
+    // Without the setting κ_G is the config's at every iteration.
+    let mut fixed = Trainer::new(
+        &p,
+        DpailConfig {
+            generated_median_arg: None,
+            generated_kappa: Some(50.0),
+            ..dcfg
+        },
+        &Device::flex(),
+    );
+    fixed.dpail_step(w(&ex), w(&gen_));
+    fixed.update_snapshot();
+    assert_eq!(fixed.generated_kappa(), 50.0);
+}
+
+#[test]
 fn every_generated_term_variant_matches_its_formula_at_theta_old() {
     // θ = θ_old with one ε for both: the expert term is log σ(0) in every variant, and the
     // generated term is log σ(κ_G·(e − ê)) with ê the variant's stand-in for θ_old's error.

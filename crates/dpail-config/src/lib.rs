@@ -286,6 +286,7 @@ impl RunConfig {
         for (key, k) in [
             ("kappa", Some(d.kappa)),
             ("generated_kappa", d.generated_kappa),
+            ("generated_median_arg", d.generated_median_arg),
         ] {
             if let Some(k) = k
                 && !(k.is_finite() && k > 0.0)
@@ -415,6 +416,9 @@ mod tests {
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=0".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=10".into()], "t").is_ok());
         assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["dpail.generated_median_arg=-1".into()], "t").is_err());
+        let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
+        assert_eq!(adaptive.unwrap().dpail.generated_median_arg, Some(2.0));
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }

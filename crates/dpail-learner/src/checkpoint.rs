@@ -67,6 +67,9 @@ impl Checkpoint {
         meta.insert("run_id".into(), self.run_id.clone().into());
         meta.insert("config".into(), self.config.clone().into());
         meta.insert("elapsed_s".into(), self.elapsed_s.into());
+        if let Some(k) = self.trainer.kappa_generated {
+            meta.insert("kappa_generated".into(), k.into());
+        }
         let t = &self.trainer;
         write_tensor_file(
             path,
@@ -115,6 +118,11 @@ impl Checkpoint {
                 rng_stream: trainer_rng.stream,
                 rng_word_pos: trainer_rng.word_pos,
                 steps_done: f.meta_u64("steps_done")?,
+                // Absent from checkpoints written before κ_G could adapt.
+                kappa_generated: match f.metadata.get("kappa_generated") {
+                    Some(v) => Some(v.as_f64().ok_or_else(|| bad("kappa_generated"))?),
+                    None => None,
+                },
             },
             batch_rng,
             transitions_total: f.meta_u64("transitions_total")?,

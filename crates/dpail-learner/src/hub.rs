@@ -688,6 +688,7 @@ fn step_stats_message(s: &StepStats) -> proto::StepStats {
         saturated_generated: s.terms.saturated_generated,
         grad_norm_expert: s.terms.grad_norm_expert,
         grad_norm_generated: s.terms.grad_norm_generated,
+        kappa_generated: s.terms.kappa_generated,
     }
 }
 

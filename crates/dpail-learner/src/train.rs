@@ -280,6 +280,7 @@ impl Training {
                     "arg_generated": mean.terms.arg_generated,
                     "saturated_expert": mean.terms.saturated_expert,
                     "saturated_generated": mean.terms.saturated_generated,
+                    "kappa_generated": mean.terms.kappa_generated,
                     "eval_version": s.last_evaluation.as_ref().map(|e| e.version),
                     "eval_score": s.last_evaluation.as_ref().map(|e| e.score),
                     "eval_entropy": s.last_evaluation.as_ref().map(|e| e.entropy),
