@@ -29,11 +29,13 @@ BC_MORE_STEPS=${BC_MORE_STEPS:-5000}
 TEMPERATURE=0.5
 # The variants: a name and its overrides. `kappa-g` is added per seed from the clip run's
 # instrumented arguments (below), so it must come after `clip`.
+# Every variant but kappa-g-auto holds κ_G fixed (the config sets it moving).
+FIXED=dpail.generated_median_arg=0
 VARIANTS=(
-  "clip|dpail.generated_old_error={kind=\"clip\",max=0.2}"
-  "zero|dpail.generated_old_error={kind=\"zero\"}"
-  "raw|dpail.generated_old_error={kind=\"raw\"}"
-  "off|dpail.generated_term=false"
+  "clip|dpail.generated_old_error={kind=\"clip\",max=0.2} $FIXED"
+  "zero|dpail.generated_old_error={kind=\"zero\"} $FIXED"
+  "raw|dpail.generated_old_error={kind=\"raw\"} $FIXED"
+  "off|dpail.generated_term=false $FIXED"
 )
 mkdir -p "$ROOT"
 
@@ -144,7 +146,7 @@ for seed in $SEEDS; do
   for v in "${VARIANTS[@]}"; do
     dpail_run "$seed" "${v%%|*}" "${v#*|}" "$start"
   done
-  dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip")" "$start"
+  dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip") $FIXED" "$start"
   # The same aim set during the run itself: κ_G moves at each iteration's end so that the median
   # argument is about 2 (dpail.generated_median_arg), no clip run needed.
   dpail_run "$seed" kappa-g-auto "dpail.generated_median_arg=2" "$start"

@@ -12,6 +12,9 @@
 #   TASKS="halfcheetah" SEEDS="0 1" scripts/locomotion.sh
 #   BC_STEPS=16000 ITERATIONS=10 scripts/locomotion.sh   # the defaults
 #   scripts/locomotion.sh table                    # the results so far (markdown, from eval files)
+#   TASKS=ant DATASET=ant-authors.safetensors LABEL=authors scripts/locomotion.sh
+#                                                  # another dataset (e.g. `dpail demos import` of the
+#                                                  # authors' buffers), runs named ant-authors-bc-s0, …
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DPAIL=${DPAIL:-target/release/dpail}
@@ -21,6 +24,8 @@ SEEDS=${SEEDS:-0}
 BC_STEPS=${BC_STEPS:-16000}
 ITERATIONS=${ITERATIONS:-10}
 EPISODES=${EPISODES:-50}
+DATASET=${DATASET:-}   # empty: the config's learner.dataset
+LABEL=${LABEL:-}       # a name part for runs on another dataset
 mkdir -p "$ROOT"
 
 log() { echo "[locomotion $(date -u +%H:%M:%S)] $*" >&2; }
@@ -62,18 +67,21 @@ if [ "${1:-}" = table ]; then table; exit 0; fi
 for task in $TASKS; do
   config=configs/$task-quick.toml
   [ -f "$config" ] || { echo "no $config" >&2; exit 1; }
+  name=$task${LABEL:+-$LABEL}
+  data=()
+  [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
   for seed in $SEEDS; do
-    bc="$ROOT/$task-bc-s$seed"
+    bc="$ROOT/$name-bc-s$seed"
     if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
       log "$task seed $seed: Diffusion-BC start, $BC_STEPS steps"
       resume=()
       [ -d "$bc/checkpoints" ] && resume=(--resume)
       "$DPAIL" bc --config "$config" --run-dir "$bc" --steps "$BC_STEPS" --save-every 1000 \
         --set "learner.seed=$seed" --set "demos.seed=$seed" --set "dpail.seed=$seed" \
-        "${resume[@]}" >/dev/null
+        "${data[@]}" "${resume[@]}" >/dev/null
     fi
     evaluate "$bc"
-    run="$ROOT/$task-dpail-s$seed"
+    run="$ROOT/$name-dpail-s$seed"
     if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
       log "$task seed $seed: DPAIL, $ITERATIONS iterations from $bc"
       if [ -d "$run/checkpoints" ]; then
@@ -82,7 +90,7 @@ for task in $TASKS; do
         "$DPAIL" train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
           --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
           --set "learner.iterations=$ITERATIONS" --set "learner.seed=$seed" \
-          --set "demos.seed=$seed" --set "dpail.seed=$seed" >/dev/null
+          --set "demos.seed=$seed" --set "dpail.seed=$seed" "${data[@]}" >/dev/null
       fi
     fi
     evaluate "$run"

@@ -63,8 +63,8 @@ pub struct DpailConfig {
     /// term's median argument sits near this value, on the sigmoid's slope rather than its
     /// flat part (it starts at `generated_kappa`, or `kappa`). The rule the fixed `kappa-g`
     /// ablation applied by hand from a clip run's medians (docs/results-generated-term.md).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub generated_median_arg: Option<f64>,
+    /// 0: κ_G stays fixed (the paper and the authors' code).
+    pub generated_median_arg: f64,
     /// The generated-window term (Eq. 10) in the objective; false: the expert term alone (an
     /// ablation: the rollouts then change nothing but θ_old's schedule).
     pub generated_term: bool,
@@ -91,7 +91,7 @@ impl Default for DpailConfig {
         Self {
             kappa: 100.0,
             generated_kappa: None,
-            generated_median_arg: None,
+            generated_median_arg: 0.0,
             generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
@@ -459,15 +459,13 @@ impl Trainer {
         self.kappa_generated
     }
 
-    /// With `generated_median_arg` set: κ_G ← target / (the mean of the iteration's median
+    /// With `generated_median_arg` above 0: κ_G ← target / (the mean of the iteration's median
     /// generated gaps), within [κ / ADAPTIVE_KAPPA_RANGE, κ · ADAPTIVE_KAPPA_RANGE]. A mean
     /// gap at or below 0 leaves κ_G as it is: the term is on its slope already.
     fn adapt_generated_kappa(&mut self) {
         let gaps = std::mem::take(&mut self.median_gaps);
-        let Some(target) = self.config.generated_median_arg else {
-            return;
-        };
-        if gaps.is_empty() {
+        let target = self.config.generated_median_arg;
+        if target <= 0.0 || gaps.is_empty() {
             return;
         }
         let gap = gaps.iter().sum::<f64>() / gaps.len() as f64;

@@ -117,7 +117,7 @@ fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
     let target = 2.0;
     let dcfg = DpailConfig {
         generated_old_error: GeneratedOldError::Zero,
-        generated_median_arg: Some(target),
+        generated_median_arg: target,
         ..DpailConfig::default()
     };
     let mut t = Trainer::new(&p, dcfg.clone(), &Device::flex());
@@ -155,7 +155,7 @@ fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
     let mut fixed = Trainer::new(
         &p,
         DpailConfig {
-            generated_median_arg: None,
+            generated_median_arg: 0.0,
             generated_kappa: Some(50.0),
             ..dcfg
         },

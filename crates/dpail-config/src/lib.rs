@@ -286,13 +286,18 @@ impl RunConfig {
         for (key, k) in [
             ("kappa", Some(d.kappa)),
             ("generated_kappa", d.generated_kappa),
-            ("generated_median_arg", d.generated_median_arg),
         ] {
             if let Some(k) = k
                 && !(k.is_finite() && k > 0.0)
             {
                 return bad(format!("[dpail] {key} {k} must be positive"));
             }
+        }
+        if !(d.generated_median_arg.is_finite() && d.generated_median_arg >= 0.0) {
+            return bad(format!(
+                "[dpail] generated_median_arg {} must be 0 (κ_G fixed) or positive",
+                d.generated_median_arg
+            ));
         }
         if l.max_subtrajectory_len < self.model.horizon {
             return bad(format!(
@@ -418,7 +423,7 @@ mod tests {
         assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["dpail.generated_median_arg=-1".into()], "t").is_err());
         let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
-        assert_eq!(adaptive.unwrap().dpail.generated_median_arg, Some(2.0));
+        assert_eq!(adaptive.unwrap().dpail.generated_median_arg, 2.0);
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }
