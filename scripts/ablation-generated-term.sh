@@ -89,7 +89,7 @@ def score(run, s):
     p = os.path.join(root, run, f"eval-s{s}.json")
     return json.load(open(p))["score"]["mean"] if os.path.exists(p) else None
 seeds = sorted({d.split("-")[0] for d in os.listdir(root) if d.startswith("s")})
-names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "kappa-g-auto", "bc-more", "bc-more-40k"]
+names = ["bc", "clip", "zero", "raw", "off", "kappa-g", "kappa-g-auto", "bc-more", "bc-more-auto", "bc-more-40k"]
 print("| variant | " + " | ".join(f"{s} (0–4 / 5–9)" for s in seeds) + " | mean change vs start, 0–4 / 5–9 |")
 print("|---" * (len(seeds) + 2) + "|")
 for n in names:
@@ -163,5 +163,7 @@ for seed in $SEEDS; do
       --save-every 1000 --set "learner.seed=$seed" --set "demos.seed=$seed" >/dev/null
     evaluate "$more"
   fi
+  # The medium recipe from the longer start: does the main job's spare time belong to BC?
+  dpail_run "$seed" bc-more-auto "dpail.generated_median_arg=2" "$more/policy.safetensors"
 done
 table

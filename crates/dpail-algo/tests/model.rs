@@ -103,17 +103,24 @@ fn log_sigmoid(x: f64) -> f64 {
     }
 }
 
+/// A small policy (obs 3, act 2, H 8) and 16 expert and 16 generated random windows for it.
+fn sixteen_and_sixteen() -> (DiffusionPolicy, Vec<f32>, Vec<f32>) {
+    let cfg = small(3, 2, 8);
+    let d = cfg.transition_dim();
+    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
+    (policy(&cfg, 1), ex, gen_)
+}
+
+/// A batch of 16 windows.
+fn w(v: &[f32]) -> Windows<'_> {
+    Windows { data: v, count: 16 }
+}
+
 #[test]
 fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
     // κ_G ← target / mean over the iteration's steps of the median gap e_θ − ê_old; it holds
     // within an iteration, survives a checkpoint, and stays put without the setting.
-    let cfg = small(3, 2, 8);
-    let p = policy(&cfg, 1);
-    let d = cfg.transition_dim();
-    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
-    fn w(v: &[f32]) -> Windows<'_> {
-        Windows { data: v, count: 16 }
-    }
+    let (p, ex, gen_) = sixteen_and_sixteen();
     let target = 2.0;
     let dcfg = DpailConfig {
         generated_old_error: GeneratedOldError::Zero,
@@ -170,13 +177,7 @@ fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
 fn every_generated_term_variant_matches_its_formula_at_theta_old() {
     // θ = θ_old with one ε for both: the expert term is log σ(0) in every variant, and the
     // generated term is log σ(κ_G·(e − ê)) with ê the variant's stand-in for θ_old's error.
-    let cfg = small(3, 2, 8);
-    let p = policy(&cfg, 1);
-    let d = cfg.transition_dim();
-    let (ex, gen_) = (random_windows(16, 8 * d, 2), random_windows(16, 8 * d, 3));
-    fn w(v: &[f32]) -> Windows<'_> {
-        Windows { data: v, count: 16 }
-    }
+    let (p, ex, gen_) = sixteen_and_sixteen();
     let base = Trainer::new(&p, DpailConfig::default(), &Device::flex());
     let e = base.window_errors(w(&ex), w(&gen_), 9);
     for (a, b) in e.generated_theta.iter().zip(&e.generated_old) {
