@@ -603,7 +603,7 @@ impl Trainer {
             }
             shares.push(share);
         }
-        let mut stats = Share::sum(&shares);
+        let mut stats = Share::sum(&shares, self.kappa_generated);
         let expert = self.sum_grads(expert);
         let generated = self.sum_grads(generated);
         stats.terms.grad_norm_expert = expert.as_ref().map_or(0.0, |g| self.grad_norm(g));
@@ -633,7 +633,7 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
-        let (grads, mut stats) = self.surrogate(&draw);
+        let (grads, stats) = self.surrogate(&draw);
         let grad_norm = self.apply(grads);
         self.steps_done += 1;
         if draw.bg > 0 {
@@ -641,7 +641,6 @@ impl Trainer {
             self.median_gaps
                 .push(stats.terms.arg_generated[1] / self.kappa_generated);
         }
-        stats.terms.kappa_generated = self.kappa_generated;
         StepStats { grad_norm, ..stats }
     }
 
@@ -653,9 +652,7 @@ impl Trainer {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let draw = self.draw(&expert, &generated, &mut rng);
         let (_, share) = self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg);
-        let mut stats = Share::sum(&[share]);
-        stats.terms.kappa_generated = self.kappa_generated;
-        stats
+        Share::sum(&[share], self.kappa_generated)
     }
 
     /// θ's and θ_old's error on every window of a batch, with the noise of `seed` (as
@@ -839,8 +836,9 @@ struct Share {
 }
 
 impl Share {
-    /// The batch's statistics from its shares (the gradient norms left at 0).
-    fn sum(shares: &[Share]) -> StepStats {
+    /// The batch's statistics from its shares, computed with κ_G = `kappa_generated` (the
+    /// gradient norms left at 0).
+    fn sum(shares: &[Share], kappa_generated: f64) -> StepStats {
         let mut s = StepStats::default();
         let (mut expert, mut generated) = (Vec::new(), Vec::new());
         for sh in shares {
@@ -853,6 +851,7 @@ impl Share {
             generated.extend_from_slice(&sh.args_generated);
         }
         s.terms = TermDiagnostics::of_args(&expert, &generated);
+        s.terms.kappa_generated = kappa_generated;
         s
     }
 }

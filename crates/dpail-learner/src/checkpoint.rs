@@ -179,3 +179,47 @@ pub fn prune(dir: &Path, keep: usize) -> std::io::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checkpoint(kappa_generated: Option<f64>) -> Checkpoint {
+        Checkpoint {
+            iteration: 3,
+            version: 3,
+            trainer: TrainerState {
+                theta: vec![1, 2, 3],
+                snapshot: vec![4, 5],
+                optimizer: vec![6],
+                rng_seed: [7; 32],
+                rng_stream: 8,
+                rng_word_pos: 9,
+                steps_done: 300,
+                kappa_generated,
+            },
+            batch_rng: RngState {
+                seed: [1; 32],
+                stream: 2,
+                word_pos: 3,
+            },
+            transitions_total: 9000,
+            run_id: "test".into(),
+            config: "[learner]\n".into(),
+            elapsed_s: 12.5,
+        }
+    }
+
+    #[test]
+    fn a_checkpoint_reads_back_as_written_with_and_without_an_adapted_kappa() {
+        // κ_G is written when the trainer has one and read back; a checkpoint without it (as
+        // written before κ_G could adapt) reads as None, so the config's κ_G stands.
+        let dir = tempfile::tempdir().unwrap();
+        for k in [Some(37.5), None] {
+            let c = checkpoint(k);
+            let path = path_for(dir.path(), c.iteration);
+            c.write(&path).unwrap();
+            assert_eq!(Checkpoint::read(&path).unwrap(), c);
+        }
+    }
+}
