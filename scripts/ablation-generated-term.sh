@@ -12,6 +12,7 @@
 #
 #   scripts/ablation-generated-term.sh            # seeds 0 1 2 3, into runs/ablation-24
 #   SEEDS="0 1" ROOT=/tmp/abl scripts/ablation-generated-term.sh
+#   ONLY="kappa-g-auto bc-more-auto" SEEDS="4 5" scripts/ablation-generated-term.sh   # the two recipes
 #   scripts/ablation-generated-term.sh table      # the table so far (markdown, from eval files)
 #   scripts/ablation-generated-term.sh terms      # where each run's terms sat (from metrics.jsonl)
 set -euo pipefail
@@ -62,9 +63,12 @@ print(f"{100.0 * 2.0 / max(m, 1e-6):.6g}")
 EOF
 }
 
+# ONLY: the variants to run (names as in the table; the start and bc-more always run).
+ONLY=${ONLY:-}
 dpail_run() {
   local seed=$1 name=$2 sets=$3 start=$4
   local run="$ROOT/s$seed-$name"
+  if [ -n "$ONLY" ] && [[ " $ONLY " != *" $name "* ]]; then return 0; fi
   if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
     local args=(--set "learner.init_policy=$start" --set learner.warm_start_steps=0
       --set learner.iterations=$ITERATIONS --set actor.temperature=$TEMPERATURE
@@ -146,7 +150,9 @@ for seed in $SEEDS; do
   for v in "${VARIANTS[@]}"; do
     dpail_run "$seed" "${v%%|*}" "${v#*|}" "$start"
   done
-  dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip") $FIXED" "$start"
+  if [ -z "$ONLY" ] || [[ " $ONLY " == *" kappa-g "* ]]; then
+    dpail_run "$seed" kappa-g "dpail.generated_kappa=$(kappa_g "$ROOT/s$seed-clip") $FIXED" "$start"
+  fi
   # The same aim set during the run itself: κ_G moves at each iteration's end so that the median
   # argument is about 2 (dpail.generated_median_arg), no clip run needed.
   dpail_run "$seed" kappa-g-auto "dpail.generated_median_arg=2" "$start"

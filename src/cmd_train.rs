@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use dpail_config::RunConfig;
 use dpail_launch::{
-    ActorPool, EvalSchedule, PoolEvent, ProcessSpec, log_tail, terminate, wait_or_kill,
+    ActorPool, EvalSchedule, PoolEvent, ProcessSpec, Stalls, log_tail, terminate, wait_or_kill,
     wait_until_serving,
 };
 use dpail_proto as proto;
@@ -285,6 +285,10 @@ fn policy_mtime(run_dir: &Path) -> Option<std::time::SystemTime> {
         .ok()
 }
 
+/// How long a running actor may hold no slot at the learner before it is killed and restarted.
+/// The learner's keepalive has already waited out its own timeout by then.
+const STALL_GRACE: Duration = Duration::from_secs(5);
+
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let run_dir = match (&args.run_dir, args.resume) {
         (Some(d), _) => d.clone(),
@@ -304,6 +308,13 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         (Some(c), _) => RunConfig::load(c, &args.overrides)?,
         (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
     };
+    if args.actors as usize > dpail_learner::hub::MAX_LIVE_ACTORS {
+        bail!(
+            "--actors {}: one learner takes at most {} live actors",
+            args.actors,
+            dpail_learner::hub::MAX_LIVE_ACTORS
+        );
+    }
     // The launcher knows its actors, so it collects from them in lockstep (a run reproduces
     // from its seed) unless the config says otherwise.
     match config.learner.lockstep_actors {
@@ -482,6 +493,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     bar.set_prefix("train");
     let mut last_log = Instant::now();
     let mut sent_term = false;
+    let mut lost_slot = None;
+    let mut stalls = Stalls::new(STALL_GRACE);
     let mut iteration = 0u64;
     let learner_status = loop {
         if let Some(st) = learner.try_wait()? {
@@ -503,9 +516,21 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 } => bar.println(format!(
                     "actor {slot} exited ({status}); restarting ({restarts} so far)"
                 )),
-                PoolEvent::GaveUp { slot, status } if !sent_term => bar.println(format!(
-                    "actor {slot} exited ({status}); restart limit reached"
-                )),
+                PoolEvent::GaveUp { slot, status } if !sent_term => {
+                    bar.println(format!(
+                        "actor {slot} exited ({status}); restart limit reached"
+                    ));
+                    // In lockstep every iteration waits for every slot's share: one that can
+                    // never send again would hold the run open forever. Stop it instead, with
+                    // the learner's checkpoint kept for --resume.
+                    if config.learner.lockstep() > 0 {
+                        bar.println("stopping: a lockstep slot cannot send any more");
+                        terminate(&learner);
+                        actors.stop();
+                        sent_term = true;
+                        lost_slot = Some((slot, status));
+                    }
+                }
                 PoolEvent::GaveUp { .. } => {}
             }
         }
@@ -525,6 +550,22 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             .await
         }) && let Ok(s) = s
         {
+            // An actor process that runs but holds no slot at the learner (frozen, or stuck
+            // past the learner's keepalive) is killed, and its slot restarts.
+            let running: Vec<u32> = (0..actors.len()).filter_map(|k| actors.pid(k)).collect();
+            let lost = running.iter().copied().filter(|&pid| {
+                let mine = s.actors.iter().filter(|a| a.pid == pid);
+                mine.clone().next().is_some() && !mine.clone().any(|a| a.live)
+            });
+            for pid in stalls.update(lost, Instant::now()) {
+                if let Some(slot) = actors.kill(pid) {
+                    bar.println(format!(
+                        "actor {slot} (pid {pid}) runs but lost the learner for over {} s: \
+                         killed, to be restarted",
+                        STALL_GRACE.as_secs()
+                    ));
+                }
+            }
             let st = s.state.unwrap_or_default();
             let u = s.last_update.clone().unwrap_or_default();
             iteration = st.iteration;
@@ -576,6 +617,18 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             "the learner failed ({learner_status}); {}:\n{}",
             learner_spec.log.display(),
             log_tail(&learner_spec.log, 20)
+        );
+    }
+    if let Some((slot, status)) = lost_slot {
+        bail!(
+            "actor slot {slot} exited ({status}) after {} restarts, and in lockstep \
+             (learner.lockstep_actors = {}) no iteration can end without it; the run stopped at \
+             iteration {iteration} with its checkpoint kept: see {} and continue with \
+             `dpail train --resume --run-dir {}`",
+            args.max_restarts,
+            config.learner.lockstep(),
+            logs.join(format!("actor-{slot}.log")).display(),
+            run_dir.display()
         );
     }
     let summary = std::fs::read_to_string(run_dir.join("summary.json"))

@@ -223,18 +223,23 @@ fn wait_until(addr: &str, what: &str, mut ok: impl FnMut(&Value) -> bool) -> Val
     }
 }
 
+/// Waits until both actors are sending in the middle of an iteration; the first one's pid.
+fn an_actor_mid_iteration(addr: &str) -> u64 {
+    let s = wait_until(addr, "both actors mid-iteration", |s| {
+        s["phase"] == "collecting"
+            && s["actors"].as_array().is_some_and(|a| a.len() == 2)
+            && s["transitions_this_iteration"].as_u64() > Some(0)
+    });
+    s["actors"][0]["pid"].as_u64().unwrap()
+}
+
 #[test]
 fn killed_actor_is_restarted_and_the_run_completes() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let mut t = train(&run_dir, &tiny("shm", 4, 4000));
     let addr = wait_for_learner(&run_dir, &mut t);
-    let s = wait_until(&addr, "both actors mid-iteration", |s| {
-        s["phase"] == "collecting"
-            && s["actors"].as_array().is_some_and(|a| a.len() == 2)
-            && s["transitions_this_iteration"].as_u64() > Some(0)
-    });
-    let pid = s["actors"][0]["pid"].as_u64().unwrap();
+    let pid = an_actor_mid_iteration(&addr);
     signal(pid, "-9");
     let summary = finished(t);
     assert_eq!(summary["completed"], true, "{summary}");
@@ -244,6 +249,91 @@ fn killed_actor_is_restarted_and_the_run_completes() {
         "{summary}"
     );
     assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3, 4]);
+}
+
+/// In lockstep every iteration waits for every slot. A slot whose actor fails with its
+/// restarts used up can never send again, so the run stops with an error that says so, and its
+/// checkpoint stays for `--resume` (before, the run waited for that slot for ever).
+#[test]
+fn a_lockstep_slot_past_its_restarts_stops_the_run_and_keeps_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let t = train_command(&run_dir, 2)
+        .args(tiny("shm", 200, 2000))
+        .args(["--max-restarts", "0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut t = Reaped(Some(t));
+    let addr = wait_for_learner(&run_dir, t.0.as_mut().unwrap());
+    let s = wait_until(&addr, "an iteration done, both actors collecting", |s| {
+        s["iteration"].as_u64() >= Some(1)
+            && s["phase"] == "collecting"
+            && s["actors"].as_array().is_some_and(|a| a.len() == 2)
+    });
+    let pid = s["actors"][0]["pid"].as_u64().unwrap();
+    signal(pid, "-9");
+    let start = Instant::now();
+    let status = loop {
+        if let Some(st) = t.0.as_mut().unwrap().try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(90),
+            "the run still waits for a slot that cannot come back"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let out = t.0.take().unwrap().wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!status.success(), "{stderr}");
+    assert!(
+        stderr.contains("lockstep") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let kept = std::fs::read_dir(run_dir.join("checkpoints"))
+        .unwrap()
+        .count();
+    assert!(kept >= 1, "no checkpoint kept");
+}
+
+/// A frozen actor (SIGSTOP) keeps its process and its TCP connection. The learner's keepalive
+/// drops the connection, so the actor stops holding its slot, and `dpail train` kills and
+/// restarts the process: in lockstep the run could not end without that slot.
+#[test]
+fn a_frozen_actor_loses_its_slot_and_is_restarted() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut t = train(&run_dir, &tiny("shm", 3, 2000));
+    let addr = wait_for_learner(&run_dir, &mut t);
+    let pid = an_actor_mid_iteration(&addr);
+    let frozen = Instant::now();
+    signal(pid, "-STOP");
+    wait_until(&addr, "the learner to drop the frozen actor", |s| {
+        s["actors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["pid"].as_u64() == Some(pid) && a["live"] == false)
+    });
+    let dropped = frozen.elapsed();
+    // Keepalive: a PING every 5 s, dropped 10 s after one goes unanswered.
+    assert!(
+        dropped < Duration::from_secs(40),
+        "dropped after {dropped:?}"
+    );
+    let summary = finished(t);
+    assert_eq!(summary["completed"], true, "{summary}");
+    assert_eq!(summary["iteration"], 3);
+    assert!(
+        summary["actor_restarts"].as_u64().unwrap() >= 1,
+        "{summary}"
+    );
+    assert!(
+        !Path::new(&format!("/proc/{pid}")).exists(),
+        "the frozen process was left behind"
+    );
 }
 
 /// What a run's metrics say it learned, iteration by iteration (no timings).

@@ -272,6 +272,18 @@ impl RunConfig {
                 l.max_version_lag
             ));
         }
+        // Shared-memory services are sized when the learner creates them; a lockstep slot past
+        // that count could never send, and the iteration would wait for it forever.
+        if self.actor.transport == TransportKind::Shm
+            && l.lockstep() as usize > dpail_transport::shm::MAX_ACTORS
+        {
+            return bad(format!(
+                "[learner] lockstep_actors {} exceeds the {} actors one learner's shared memory \
+                 holds; use actor.transport = \"grpc\" for more",
+                l.lockstep(),
+                dpail_transport::shm::MAX_ACTORS
+            ));
+        }
         if u64::from(l.lockstep()) > l.transitions_per_iteration {
             return bad(format!(
                 "[learner] lockstep_actors {} exceeds transitions_per_iteration {}",
@@ -392,6 +404,28 @@ mod tests {
         // What a launcher saved comes back as it was set.
         let again = RunConfig::from_toml(&file.to_toml(), &[], "t").unwrap();
         assert_eq!(again.learner.lockstep_actors, Some(2));
+    }
+
+    #[test]
+    fn lockstep_beyond_what_shared_memory_holds_is_refused() {
+        let n = dpail_transport::shm::MAX_ACTORS;
+        let set = |k: usize, t: &str| {
+            RunConfig::from_toml(
+                "[learner]\ntransitions_per_iteration = 4000\n",
+                &[
+                    format!("learner.lockstep_actors={k}"),
+                    format!("actor.transport={t}"),
+                ],
+                "t",
+            )
+        };
+        assert!(set(n, "shm").is_ok());
+        let err = set(n + 8, "shm").unwrap_err().to_string();
+        assert!(
+            err.contains("grpc") && err.contains(&n.to_string()),
+            "{err}"
+        );
+        assert!(set(n + 8, "grpc").is_ok());
     }
 
     #[test]

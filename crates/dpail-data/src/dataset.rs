@@ -338,7 +338,14 @@ impl Dataset {
         if lengths.len() != modes.len() || lengths.len() != seeds.len() {
             return Err(bad("episode arrays differ in length".into()));
         }
-        if lengths.iter().any(|&l| l <= 0) || lengths.iter().sum::<i64>() as usize != t {
+        // Summed with overflow checks: crafted lengths could otherwise wrap around to `t`.
+        let total = lengths.iter().try_fold(0usize, |acc, &l| {
+            usize::try_from(l)
+                .ok()
+                .filter(|&l| l > 0)
+                .and_then(|l| acc.checked_add(l))
+        });
+        if total != Some(t) {
             return Err(bad(format!(
                 "episode lengths do not add up to {t} transitions"
             )));

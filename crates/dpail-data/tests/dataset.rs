@@ -4,6 +4,7 @@
 use dpail_data::demos::{MazeDemoConfig, generate_maze_demos};
 use dpail_data::{Dataset, DatasetError};
 use dpail_env::spec_of;
+use dpail_io::{TensorData, TensorFile, write_tensor_file};
 
 fn demos(seed: u64, episodes: usize) -> Dataset {
     let cfg = MazeDemoConfig {
@@ -82,4 +83,71 @@ fn round_trip_and_refusals() {
     nan.episodes[0].actions[3] = f32::NAN;
     assert!(nan.write(&path).is_err());
     assert_eq!(Dataset::read(&path).unwrap(), ds);
+}
+
+/// Rewrites a dataset file with its episode lengths replaced, under a fresh (valid) checksum.
+fn with_lengths(from: &std::path::Path, to: &std::path::Path, lengths: &[i64]) {
+    let f = TensorFile::read(from).unwrap();
+    let f32s: Vec<_> = ["observations", "actions", "rewards", "next_observations"]
+        .iter()
+        .map(|n| (*n, f.f32(n).unwrap()))
+        .collect();
+    let u8s: Vec<_> = ["terminals", "timeouts"]
+        .iter()
+        .map(|n| (*n, f.u8(n).unwrap()))
+        .collect();
+    let modes = f.i64("episode_modes").unwrap();
+    let seeds = f.u64("episode_seeds").unwrap();
+    let mut tensors: Vec<(&str, Vec<usize>, TensorData<'_>)> = Vec::new();
+    for (n, (shape, v)) in &f32s {
+        tensors.push((n, shape.clone(), TensorData::F32(v)));
+    }
+    for (n, (shape, v)) in &u8s {
+        tensors.push((n, shape.clone(), TensorData::U8(v)));
+    }
+    tensors.push((
+        "episode_lengths",
+        vec![lengths.len()],
+        TensorData::I64(lengths),
+    ));
+    tensors.push(("episode_modes", modes.0.clone(), TensorData::I64(&modes.1)));
+    tensors.push(("episode_seeds", seeds.0.clone(), TensorData::U64(&seeds.1)));
+    let mut meta = f.metadata.clone();
+    meta.remove("checksum");
+    write_tensor_file(to, meta, &tensors).unwrap();
+}
+
+#[test]
+fn inconsistent_sizes_under_a_valid_checksum_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("demos.safetensors");
+    let ds = demos(5, 6);
+    ds.write(&path).unwrap();
+    let lengths: Vec<i64> = ds.episodes.iter().map(|e| e.rewards.len() as i64).collect();
+    let t: i64 = lengths.iter().sum();
+    let crafted = dir.path().join("crafted.safetensors");
+    // The writer's own lengths read back (the rewrite itself is sound).
+    with_lengths(&path, &crafted, &lengths);
+    assert_eq!(Dataset::read(&crafted).unwrap(), ds);
+    // Three huge lengths whose sum wraps around 2^64 to t − 3, then three of 1: a reader that
+    // adds them unchecked accepts the sum and slices past the tensors.
+    let x = (1u128 << 64) + t as u128 - 3;
+    let (a, c) = ((x / 3) as i64, (x - 2 * (x / 3)) as i64);
+    let cases: [Vec<i64>; 4] = [
+        vec![a, a, c, 1, 1, 1],
+        vec![t + 1, 0, 0, 0, 0, -1],
+        vec![t, 0, 0, 0, 0, 0],
+        vec![i64::MAX, i64::MAX, 1, 1, 1, 1],
+    ];
+    for bad in cases {
+        with_lengths(&path, &crafted, &bad);
+        let err = Dataset::read(&crafted).expect_err("refused");
+        assert!(
+            matches!(err, DatasetError::Invalid { .. }) && err.to_string().contains("crafted"),
+            "{bad:?}: {err}"
+        );
+    }
+    // Fewer lengths than episodes' modes and seeds.
+    with_lengths(&path, &crafted, &lengths[..5]);
+    assert!(Dataset::read(&crafted).is_err());
 }

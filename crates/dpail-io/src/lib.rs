@@ -76,6 +76,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn rng_record_round_trips_and_bad_ones_are_refused() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        rand::Rng::random::<u64>(&mut rng);
+        let state = RngState::of(&rng);
+        assert_eq!(RngState::from_json(&state.to_json()), Some(state.clone()));
+        let with_seed = |seed: &str| {
+            let mut v = state.to_json();
+            v["seed"] = seed.into();
+            RngState::from_json(&v)
+        };
+        // 64 bytes, but '€' is three of them: byte slicing would cut inside a character.
+        assert_eq!(with_seed(&format!("{}a", "€".repeat(21))), None);
+        assert_eq!(with_seed(&"zz".repeat(32)), None);
+        assert_eq!(with_seed("00"), None);
+        let mut v = state.to_json();
+        v["word_pos"] = "-1".into();
+        assert_eq!(RngState::from_json(&v), None);
+    }
+
+    #[test]
     fn replaces_whole_file_and_leaves_no_temp() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("x.bin");
@@ -143,7 +164,8 @@ impl RngState {
 
     pub fn from_json(v: &serde_json::Value) -> Option<Self> {
         let hex = v.get("seed")?.as_str()?;
-        if hex.len() != 64 {
+        // Byte offsets below are only char boundaries when every character is one byte.
+        if hex.len() != 64 || !hex.is_ascii() {
             return None;
         }
         let mut seed = [0u8; 32];

@@ -8,7 +8,7 @@ mod pool;
 mod process;
 mod schedule;
 
-pub use pool::{ActorPool, PoolEvent};
+pub use pool::{ActorPool, PoolEvent, Stalls};
 pub use process::{
     ProcessSpec, log_tail, terminate, wait_for_exit, wait_or_kill, wait_until_serving,
 };

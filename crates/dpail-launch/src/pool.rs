@@ -1,7 +1,8 @@
 //! The actor slots of a run: one child per slot, restarted when it fails.
 
+use std::collections::{HashMap, HashSet};
 use std::process::{Child, ExitStatus};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::LaunchError;
 use crate::process::{ProcessSpec, terminate, wait_for_exit, wait_or_kill};
@@ -136,6 +137,56 @@ impl ActorPool {
     pub fn pid(&self, slot: usize) -> Option<u32> {
         self.slots.get(slot)?.child.as_ref().map(Child::id)
     }
+
+    /// Kills the child whose pid is `pid` (SIGKILL), so that the next [`Self::poll`] restarts
+    /// its slot like any other failure; its slot, or `None` when no child has that pid.
+    pub fn kill(&mut self, pid: u32) -> Option<usize> {
+        let (i, slot) = self
+            .slots
+            .iter_mut()
+            .enumerate()
+            .find(|(_, s)| s.child.as_ref().map(Child::id) == Some(pid))?;
+        let _ = slot.child.as_mut()?.kill();
+        Some(i)
+    }
+}
+
+/// Actors that still run but have lost the learner: a process frozen (SIGSTOP) or stuck keeps
+/// its pid, while the learner's keepalive closes its connection and stops counting it as
+/// holding its slot. [`Self::update`] names those that stayed so for longer than `grace`, for
+/// the supervisor to kill and restart.
+pub struct Stalls {
+    grace: Duration,
+    since: HashMap<u32, Instant>,
+}
+
+impl Stalls {
+    pub fn new(grace: Duration) -> Self {
+        Self {
+            grace,
+            since: HashMap::new(),
+        }
+    }
+
+    /// `lost`: the pids of running actors the learner lists as not holding their slot now.
+    /// Returns the ones lost for longer than the grace, each once (a pid seen live again, or
+    /// named once, starts over).
+    pub fn update(&mut self, lost: impl IntoIterator<Item = u32>, now: Instant) -> Vec<u32> {
+        let lost: HashSet<u32> = lost.into_iter().collect();
+        self.since.retain(|pid, _| lost.contains(pid));
+        let mut due = Vec::new();
+        for pid in lost {
+            let t = *self.since.entry(pid).or_insert(now);
+            if now.duration_since(t) > self.grace {
+                due.push(pid);
+            }
+        }
+        for pid in &due {
+            self.since.remove(pid);
+        }
+        due.sort_unstable();
+        due
+    }
 }
 
 impl Drop for ActorPool {
@@ -147,5 +198,30 @@ impl Drop for ActorPool {
                 let _ = c.wait();
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stall_is_named_once_after_its_grace_and_recovery_starts_it_over() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut s = Stalls::new(Duration::from_millis(100));
+        assert!(s.update([7, 8], at(0)).is_empty());
+        assert!(
+            s.update([7, 8], at(100)).is_empty(),
+            "not longer than the grace yet"
+        );
+        // 8 came back: its clock starts over when it is lost again.
+        assert_eq!(s.update([7], at(150)), vec![7]);
+        assert!(
+            s.update([7, 8], at(160)).is_empty(),
+            "7 named once; 8 starts over"
+        );
+        assert!(s.update([8], at(250)).is_empty());
+        assert_eq!(s.update([8], at(261)), vec![8]);
     }
 }

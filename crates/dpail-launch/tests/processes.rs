@@ -188,3 +188,20 @@ fn waiting_for_the_learner_fails_with_its_log_when_it_exits_first() {
         "SIGTERM was sent"
     );
 }
+
+#[test]
+fn a_killed_stall_is_restarted_like_a_failure() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut pool = ActorPool::start(vec![sh("actor-0", dir.path(), "sleep 30")], 1).unwrap();
+    let pid = pool.pid(0).unwrap();
+    assert_eq!(pool.kill(pid + 100_000), None, "no child has that pid");
+    assert_eq!(pool.kill(pid), Some(0));
+    let events = poll_until(&mut pool, |e| !e.is_empty());
+    assert!(
+        matches!(&events[..], [PoolEvent::Restarted { slot: 0, restarts: 1, status }]
+            if std::os::unix::process::ExitStatusExt::signal(status) == Some(9)),
+        "{events:?}"
+    );
+    assert_ne!(pool.pid(0), Some(pid), "a new child runs in the slot");
+    pool.shutdown(Duration::from_millis(200));
+}

@@ -483,7 +483,9 @@ pub async fn serve(
                 .serve_with_incoming(TcpListenerStream::new(l)),
         )
     });
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(dpail_transport::KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(dpail_transport::KEEPALIVE_TIMEOUT));
     if let Some(t) = tls {
         builder = builder.tls_config(t)?;
     }
@@ -584,7 +586,7 @@ pub async fn run(
         }
     };
     let shm = opts.config.learner.shm.then(|| opts.config.shm_limits());
-    serve(
+    let served = serve(
         listener,
         health_listener,
         hub.clone(),
@@ -594,14 +596,21 @@ pub async fn run(
         opts.tls.as_ref(),
         stop,
     )
-    .await?;
+    .await;
     if let Some((_, task)) = metrics {
         task.abort();
+    }
+    // A server that could not start (or failed) leaves no actor to feed the trainer: stop it
+    // (it checkpoints as on a shutdown) rather than leave its thread running.
+    if served.is_err() {
+        hub.request_stop();
+        hub.finish();
     }
     let result = tokio::task::spawn_blocking(move || trainer_thread.join())
         .await
         .map_err(|_| LearnerError::Panicked)?
         .map_err(|_| LearnerError::Panicked)?;
+    served?;
     let summary = result?;
     write_run_file(&opts.run_dir.join("summary.json"), &summary)?;
     Ok(summary)
@@ -614,4 +623,69 @@ fn write_run_file(path: &Path, value: &impl serde::Serialize) -> Result<(), Lear
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The names of this process's threads.
+    fn threads() -> Vec<String> {
+        std::fs::read_dir("/proc/self/task")
+            .unwrap()
+            .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+            .map(|name| name.trim().to_string())
+            .collect()
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_server_that_cannot_start_stops_the_trainer() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../configs/maze2d-medium.toml"
+        );
+        let overrides: Vec<String> = [
+            "model.dim=8",
+            "model.dim_mults=[1,2]",
+            "model.horizon=8",
+            "model.steps=10",
+            "learner.warm_start_steps=0",
+            "learner.iterations=5",
+            "demos.episodes=3",
+            "actor.execute=8",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        let opts = LearnerOptions {
+            config: RunConfig::load(Path::new(path), &overrides).unwrap(),
+            run_dir: dir.path().join("run"),
+            resume: false,
+            backend: "flex".into(),
+            linger: Duration::ZERO,
+            token: None,
+            // The certificate is read when the server starts, after the trainer has.
+            tls: Some(dpail_transport::tls::ServerTls {
+                cert: dir.path().join("missing-cert.pem"),
+                key: dir.path().join("missing-key.pem"),
+            }),
+            metrics_listen: None,
+            health_listen: None,
+        };
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let ran = tokio::time::timeout(
+            Duration::from_secs(120),
+            run(listener, opts, std::future::pending()),
+        )
+        .await
+        .expect("run returns");
+        let err = ran.expect_err("a server without its certificate cannot start");
+        assert!(err.to_string().contains("missing-cert.pem"), "{err}");
+        let names = threads();
+        assert!(
+            !names.iter().any(|n| n == "dpail-train"),
+            "the trainer thread was left running: {names:?}"
+        );
+    }
 }

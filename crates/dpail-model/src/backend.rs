@@ -124,6 +124,9 @@ pub fn init_cpu_threads() {
     ONCE.call_once(|| {
         flush_denormals();
         let _ = rayon::ThreadPoolBuilder::new()
+            // Named, so that `top -H` tells them apart (unnamed threads inherit the name of
+            // the thread that started them).
+            .thread_name(|i| format!("dpail-rayon-{i}"))
             .start_handler(|_| flush_denormals())
             .build_global();
     });

@@ -76,6 +76,14 @@ impl Default for ModelConfig {
     }
 }
 
+/// Upper bounds [`ModelConfig::validate`] enforces, far above the shapes this project trains
+/// (3 levels, at most 256 channels, horizons of 8 and 16, 20 or 50 steps).
+pub const MAX_LEVELS: usize = 8;
+pub const MAX_WIDTH: usize = 8192;
+pub const MAX_HORIZON: usize = 4096;
+pub const MAX_STEPS: usize = 10_000;
+pub const MAX_KERNEL: usize = 63;
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 #[error("model config: {0}")]
 pub struct ConfigError(pub String);
@@ -92,6 +100,32 @@ impl ModelConfig {
         }
         if self.dim_mults.is_empty() {
             return e("dim_mults is empty".into());
+        }
+        // Bounds far above any paper shape, so that a config from a file or a learner cannot ask
+        // for a network that exhausts memory or overflows the level arithmetic below.
+        if self.dim_mults.len() > MAX_LEVELS {
+            return e(format!(
+                "{} U-Net levels, at most {MAX_LEVELS}",
+                self.dim_mults.len()
+            ));
+        }
+        let widest = self
+            .dim_mults
+            .iter()
+            .max()
+            .map_or(0, |m| m.saturating_mul(self.dim));
+        if widest > MAX_WIDTH || self.horizon > MAX_HORIZON || self.steps > MAX_STEPS {
+            return e(format!(
+                "too large: widest level {widest} (at most {MAX_WIDTH}), horizon {} (at most \
+                 {MAX_HORIZON}), steps {} (at most {MAX_STEPS})",
+                self.horizon, self.steps
+            ));
+        }
+        if self.obs_dim > MAX_WIDTH || self.act_dim > MAX_WIDTH {
+            return e(format!(
+                "obs_dim {} / act_dim {}: at most {MAX_WIDTH} each",
+                self.obs_dim, self.act_dim
+            ));
         }
         let need = 1usize << (self.dim_mults.len() - 1);
         if self.horizon == 0 || !self.horizon.is_multiple_of(need) {
@@ -114,12 +148,42 @@ impl ModelConfig {
                 self.groups
             ));
         }
-        if self.kernel.is_multiple_of(2) {
-            return e(format!("kernel {} must be odd", self.kernel));
+        if self.kernel.is_multiple_of(2) || self.kernel > MAX_KERNEL {
+            return e(format!(
+                "kernel {} must be odd and at most {MAX_KERNEL}",
+                self.kernel
+            ));
         }
         if self.steps == 0 {
             return e("steps must be positive".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validate_refuses_shapes_that_cannot_be_built() {
+        assert_eq!(ModelConfig::default().validate(), Ok(()));
+        let bad = |f: fn(&mut ModelConfig)| {
+            let mut c = ModelConfig::default();
+            f(&mut c);
+            c.validate().expect_err("refused")
+        };
+        bad(|c| c.horizon = 6); // not a multiple of 4 for 3 levels
+        bad(|c| c.groups = 0);
+        bad(|c| c.kernel = 4);
+        bad(|c| c.steps = 0);
+        bad(|c| c.obs_dim = 0);
+        // A config that would overflow the level arithmetic or exhaust memory.
+        bad(|c| c.dim_mults = vec![1; 70]);
+        bad(|c| c.dim = usize::MAX - 1);
+        bad(|c| c.dim_mults = vec![1, usize::MAX]);
+        bad(|c| c.horizon = 1 << 40);
+        bad(|c| c.steps = usize::MAX);
+        bad(|c| c.act_dim = 1 << 30);
     }
 }

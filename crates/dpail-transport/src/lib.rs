@@ -20,6 +20,14 @@ pub use state::{LearnerState, Phase};
 pub use subtrajectory::{Reject, Subtrajectory};
 
 use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// HTTP/2 keepalive on every gRPC connection, both ends: a PING every interval, and a peer that
+/// does not answer within the timeout is dropped. A frozen process (SIGSTOP) or a half-open
+/// connection keeps its TCP socket, so without this the learner would count such an actor as
+/// holding its slot for ever, and an actor would wait for a frozen learner for ever.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How actors reach the learner.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

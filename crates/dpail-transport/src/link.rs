@@ -166,17 +166,27 @@ impl GrpcLink {
         let mut client = crate::auth::learner_client(channel, info.token.as_ref())
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20);
+        // A deadline on the call itself: a learner that accepted the connection but never
+        // answers (frozen) must not hold the actor here for ever.
+        let mut request = tonic::Request::new(proto::RegisterRequest {
+            env: info.env.clone(),
+            obs_dim: info.obs_dim as u32,
+            act_dim: info.act_dim as u32,
+            transport: info.transport.name().into(),
+            num_envs: info.num_envs as u32,
+            host: hostname(),
+            pid: std::process::id(),
+            slot: info.slot,
+        });
+        request.set_timeout(CALL_TIMEOUT);
         let reply = rt
-            .block_on(client.register(proto::RegisterRequest {
-                env: info.env.clone(),
-                obs_dim: info.obs_dim as u32,
-                act_dim: info.act_dim as u32,
-                transport: info.transport.name().into(),
-                num_envs: info.num_envs as u32,
-                host: hostname(),
-                pid: std::process::id(),
-                slot: info.slot,
-            }))
+            .block_on(async {
+                tokio::time::timeout(CALL_TIMEOUT, client.register(request))
+                    .await
+                    .unwrap_or_else(|_| {
+                        Err(tonic::Status::deadline_exceeded("registration timed out"))
+                    })
+            })
             .map_err(|s| match s.code() {
                 // A wrong token does not become right by retrying.
                 tonic::Code::FailedPrecondition
@@ -189,6 +199,7 @@ impl GrpcLink {
             .map_err(|e| LinkError::Refused(format!("model config from the learner: {e}")))?;
         let normalizer: Normalizer = serde_json::from_str(&reply.normalizer_json)
             .map_err(|e| LinkError::Refused(format!("normaliser from the learner: {e}")))?;
+        check_registration(&model, &normalizer, info)?;
         let reg = Registration {
             actor_id: reply.actor_id,
             run_id: reply.run_id,
@@ -397,8 +408,78 @@ impl ActorLink for ShmLink {
     }
 }
 
+/// The deadline of a one-shot call to the learner (registration).
+const CALL_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// A learner's model config and normaliser are checked before the actor builds a policy from
+/// them: a shape the U-Net cannot be built with would otherwise panic inside the model, and one
+/// for another environment would fail at the first window.
+fn check_registration(
+    model: &ModelConfig,
+    normalizer: &Normalizer,
+    info: &ActorInfo,
+) -> Result<(), LinkError> {
+    model
+        .validate()
+        .map_err(|e| LinkError::Refused(format!("model config from the learner: {e}")))?;
+    if (model.obs_dim, model.act_dim) != (info.obs_dim, info.act_dim) {
+        return Err(LinkError::Refused(format!(
+            "the learner's model is for obs {} / action {}, this actor's env {} has obs {} / action {}",
+            model.obs_dim, model.act_dim, info.env, info.obs_dim, info.act_dim
+        )));
+    }
+    if normalizer.dim() != model.transition_dim() {
+        return Err(LinkError::Refused(format!(
+            "the learner's normaliser has {} dimensions, its model {}",
+            normalizer.dim(),
+            model.transition_dim()
+        )));
+    }
+    Ok(())
+}
+
 pub fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|s| s.trim().to_string())
         .unwrap_or_else(|_| "unknown".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_registration_the_actor_cannot_build_a_policy_from_is_refused() {
+        let info = ActorInfo {
+            env: "maze2d-medium-v1".into(),
+            obs_dim: 4,
+            act_dim: 2,
+            transport: TransportKind::Grpc,
+            num_envs: 1,
+            slot: None,
+            shm_limits: ShmLimits::new(6, 32),
+            token: None,
+            tls: None,
+        };
+        let model = ModelConfig::default();
+        let norm = Normalizer::identity(6);
+        assert!(check_registration(&model, &norm, &info).is_ok());
+        let refused = |m: &ModelConfig, n: &Normalizer| match check_registration(m, n, &info) {
+            Err(LinkError::Refused(why)) => why,
+            other => panic!("not refused: {other:?}"),
+        };
+        // A U-Net of 3 levels cannot take a horizon of 6 (it would panic inside the model).
+        let odd = ModelConfig {
+            horizon: 6,
+            ..model.clone()
+        };
+        assert!(refused(&odd, &norm).contains("horizon"));
+        let other_env = ModelConfig {
+            obs_dim: 29,
+            act_dim: 8,
+            ..model.clone()
+        };
+        assert!(refused(&other_env, &Normalizer::identity(37)).contains("maze2d-medium-v1"));
+        assert!(refused(&model, &Normalizer::identity(5)).contains("normaliser"));
+    }
 }

@@ -84,12 +84,17 @@ pub struct ShmLimits {
     pub snapshot_bytes: usize,
 }
 
+/// Actors one learner's shared-memory services hold: each is a publisher of subtrajectories
+/// and a subscriber of snapshots, and iceoryx2 sizes its services for a fixed count when they
+/// are created. A run that needs more uses gRPC (`actor.transport = "grpc"`).
+pub const MAX_ACTORS: usize = 32;
+
 impl ShmLimits {
     /// The sizes for subtrajectories of `subtrajectory_len` transitions of `transition_dim`
     /// floats (`RunConfig::shm_limits` gives a run's, so the learner and its actors agree).
     pub fn new(transition_dim: usize, subtrajectory_len: usize) -> Self {
         Self {
-            max_actors: 32,
+            max_actors: MAX_ACTORS,
             buffer: 64,
             subtrajectory_floats: 16 + subtrajectory_len * (transition_dim + 1),
             snapshot_bytes: 4 << 20,

@@ -95,8 +95,11 @@ pub fn endpoint(addr: &str, tls: Option<&ClientTls>) -> Result<Endpoint, TlsErro
     } else {
         format!("http://{addr}")
     };
-    let mut e =
-        Endpoint::from_shared(url).map_err(|err| TlsError::Address(addr.to_string(), err))?;
+    let mut e = Endpoint::from_shared(url)
+        .map_err(|err| TlsError::Address(addr.to_string(), err))?
+        .http2_keep_alive_interval(crate::KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(crate::KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true);
     if let Some(t) = tls {
         e = e.tls_config(t.config()?).map_err(TlsError::Config)?;
     }
