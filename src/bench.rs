@@ -33,6 +33,10 @@ pub enum BenchCommand {
         envs: Vec<String>,
         #[arg(long, value_delimiter = ',', default_value = "1,64")]
         sample_batches: Vec<usize>,
+        /// Denoising steps K of the sampling lines: 0 = all N DDPM steps (the peer's sampler),
+        /// 1 ≤ K < N the few-step DDIM sampler (`actor.sample_steps`, η = 1).
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        sample_steps: Vec<usize>,
         #[arg(long, value_delimiter = ',', default_value = "256,512")]
         train_batches: Vec<usize>,
         /// Model configurations: `peer` (dim 32, dim_mults 1,4,8, no attention) and/or
@@ -78,13 +82,14 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             runs,
             envs,
             sample_batches,
+            sample_steps,
             train_batches,
             models,
         } => bench_model(
             &backend,
             runs,
             &envs,
-            &sample_batches,
+            (&sample_batches, &sample_steps),
             &train_batches,
             &models,
         ),
@@ -276,13 +281,17 @@ fn bench_model(
     backend: &str,
     runs: usize,
     envs: &[String],
-    sample_batches: &[usize],
+    (sample_batches, sample_steps): (&[usize], &[usize]),
     train_batches: &[usize],
     models: &[String],
 ) -> anyhow::Result<()> {
     use dpail_algo::objective::Windows;
     use dpail_algo::{DpailConfig, Trainer};
     use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, backend as be};
+    anyhow::ensure!(
+        train_batches.iter().all(|&b| b >= 2),
+        "--train-batches: each batch needs at least 2 windows (half expert, half generated)"
+    );
     let device = be::device(backend)?;
     device.seed(0);
     let threads = std::thread::available_parallelism()
@@ -312,7 +321,7 @@ fn bench_model(
                 other => anyhow::bail!("unknown model '{other}' (peer, default)"),
             };
             let d = cfg.transition_dim();
-            let policy = DiffusionPolicy::new(cfg.clone(), Normalizer::identity(d), &device);
+            let mut policy = DiffusionPolicy::new(cfg.clone(), Normalizer::identity(d), &device);
             let meta = serde_json::json!({
                 "impl": "dpail-rust", "backend": backend, "model": model, "threads": threads,
                 "transition_dim": d, "dim": cfg.dim, "dim_mults": cfg.dim_mults,
@@ -341,19 +350,32 @@ fn bench_model(
                 emit_rec("forward", b, sec * 1e3, "ms/forward", st);
             }
             let mut rng = ChaCha8Rng::seed_from_u64(0);
-            for &b in sample_batches {
-                let states = vec![0.1f32; b * obs];
-                let (sec, st) = timed(runs, 0.4, || {
-                    policy.sample_actions(&states, 1.0, &mut rng);
-                });
-                emit_rec("sample_loop", b, sec, "s/loop", st.clone());
-                emit_rec(
-                    "sample_actions",
-                    b,
-                    (b * horizon) as f64 / sec,
-                    "actions/s",
-                    st,
+            for &k in sample_steps {
+                anyhow::ensure!(
+                    k <= cfg.steps,
+                    "--sample-steps {k}: the model has {} steps",
+                    cfg.steps
                 );
+                policy.sampler = dpail_model::Sampler { steps: k, eta: 1.0 };
+                // The default line (all N steps) carries no extra field, as before.
+                let steps = (k > 0).then(|| serde_json::json!({"sample_steps": k}));
+                for &b in sample_batches {
+                    let states = vec![0.1f32; b * obs];
+                    let (sec, mut st) = timed(runs, 0.4, || {
+                        policy.sample_actions(&states, 1.0, &mut rng);
+                    });
+                    if let (Some(o), Some(e)) = (st.as_object_mut(), &steps) {
+                        o.extend(e.as_object().cloned().unwrap_or_default());
+                    }
+                    emit_rec("sample_loop", b, sec, "s/loop", st.clone());
+                    emit_rec(
+                        "sample_actions",
+                        b,
+                        (b * horizon) as f64 / sec,
+                        "actions/s",
+                        st,
+                    );
+                }
             }
             for &b in train_batches {
                 // As the peer: no gradient clipping, one noise for θ and θ_old.

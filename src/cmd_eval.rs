@@ -18,7 +18,7 @@ pub struct EvalArgs {
     #[arg(long)]
     run: PathBuf,
     /// Override the run's config for this evaluation, e.g. `--set actor.temperature=0.5`
-    /// (the sampler: actor.execute, actor.temperature).
+    /// (the sampler: actor.execute, actor.temperature, actor.sample_steps, actor.sample_eta).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
     /// A policy file other than RUN/policy.safetensors, or a training checkpoint
@@ -133,7 +133,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .checkpoint
         .clone()
         .unwrap_or_else(|| args.run.join("policy.safetensors"));
-    let (policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
+    let (mut policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
+    policy.sampler = cfg.actor.sampler();
     let expert = expert_for(&args.run, &cfg)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
@@ -233,7 +234,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "mmd_bandwidths": bandwidths,
         "mmd_points": args.mmd_points,
         "per_seed": per_seed,
-        "sampler": {"execute": rollout.execute, "temperature": rollout.temperature},
+        "sampler": {"execute": rollout.execute, "temperature": rollout.temperature,
+            "steps": if policy.sampler.steps == 0 { cfg.model.steps } else { policy.sampler.steps },
+            "kind": if policy.sampler.steps == 0 { "ddpm" } else { "ddim" },
+            "eta": policy.sampler.eta},
         "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
     });

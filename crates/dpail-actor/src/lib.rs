@@ -200,6 +200,7 @@ fn rollouts(
     let reg = link.registration().clone();
     let device = dpail_model::backend::device(&opts.backend)?;
     let mut policy = DiffusionPolicy::new(reg.model.clone(), reg.normalizer.clone(), &device);
+    policy.sampler = cfg.sampler();
     let (o, a) = (reg.model.obs_dim, reg.model.act_dim);
     let h = reg.model.horizon;
     let execute = cfg.execute.min(h);

@@ -3,7 +3,9 @@
 use burn::prelude::*;
 use dpail_algo::objective::Windows;
 use dpail_algo::{DpailConfig, GeneratedOldError, Trainer};
-use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, Prediction, load_policy, save_policy};
+use dpail_model::{
+    DiffusionPolicy, ModelConfig, Normalizer, Prediction, Sampler, load_policy, save_policy,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -380,6 +382,63 @@ fn sampling_overwrites_the_first_state_and_stays_finite() {
         w,
         p.sample_windows(&states, 1.0, &mut ChaCha8Rng::seed_from_u64(1))
     );
+}
+
+/// The few-step sampler: at K = N with η = 1 the DDIM update is the DDPM posterior step, and
+/// with the same seed it draws the same noise, so it gives the DDPM sampler's windows up to
+/// float rounding; at every K the first state is the given one; η = 0 is deterministic.
+#[test]
+fn few_step_sampler_is_ddpm_at_every_step_and_inpaints_at_every_k() {
+    for prediction in [Prediction::Epsilon, Prediction::Sample] {
+        let cfg = ModelConfig {
+            steps: 20,
+            prediction,
+            ..small(4, 2, 16)
+        };
+        let mut p = policy(&cfg, 11);
+        p.normalizer = Normalizer {
+            mins: vec![0.0, 0.0, -5.0, -5.0, -1.0, -1.0],
+            maxs: vec![7.0, 11.0, 5.0, 5.0, 1.0, 1.0],
+        };
+        let states: Vec<f32> = vec![1.03, 1.2, 0.1, -0.2, 5.5, 9.0, -3.0, 4.0];
+        let sample = |p: &DiffusionPolicy, seed| {
+            p.sample_windows(&states, 0.7, &mut ChaCha8Rng::seed_from_u64(seed))
+        };
+        let ddpm = sample(&p, 4);
+        p.sampler = Sampler {
+            steps: 20,
+            eta: 1.0,
+        };
+        let full = sample(&p, 4);
+        let worst = ddpm
+            .iter()
+            .zip(&full)
+            .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
+            .fold(0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "{prediction:?}: K = N differs from DDPM by {worst}"
+        );
+        for k in [1, 2, 5, 10] {
+            for eta in [0.0, 1.0] {
+                p.sampler = Sampler { steps: k, eta };
+                let w = sample(&p, 4);
+                assert!(w.iter().all(|v| v.is_finite()));
+                for b in 0..2 {
+                    assert_eq!(&w[b * 96..b * 96 + 4], &states[b * 4..b * 4 + 4], "K {k}");
+                }
+                if k < 20 {
+                    assert_ne!(w, ddpm, "K = {k} samples like the 20-step chain");
+                }
+                if eta == 0.0 {
+                    // Only the start noise is drawn, so the same seed gives the same windows
+                    // and another seed other ones.
+                    assert_eq!(w, sample(&p, 4));
+                    assert_ne!(w, sample(&p, 5));
+                }
+            }
+        }
+    }
 }
 
 #[test]

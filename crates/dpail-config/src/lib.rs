@@ -136,11 +136,28 @@ pub struct ActorConfig {
     pub execute: usize,
     /// Scale of the sampling noise (authors' code: 0.5).
     pub temperature: f64,
+    /// Denoising steps per window: 0 runs all of the model's N DDPM steps (the paper's
+    /// sampler); 1 ≤ K < N a DDIM-style sampler over K of them (few-step sampling; the model is
+    /// trained the same way). Read by the actors and `dpail eval`.
+    pub sample_steps: usize,
+    /// DDIM's η when `sample_steps` > 0: 1 stochastic at the DDPM posterior's noise scale, 0
+    /// deterministic after the start noise.
+    pub sample_eta: f64,
     /// Transitions per environment in one subtrajectory message.
     pub subtrajectory_len: usize,
     /// Reconnect backoff, first and longest wait (seconds).
     pub backoff_initial_s: f64,
     pub backoff_max_s: f64,
+}
+
+impl ActorConfig {
+    /// The reverse process these settings sample with.
+    pub fn sampler(&self) -> dpail_model::Sampler {
+        dpail_model::Sampler {
+            steps: self.sample_steps,
+            eta: self.sample_eta,
+        }
+    }
 }
 
 impl Default for ActorConfig {
@@ -150,6 +167,8 @@ impl Default for ActorConfig {
             num_envs: 8,
             execute: 16,
             temperature: 1.0,
+            sample_steps: 0,
+            sample_eta: 1.0,
             subtrajectory_len: 64,
             backoff_initial_s: 0.2,
             backoff_max_s: 5.0,
@@ -318,6 +337,13 @@ impl RunConfig {
             ));
         }
         let a = &self.actor;
+        if a.sample_steps > self.model.steps || !(0.0..=1.0).contains(&a.sample_eta) {
+            return bad(format!(
+                "[actor] sample_steps {} must be within 0..={} (the model's steps; 0: all of \
+                 them) and sample_eta {} within [0, 1]",
+                a.sample_steps, self.model.steps, a.sample_eta
+            ));
+        }
         if a.num_envs == 0 || a.execute == 0 || a.execute > self.model.horizon {
             return bad(format!(
                 "[actor] num_envs must be positive and execute within 1..={} (the horizon)",
@@ -451,6 +477,9 @@ mod tests {
         assert!(RunConfig::from_toml("", &["learner.nope=1".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["iterations=1".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["actor.execute=99".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["actor.sample_steps=10".into()], "t").is_ok());
+        assert!(RunConfig::from_toml("", &["actor.sample_steps=999".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["actor.sample_eta=1.5".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_ema=1.0".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=0".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=10".into()], "t").is_ok());

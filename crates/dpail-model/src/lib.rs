@@ -15,7 +15,7 @@ pub mod unet;
 pub use checkpoint::{CheckpointError, load_policy, save_policy};
 pub use diffusion::{BetaSchedule, Prediction, Schedule};
 pub use normalizer::Normalizer;
-pub use policy::DiffusionPolicy;
+pub use policy::{DiffusionPolicy, Sampler};
 pub use unet::TemporalUnet;
 
 /// The largest element-wise difference of two equally long vectors: how agreeing outputs

@@ -15,6 +15,71 @@ pub fn normal_vec(rng: &mut impl Rng, n: usize, scale: f64) -> Vec<f32> {
         .collect()
 }
 
+/// How a window is denoised. The model is always trained as an N-step DDPM (the DPAIL bound is
+/// written on that chain); what changes here is only the reverse process used to sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sampler {
+    /// Denoising steps K: 0 (or N) runs all N DDPM steps; 1 ≤ K < N runs a DDIM-style sampler
+    /// (Song et al. 2021) over K of the N steps, evenly spaced from N − 1 down to 0.
+    pub steps: usize,
+    /// DDIM's η for K > 0: 1 draws noise of the DDPM posterior's scale at each step (at K = N
+    /// this is the DDPM sampler), 0 is deterministic after the start noise.
+    pub eta: f64,
+}
+
+impl Default for Sampler {
+    fn default() -> Self {
+        Self { steps: 0, eta: 1.0 }
+    }
+}
+
+/// One reverse step of the subsequence sampler: from the x0 estimate and x at step `i`,
+/// x_prev = cx0·x0 + cx·x + sigma·z.
+#[derive(Clone, Copy, Debug)]
+struct SubStep {
+    i: usize,
+    cx0: f64,
+    cx: f64,
+    sigma: f64,
+}
+
+/// The steps of `sampler` on `s`, in sampling order (from step N − 1 down), with each step's
+/// coefficients computed in f64: with ε̂ = (x − √ᾱ·x0) / √(1 − ᾱ),
+/// x_prev = √ᾱ_prev·x0 + √(1 − ᾱ_prev − σ²)·ε̂ + σ·z and
+/// σ = η·√((1 − ᾱ_prev) / (1 − ᾱ))·√(1 − ᾱ / ᾱ_prev).
+fn substeps(s: &Schedule, sampler: Sampler) -> Vec<SubStep> {
+    let n = s.len();
+    let k = sampler.steps.clamp(1, n);
+    let taus: Vec<usize> = if k == 1 {
+        vec![n - 1]
+    } else {
+        (0..k)
+            .map(|j| ((j * (n - 1)) as f64 / (k - 1) as f64).round() as usize)
+            .collect()
+    };
+    (0..k)
+        .rev()
+        .map(|j| {
+            let i = taus[j];
+            let a = s.alphas_cumprod[i];
+            let ap = if j == 0 {
+                1.0
+            } else {
+                s.alphas_cumprod[taus[j - 1]]
+            };
+            let sigma = sampler.eta * ((1.0 - ap) / (1.0 - a) * (1.0 - a / ap)).max(0.0).sqrt();
+            let c = (1.0 - ap - sigma * sigma).max(0.0).sqrt();
+            let (sa, s1a) = (a.sqrt(), (1.0 - a).sqrt());
+            SubStep {
+                i,
+                cx0: ap.sqrt() - c * sa / s1a,
+                cx: c / s1a,
+                sigma,
+            }
+        })
+        .collect()
+}
+
 #[derive(Clone, Debug)]
 pub struct DiffusionPolicy {
     pub config: ModelConfig,
@@ -25,6 +90,8 @@ pub struct DiffusionPolicy {
     /// (every window's chain is independent, and all noise is drawn before the split, so the
     /// samples do not depend on it beyond float rounding). 1: one batch.
     pub sample_threads: usize,
+    /// The reverse process windows are sampled with (all N DDPM steps unless set).
+    pub sampler: Sampler,
 }
 
 impl DiffusionPolicy {
@@ -36,6 +103,7 @@ impl DiffusionPolicy {
             normalizer,
             config,
             sample_threads: 2,
+            sampler: Sampler::default(),
         }
     }
 
@@ -70,17 +138,29 @@ impl DiffusionPolicy {
             .collect();
         // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;
+        let plan = (self.sampler.steps > 0).then(|| substeps(s, self.sampler));
         let start = normal_vec(rng, b * h * d, temperature);
-        let steps: Vec<Vec<f32>> = (1..s.len())
-            .rev()
-            .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
-            .collect();
+        let steps: Vec<Vec<f32>> = match &plan {
+            None => (1..s.len())
+                .rev()
+                .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
+                .collect(),
+            // The last step adds none; a deterministic sampler (η = 0) draws none.
+            Some(p) if self.sampler.eta > 0.0 => p[..p.len() - 1]
+                .iter()
+                .map(|st| normal_vec(rng, b * h * d, temperature * st.sigma))
+                .collect(),
+            Some(_) => Vec::new(),
+        };
         let w = h * d;
         let mut out: Vec<f32> = crate::backend::run_shares(b, self.sample_threads, |r| {
             let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
-            self.denoise(&cond[r.start * o..r.end * o], part(&start), |k| {
-                part(&steps[k])
-            })
+            self.denoise(
+                &cond[r.start * o..r.end * o],
+                part(&start),
+                plan.as_deref(),
+                |k| steps.get(k).map(|z| part(z)),
+            )
         })
         .concat();
         self.normalizer.unnormalize(&mut out, d);
@@ -93,13 +173,15 @@ impl DiffusionPolicy {
     }
 
     /// Algorithm 3 on one batch: from `start` noise (normalised, n × H × D), conditioned on
-    /// `cond` (n × obs_dim, normalised), adding `noise(k)` after the k-th step but the last.
+    /// `cond` (n × obs_dim, normalised), adding `noise(k)` (when there is one) after the k-th
+    /// step but the last. `plan`: the subsequence sampler's steps; `None`: all N DDPM steps.
     /// Returns the normalised windows.
     fn denoise(
         &self,
         cond: &[f32],
         start: Vec<f32>,
-        noise: impl Fn(usize) -> Vec<f32>,
+        plan: Option<&[SubStep]>,
+        noise: impl Fn(usize) -> Option<Vec<f32>>,
     ) -> Vec<f32> {
         let cfg = &self.config;
         let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
@@ -113,7 +195,14 @@ impl DiffusionPolicy {
             &device,
         ));
         let s = &self.schedule;
-        for (k, i) in (0..s.len()).rev().enumerate() {
+        // Each step as (model step, x0 coefficient, x coefficient); the DDPM posterior mean
+        // unless a subsequence plan is given.
+        let steps: Vec<(usize, f64, f64)> = match plan {
+            None => (0..s.len()).rev().map(|i| (i, s.c1[i], s.c2[i])).collect(),
+            Some(p) => p.iter().map(|st| (st.i, st.cx0, st.cx)).collect(),
+        };
+        let last = steps.len() - 1;
+        for (k, &(i, cx0, cx)) in steps.iter().enumerate() {
             let t = Tensor::<1>::full([b], i as f32, &device);
             let out = net.forward(x.clone(), t);
             let mut x0 = match cfg.prediction {
@@ -123,9 +212,10 @@ impl DiffusionPolicy {
             if cfg.clip_denoised {
                 x0 = x0.clamp(-1.0, 1.0);
             }
-            x = x0 * s.c1[i] + x * s.c2[i];
-            if i > 0 {
-                let z = noise(k);
+            x = x0 * cx0 + x * cx;
+            if k < last
+                && let Some(z) = noise(k)
+            {
                 x = x + Tensor::<3>::from_data(TensorData::new(z, [b, h, d]), &device);
             }
             x = inpaint(x);
