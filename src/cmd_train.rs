@@ -495,6 +495,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let mut sent_term = false;
     let mut lost_slot = None;
     let mut stalls = Stalls::new(STALL_GRACE);
+    let host = dpail_transport::link::hostname();
     let mut iteration = 0u64;
     let learner_status = loop {
         if let Some(st) = learner.try_wait()? {
@@ -552,10 +553,16 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         {
             // An actor process that runs but holds no slot at the learner (frozen, or stuck
             // past the learner's keepalive) is killed, and its slot restarts.
+            // Lost: a child of this pool that the learner lists (by this host and its pid)
+            // with no entry holding a slot.
             let running: Vec<u32> = (0..actors.len()).filter_map(|k| actors.pid(k)).collect();
             let lost = running.iter().copied().filter(|&pid| {
-                let mine = s.actors.iter().filter(|a| a.pid == pid);
-                mine.clone().next().is_some() && !mine.clone().any(|a| a.live)
+                let mut mine = s
+                    .actors
+                    .iter()
+                    .filter(|a| a.pid == pid && a.host == host)
+                    .peekable();
+                mine.peek().is_some() && mine.all(|a| !a.live)
             });
             for pid in stalls.update(lost, Instant::now()) {
                 if let Some(slot) = actors.kill(pid) {
