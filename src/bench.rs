@@ -34,7 +34,7 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "1,64")]
         sample_batches: Vec<usize>,
         /// Denoising steps K of the sampling lines: 0 = all N DDPM steps (the peer's sampler),
-        /// 1 ≤ K < N the few-step DDIM sampler (`actor.sample_steps`, η = 1).
+        /// 1 ≤ K ≤ N the few-step DDIM sampler (`actor.sample_steps`, η = 1).
         #[arg(long, value_delimiter = ',', default_value = "0")]
         sample_steps: Vec<usize>,
         #[arg(long, value_delimiter = ',', default_value = "256,512")]
@@ -357,15 +357,14 @@ fn bench_model(
                     cfg.steps
                 );
                 policy.sampler = dpail_model::Sampler { steps: k, eta: 1.0 };
-                // The default line (all N steps) carries no extra field, as before.
-                let steps = (k > 0).then(|| serde_json::json!({"sample_steps": k}));
                 for &b in sample_batches {
                     let states = vec![0.1f32; b * obs];
                     let (sec, mut st) = timed(runs, 0.4, || {
                         policy.sample_actions(&states, 1.0, &mut rng);
                     });
-                    if let (Some(o), Some(e)) = (st.as_object_mut(), &steps) {
-                        o.extend(e.as_object().cloned().unwrap_or_default());
+                    // The default line (all N steps) carries no extra field, as before.
+                    if k > 0 {
+                        st["sample_steps"] = k.into();
                     }
                     emit_rec("sample_loop", b, sec, "s/loop", st.clone());
                     emit_rec(

@@ -135,6 +135,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| args.run.join("policy.safetensors"));
     let (mut policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
     policy.sampler = cfg.actor.sampler();
+    let ddpm = policy.sampler.steps == 0;
     let expert = expert_for(&args.run, &cfg)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
@@ -235,8 +236,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "mmd_points": args.mmd_points,
         "per_seed": per_seed,
         "sampler": {"execute": rollout.execute, "temperature": rollout.temperature,
-            "steps": if policy.sampler.steps == 0 { cfg.model.steps } else { policy.sampler.steps },
-            "kind": if policy.sampler.steps == 0 { "ddpm" } else { "ddim" },
+            "kind": if ddpm { "ddpm" } else { "ddim" },
+            "steps": if ddpm { cfg.model.steps } else { policy.sampler.steps },
             "eta": policy.sampler.eta},
         "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },

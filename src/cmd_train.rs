@@ -551,10 +551,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             .await
         }) && let Ok(s) = s
         {
-            // An actor process that runs but holds no slot at the learner (frozen, or stuck
-            // past the learner's keepalive) is killed, and its slot restarts.
-            // Lost: a child of this pool that the learner lists (by this host and its pid)
-            // with no entry holding a slot.
+            // An actor process of this pool that the learner lists (by this host and its pid)
+            // with no entry holding a slot (frozen, or stuck past the learner's keepalive) is
+            // killed, and its slot restarts.
             let running: Vec<u32> = (0..actors.len()).filter_map(|k| actors.pid(k)).collect();
             let lost = running.iter().copied().filter(|&pid| {
                 let mut mine = s

@@ -137,7 +137,7 @@ pub struct ActorConfig {
     /// Scale of the sampling noise (authors' code: 0.5).
     pub temperature: f64,
     /// Denoising steps per window: 0 runs all of the model's N DDPM steps (the paper's
-    /// sampler); 1 ≤ K < N a DDIM-style sampler over K of them (few-step sampling; the model is
+    /// sampler); 1 ≤ K ≤ N a DDIM-style sampler over K of them (few-step sampling; the model is
     /// trained the same way). Read by the actors and `dpail eval`.
     pub sample_steps: usize,
     /// DDIM's η when `sample_steps` > 0: 1 stochastic at the DDPM posterior's noise scale, 0

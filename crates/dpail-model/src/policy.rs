@@ -19,8 +19,9 @@ pub fn normal_vec(rng: &mut impl Rng, n: usize, scale: f64) -> Vec<f32> {
 /// written on that chain); what changes here is only the reverse process used to sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sampler {
-    /// Denoising steps K: 0 (or N) runs all N DDPM steps; 1 ≤ K < N runs a DDIM-style sampler
-    /// (Song et al. 2021) over K of the N steps, evenly spaced from N − 1 down to 0.
+    /// Denoising steps K: 0 runs all N DDPM steps; 1 ≤ K ≤ N runs a DDIM-style sampler
+    /// (Song et al. 2021) over K of the N steps, evenly spaced from N − 1 down to 0 (at K = N
+    /// with η = 1 the DDPM steps again, up to float rounding).
     pub steps: usize,
     /// DDIM's η for K > 0: 1 draws noise of the DDPM posterior's scale at each step (at K = N
     /// this is the DDPM sampler), 0 is deterministic after the start noise.
@@ -33,8 +34,8 @@ impl Default for Sampler {
     }
 }
 
-/// One reverse step of the subsequence sampler: from the x0 estimate and x at step `i`,
-/// x_prev = cx0·x0 + cx·x + sigma·z.
+/// One reverse step: from the x0 estimate and x at model step `i`,
+/// x_prev = cx0·x0 + cx·x + sigma·z (σ per unit temperature; none after the last step).
 #[derive(Clone, Copy, Debug)]
 struct SubStep {
     i: usize,
@@ -44,11 +45,23 @@ struct SubStep {
 }
 
 /// The steps of `sampler` on `s`, in sampling order (from step N − 1 down), with each step's
-/// coefficients computed in f64: with ε̂ = (x − √ᾱ·x0) / √(1 − ᾱ),
+/// coefficients computed in f64. K = 0: the DDPM posterior, μ = c1·x0 + c2·x with the
+/// schedule's σ. Otherwise, with ε̂ = (x − √ᾱ·x0) / √(1 − ᾱ),
 /// x_prev = √ᾱ_prev·x0 + √(1 − ᾱ_prev − σ²)·ε̂ + σ·z and
 /// σ = η·√((1 − ᾱ_prev) / (1 − ᾱ))·√(1 − ᾱ / ᾱ_prev).
 fn substeps(s: &Schedule, sampler: Sampler) -> Vec<SubStep> {
     let n = s.len();
+    if sampler.steps == 0 {
+        return (0..n)
+            .rev()
+            .map(|i| SubStep {
+                i,
+                cx0: s.c1[i],
+                cx: s.c2[i],
+                sigma: s.sigma[i],
+            })
+            .collect();
+    }
     let k = sampler.steps.clamp(1, n);
     let taus: Vec<usize> = if k == 1 {
         vec![n - 1]
@@ -138,29 +151,24 @@ impl DiffusionPolicy {
             .collect();
         // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;
-        let plan = (self.sampler.steps > 0).then(|| substeps(s, self.sampler));
+        let plan = substeps(s, self.sampler);
         let start = normal_vec(rng, b * h * d, temperature);
-        let steps: Vec<Vec<f32>> = match &plan {
-            None => (1..s.len())
-                .rev()
-                .map(|i| normal_vec(rng, b * h * d, temperature * s.sigma[i]))
-                .collect(),
-            // The last step adds none; a deterministic sampler (η = 0) draws none.
-            Some(p) if self.sampler.eta > 0.0 => p[..p.len() - 1]
+        // The last step adds none; a deterministic sampler (η = 0) draws none.
+        let stochastic = self.sampler.steps == 0 || self.sampler.eta > 0.0;
+        let steps: Vec<Vec<f32>> = if stochastic {
+            plan[..plan.len() - 1]
                 .iter()
                 .map(|st| normal_vec(rng, b * h * d, temperature * st.sigma))
-                .collect(),
-            Some(_) => Vec::new(),
+                .collect()
+        } else {
+            Vec::new()
         };
         let w = h * d;
         let mut out: Vec<f32> = crate::backend::run_shares(b, self.sample_threads, |r| {
             let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
-            self.denoise(
-                &cond[r.start * o..r.end * o],
-                part(&start),
-                plan.as_deref(),
-                |k| steps.get(k).map(|z| part(z)),
-            )
+            self.denoise(&cond[r.start * o..r.end * o], part(&start), &plan, |k| {
+                steps.get(k).map(|z| part(z))
+            })
         })
         .concat();
         self.normalizer.unnormalize(&mut out, d);
@@ -173,14 +181,13 @@ impl DiffusionPolicy {
     }
 
     /// Algorithm 3 on one batch: from `start` noise (normalised, n × H × D), conditioned on
-    /// `cond` (n × obs_dim, normalised), adding `noise(k)` (when there is one) after the k-th
-    /// step but the last. `plan`: the subsequence sampler's steps; `None`: all N DDPM steps.
-    /// Returns the normalised windows.
+    /// `cond` (n × obs_dim, normalised), taking the steps of `plan` and adding `noise(k)`
+    /// (when there is one) after the k-th step but the last. Returns the normalised windows.
     fn denoise(
         &self,
         cond: &[f32],
         start: Vec<f32>,
-        plan: Option<&[SubStep]>,
+        plan: &[SubStep],
         noise: impl Fn(usize) -> Option<Vec<f32>>,
     ) -> Vec<f32> {
         let cfg = &self.config;
@@ -195,14 +202,8 @@ impl DiffusionPolicy {
             &device,
         ));
         let s = &self.schedule;
-        // Each step as (model step, x0 coefficient, x coefficient); the DDPM posterior mean
-        // unless a subsequence plan is given.
-        let steps: Vec<(usize, f64, f64)> = match plan {
-            None => (0..s.len()).rev().map(|i| (i, s.c1[i], s.c2[i])).collect(),
-            Some(p) => p.iter().map(|st| (st.i, st.cx0, st.cx)).collect(),
-        };
-        let last = steps.len() - 1;
-        for (k, &(i, cx0, cx)) in steps.iter().enumerate() {
+        let last = plan.len() - 1;
+        for (k, &SubStep { i, cx0, cx, .. }) in plan.iter().enumerate() {
             let t = Tensor::<1>::full([b], i as f32, &device);
             let out = net.forward(x.clone(), t);
             let mut x0 = match cfg.prediction {
