@@ -15,6 +15,9 @@
 #   TASKS=ant DATASET=ant-authors.safetensors LABEL=authors scripts/locomotion.sh
 #                                                  # another dataset (e.g. `dpail demos import` of the
 #                                                  # authors' buffers), runs named ant-authors-bc-s0, …
+#   BC_LABEL=48k BC_STEPS=48000 scripts/locomotion.sh   # a longer start, runs named halfcheetah-bc48k-s0
+#   DPAIL_LABEL=kg DPAIL_SET="dpail.generated_median_arg=2" scripts/locomotion.sh
+#                                                  # DPAIL with other settings, runs named …-dpail-kg-s0
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DPAIL=${DPAIL:-target/release/dpail}
@@ -26,6 +29,9 @@ ITERATIONS=${ITERATIONS:-10}
 EPISODES=${EPISODES:-50}
 DATASET=${DATASET:-}   # empty: the config's learner.dataset
 LABEL=${LABEL:-}       # a name part for runs on another dataset
+BC_LABEL=${BC_LABEL:-}         # a name part for the Diffusion-BC start (e.g. its length)
+DPAIL_LABEL=${DPAIL_LABEL:-}   # a name part for DPAIL runs with DPAIL_SET
+DPAIL_SET=${DPAIL_SET:-}       # space-separated SECTION.KEY=VALUE overrides for the DPAIL runs
 mkdir -p "$ROOT"
 
 log() { echo "[locomotion $(date -u +%H:%M:%S)] $*" >&2; }
@@ -71,7 +77,7 @@ for task in $TASKS; do
   data=()
   [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
   for seed in $SEEDS; do
-    bc="$ROOT/$name-bc-s$seed"
+    bc="$ROOT/$name-bc$BC_LABEL-s$seed"
     if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
       log "$task seed $seed: Diffusion-BC start, $BC_STEPS steps"
       resume=()
@@ -81,7 +87,9 @@ for task in $TASKS; do
         "${data[@]}" "${resume[@]}" >/dev/null
     fi
     evaluate "$bc"
-    run="$ROOT/$name-dpail-s$seed"
+    run="$ROOT/$name-dpail${BC_LABEL:+-from$BC_LABEL}${DPAIL_LABEL:+-$DPAIL_LABEL}-s$seed"
+    extra=()
+    for kv in $DPAIL_SET; do extra+=(--set "$kv"); done
     if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
       log "$task seed $seed: DPAIL, $ITERATIONS iterations from $bc"
       if [ -d "$run/checkpoints" ]; then
@@ -90,7 +98,7 @@ for task in $TASKS; do
         "$DPAIL" train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
           --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
           --set "learner.iterations=$ITERATIONS" --set "learner.seed=$seed" \
-          --set "demos.seed=$seed" --set "dpail.seed=$seed" "${data[@]}" >/dev/null
+          --set "demos.seed=$seed" --set "dpail.seed=$seed" "${data[@]}" "${extra[@]}" >/dev/null
       fi
     fi
     evaluate "$run"

@@ -30,8 +30,12 @@ pub enum ActorError {
     #[error("snapshot {version}: {source}")]
     BadSnapshot {
         version: u64,
-        source: burn::store::RecordError,
+        source: dpail_model::WeightsError,
     },
+    /// The snapshot's weights are finite but so large that the sampled windows overflow: the
+    /// actor stops rather than step an environment with NaN (its supervisor decides what next).
+    #[error("snapshot {version} plans actions that are not finite")]
+    NonFiniteActions { version: u64 },
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
     /// The metrics port could not be opened.
@@ -279,6 +283,11 @@ fn rollouts(
         if !need.is_empty() {
             let t = Instant::now();
             let plans = policy.plan(&obs, &need, execute, cfg.temperature, &mut rng);
+            if plans.iter().flatten().flatten().any(|x| !x.is_finite()) {
+                return Err(ActorError::NonFiniteActions {
+                    version: version.unwrap_or_default(),
+                });
+            }
             summary.sample_s += t.elapsed().as_secs_f64();
             summary.windows_sampled += need.len() as u64;
             for (&i, plan) in need.iter().zip(plans) {

@@ -65,6 +65,11 @@ pub struct DpailConfig {
     /// ablation applied by hand from a clip run's medians (docs/results-generated-term.md).
     /// 0: κ_G stays fixed (the paper and the authors' code).
     pub generated_median_arg: f64,
+    /// How far the adaptive κ_G may move from κ, a factor either way (at least 1). The mazes'
+    /// ε-predicting models need κ/100 at most; an x0-predicting model's implied noise errors
+    /// are larger at the low-noise steps, so its median gap is 50–100 and κ_G must reach
+    /// κ/10⁴ for the term's argument to come back to the slope.
+    pub generated_kappa_range: f64,
     /// The generated-window term (Eq. 10) in the objective; false: the expert term alone (an
     /// ablation: the rollouts then change nothing but θ_old's schedule).
     pub generated_term: bool,
@@ -92,6 +97,7 @@ impl Default for DpailConfig {
             kappa: 100.0,
             generated_kappa: None,
             generated_median_arg: 0.0,
+            generated_kappa_range: ADAPTIVE_KAPPA_RANGE,
             generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
@@ -263,8 +269,8 @@ pub struct Trainer {
     median_gaps: Vec<f64>,
 }
 
-/// How far the adaptive κ_G may move from κ (a factor either way): one odd iteration cannot
-/// switch the term off or blow it up.
+/// How far the adaptive κ_G may move from κ unless configured (`generated_kappa_range`; a
+/// factor either way): one odd iteration cannot switch the term off or blow it up.
 pub const ADAPTIVE_KAPPA_RANGE: f64 = 100.0;
 
 /// Per-window error e = Σ_h mean_d (ε − ε̂)² (with the conditioned entries masked out when
@@ -460,7 +466,7 @@ impl Trainer {
     }
 
     /// With `generated_median_arg` above 0: κ_G ← target / (the mean of the iteration's median
-    /// generated gaps), within [κ / ADAPTIVE_KAPPA_RANGE, κ · ADAPTIVE_KAPPA_RANGE]. A mean
+    /// generated gaps), within [κ / r, κ · r], r = `generated_kappa_range`. A mean
     /// gap at or below 0 leaves κ_G as it is: the term is on its slope already.
     fn adapt_generated_kappa(&mut self) {
         let gaps = std::mem::take(&mut self.median_gaps);
@@ -470,9 +476,8 @@ impl Trainer {
         }
         let gap = gaps.iter().sum::<f64>() / gaps.len() as f64;
         if gap > 0.0 && gap.is_finite() {
-            let k = self.config.kappa;
-            self.kappa_generated =
-                (target / gap).clamp(k / ADAPTIVE_KAPPA_RANGE, k * ADAPTIVE_KAPPA_RANGE);
+            let (k, range) = (self.config.kappa, self.config.generated_kappa_range);
+            self.kappa_generated = (target / gap).clamp(k / range, k * range);
         }
     }
 
@@ -765,9 +770,13 @@ impl Trainer {
             .valid();
         self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
-        self.optim = optim
-            .from_bytes(burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone()))
-            .map_err(RestoreError::Optimizer)?;
+        let bytes = burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone());
+        // burn 0.22's optimiser reader panics on some records it cannot take (a tensor without
+        // a parameter id); a crafted checkpoint must be an error, not a crash of the learner.
+        self.optim =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| optim.from_bytes(bytes)))
+                .map_err(|_| RestoreError::OptimizerUnreadable)?
+                .map_err(RestoreError::Optimizer)?;
         let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
         rng.set_stream(state.rng_stream);
         rng.set_word_pos(state.rng_word_pos);
@@ -966,11 +975,13 @@ impl<I: Iterator<Item = Tensor<1>>> ModuleMapper for Average<I> {
 #[derive(Debug, thiserror::Error)]
 pub enum RestoreError {
     #[error("trainer state, θ: {0}")]
-    Theta(#[source] burn::store::RecordError),
+    Theta(#[source] dpail_model::WeightsError),
     #[error("trainer state, θ_old: {0}")]
-    Snapshot(#[source] burn::store::RecordError),
+    Snapshot(#[source] dpail_model::WeightsError),
     #[error("trainer state, optimiser: {0}")]
     Optimizer(#[source] burn::store::RecordError),
+    #[error("trainer state, optimiser: a record burn's reader could not take (it panicked)")]
+    OptimizerUnreadable,
 }
 
 #[cfg(test)]

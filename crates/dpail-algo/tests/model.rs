@@ -146,7 +146,8 @@ fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
         "with ê_old = 0 the gaps are θ's errors: {gaps:?}"
     );
     t.update_snapshot();
-    let want = (target / gap).clamp(1.0, 10_000.0);
+    let raw = target / gap;
+    let want = raw.clamp(1.0, 10_000.0);
     assert!(
         (t.generated_kappa() - want).abs() < 1e-9 * want,
         "{} vs {want}",
@@ -166,13 +167,35 @@ fn adaptive_generated_kappa_sets_the_median_argument_at_each_iterations_end() {
         DpailConfig {
             generated_median_arg: 0.0,
             generated_kappa: Some(50.0),
-            ..dcfg
+            ..dcfg.clone()
         },
         &Device::flex(),
     );
     fixed.dpail_step(w(&ex), w(&gen_));
     fixed.update_snapshot();
     assert_eq!(fixed.generated_kappa(), 50.0);
+    // The range bounds the move: a factor of 1 keeps κ_G at κ; the rule's own value needs a
+    // range of at least its distance from κ.
+    let far = (100.0 / raw).max(raw / 100.0);
+    for (range, expect) in [(1.0, 100.0), (far * 2.0, raw)] {
+        let mut t = Trainer::new(
+            &p,
+            DpailConfig {
+                generated_kappa_range: range,
+                ..dcfg.clone()
+            },
+            &Device::flex(),
+        );
+        for _ in 0..3 {
+            t.dpail_step(w(&ex), w(&gen_));
+        }
+        t.update_snapshot();
+        assert!(
+            (t.generated_kappa() - expect).abs() < 1e-9 * expect,
+            "range {range}: {} vs {expect}",
+            t.generated_kappa()
+        );
+    }
 }
 
 #[test]

@@ -330,6 +330,12 @@ impl RunConfig {
                 d.generated_median_arg
             ));
         }
+        if !(d.generated_kappa_range.is_finite() && d.generated_kappa_range >= 1.0) {
+            return bad(format!(
+                "[dpail] generated_kappa_range {} must be a factor of at least 1",
+                d.generated_kappa_range
+            ));
+        }
         if l.max_subtrajectory_len < self.model.horizon {
             return bad(format!(
                 "[learner] max_subtrajectory_len {} is shorter than the horizon {}",
@@ -487,6 +493,10 @@ mod tests {
         assert!(RunConfig::from_toml("", &["dpail.generated_median_arg=-1".into()], "t").is_err());
         let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
         assert_eq!(adaptive.unwrap().dpail.generated_median_arg, 2.0);
+        for bad in ["0.5", "-1", "nan"] {
+            let set = format!("dpail.generated_kappa_range={bad}");
+            assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
+        }
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }

@@ -4,9 +4,9 @@
 
 use std::path::Path;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::store::ModuleRecord;
-use burn::tensor::{Bytes, Device};
+use burn::tensor::{Bytes, Device, Tensor};
 
 use super::{DiffusionPolicy, ModelConfig, Normalizer, TemporalUnet};
 use dpail_io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
@@ -37,14 +37,59 @@ pub fn weights_to_bytes(net: &TemporalUnet) -> Vec<u8> {
         .to_vec()
 }
 
-/// Loads weights bytes into a net built from `config`; a record of another shape is refused.
+/// Why weights bytes (a snapshot, a policy file's or a checkpoint's) were not loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    /// Not a record burn reads, or one of another model's shape.
+    #[error(transparent)]
+    Record(#[from] burn::store::RecordError),
+    /// A weight is NaN or infinite: every window sampled from it would be too.
+    #[error("{count} weights are not finite (the first in parameter {first})")]
+    NonFinite { count: usize, first: usize },
+}
+
+/// Loads weights bytes into a net built from `config`; a record of another shape, or one with a
+/// non-finite weight, is refused.
 pub fn net_from_bytes(
     config: &ModelConfig,
     bytes: &[u8],
     device: &Device,
-) -> Result<TemporalUnet, burn::store::RecordError> {
+) -> Result<TemporalUnet, WeightsError> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))?;
-    TemporalUnet::new(config, device).try_load_record(record)
+    let net = TemporalUnet::new(config, device).try_load_record(record)?;
+    let mut check = FiniteCheck::default();
+    net.visit(&mut check);
+    match check.first {
+        Some(first) => Err(WeightsError::NonFinite {
+            count: check.count,
+            first,
+        }),
+        None => Ok(net),
+    }
+}
+
+/// Counts non-finite weights, parameter by parameter.
+#[derive(Default)]
+struct FiniteCheck {
+    params: usize,
+    count: usize,
+    first: Option<usize>,
+}
+
+impl ModuleVisitor for FiniteCheck {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let bad = param
+            .val()
+            .into_data()
+            .iter::<f32>()
+            .filter(|v| !v.is_finite())
+            .count();
+        if bad > 0 {
+            self.count += bad;
+            self.first.get_or_insert(self.params);
+        }
+        self.params += 1;
+    }
 }
 
 /// Writes a policy plus any `extra` header entries (e.g. version, iteration) atomically.
@@ -112,13 +157,9 @@ pub fn load_policy(
     }
     let normalizer: Normalizer = serde_json::from_value(f.meta("normalizer")?.clone())
         .map_err(|e| bad(format!("normaliser: {e}")))?;
-    if normalizer.dim() != config.transition_dim() {
-        return Err(bad(format!(
-            "normaliser has {} dimensions, the model {}",
-            normalizer.dim(),
-            config.transition_dim()
-        )));
-    }
+    normalizer
+        .check(config.transition_dim())
+        .map_err(|e| bad(format!("{e} (the model's transitions)")))?;
     let (_, bytes) = f.u8("weights")?;
     let net = net_from_bytes(&config, &bytes, device).map_err(|e| bad(format!("weights: {e}")))?;
     let mut policy = DiffusionPolicy::new(config, normalizer, device);

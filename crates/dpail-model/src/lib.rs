@@ -12,7 +12,7 @@ pub mod ops;
 pub mod policy;
 pub mod unet;
 
-pub use checkpoint::{CheckpointError, load_policy, save_policy};
+pub use checkpoint::{CheckpointError, WeightsError, load_policy, save_policy};
 pub use diffusion::{BetaSchedule, Prediction, Schedule};
 pub use normalizer::Normalizer;
 pub use policy::{DiffusionPolicy, Sampler};

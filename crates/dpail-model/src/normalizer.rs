@@ -47,6 +47,31 @@ impl Normalizer {
         self.mins.len()
     }
 
+    /// Whether a normaliser read from outside (a policy file, the learner's registration
+    /// reply) is one this type could have made for `dim` dimensions: as many maxima as minima,
+    /// all finite, none below its minimum. Normalising reads both vectors at every index.
+    pub fn check(&self, dim: usize) -> Result<(), String> {
+        if self.mins.len() != dim || self.maxs.len() != dim {
+            return Err(format!(
+                "the normaliser has {} minima and {} maxima for {dim} dimensions",
+                self.mins.len(),
+                self.maxs.len()
+            ));
+        }
+        match self
+            .mins
+            .iter()
+            .zip(&self.maxs)
+            .position(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo <= hi))
+        {
+            Some(k) => Err(format!(
+                "the normaliser's range of dimension {k} is [{}, {}]",
+                self.mins[k], self.maxs[k]
+            )),
+            None => Ok(()),
+        }
+    }
+
     /// Normalises rows in place; `offset` is the dimension the rows start at (0 for
     /// transitions, 0 for states alone since states come first).
     pub fn normalize(&self, rows: &mut [f32], width: usize) {
@@ -76,6 +101,24 @@ impl Normalizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn check_refuses_what_normalising_cannot_use() {
+        assert_eq!(Normalizer::identity(3).check(3), Ok(()));
+        assert!(Normalizer::identity(3).check(4).is_err());
+        let short = Normalizer {
+            mins: vec![0.0; 3],
+            maxs: vec![1.0; 2],
+        };
+        assert!(short.check(3).is_err());
+        for (lo, hi) in [(f32::NAN, 1.0), (0.0, f32::INFINITY), (2.0, 1.0)] {
+            let n = Normalizer {
+                mins: vec![0.0, lo],
+                maxs: vec![1.0, hi],
+            };
+            assert!(n.check(2).unwrap_err().contains("dimension 1"));
+        }
+    }
 
     #[test]
     fn round_trip_and_identity_actions() {

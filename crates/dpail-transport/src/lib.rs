@@ -15,7 +15,9 @@ mod subtrajectory;
 pub mod tls;
 
 pub use link::{ActorInfo, ActorLink, LinkError, Registration, connect};
-pub use snapshot::{Snapshot, SnapshotAssembler, SnapshotChunk, SnapshotError, chunk_snapshot};
+pub use snapshot::{
+    MAX_SNAPSHOT_BYTES, Snapshot, SnapshotAssembler, SnapshotChunk, SnapshotError, chunk_snapshot,
+};
 pub use state::{LearnerState, Phase};
 pub use subtrajectory::{Reject, Subtrajectory};
 

@@ -267,7 +267,7 @@ impl GrpcLink {
                 Ok(r) => r.into_inner(),
                 Err(s) => return fail(&sh, format!("watch stream: {}", s.message())),
             };
-            let mut assembler = SnapshotAssembler::new();
+            let mut assembler = SnapshotAssembler::default();
             loop {
                 match events.message().await {
                     Ok(Some(ev)) => match ev.event {
@@ -428,14 +428,9 @@ fn check_registration(
             model.obs_dim, model.act_dim, info.env, info.obs_dim, info.act_dim
         )));
     }
-    if normalizer.dim() != model.transition_dim() {
-        return Err(LinkError::Refused(format!(
-            "the learner's normaliser has {} dimensions, its model {}",
-            normalizer.dim(),
-            model.transition_dim()
-        )));
-    }
-    Ok(())
+    normalizer
+        .check(model.transition_dim())
+        .map_err(|e| LinkError::Refused(format!("from the learner: {e}")))
 }
 
 pub fn hostname() -> String {
@@ -481,5 +476,10 @@ mod tests {
         };
         assert!(refused(&other_env, &Normalizer::identity(37)).contains("maze2d-medium-v1"));
         assert!(refused(&model, &Normalizer::identity(5)).contains("normaliser"));
+        let unusable = Normalizer {
+            mins: vec![0.0; 6],
+            maxs: vec![f32::NAN; 6],
+        };
+        assert!(refused(&model, &unusable).contains("range of dimension 0"));
     }
 }
