@@ -61,6 +61,9 @@ pub enum BenchCommand {
     /// Actor → learner transport: subtrajectories/s and MB/s from 1, 2, 4 actor processes over
     /// shared memory and gRPC, and snapshot publish → every actor holding it.
     Transport(crate::bench_transport::TransportArgs),
+    /// Hostile subtrajectories to a running learner over gRPC or shared memory, each one the
+    /// learner must refuse and count by reason (docs/results.md#floods).
+    Flood(crate::bench_flood::FloodArgs),
     /// One actor process of `bench transport` (started by it).
     #[command(hide = true)]
     TransportPeer(crate::bench_transport::PeerArgs),
@@ -77,6 +80,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         } => bench_sac(seconds, runs, &threads, batch),
         BenchCommand::Transport(a) => crate::bench_transport::run(a),
         BenchCommand::TransportPeer(a) => crate::bench_transport::peer(a),
+        BenchCommand::Flood(a) => crate::bench_flood::run(a),
         BenchCommand::Model {
             backend,
             runs,

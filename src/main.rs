@@ -2,6 +2,7 @@
 //! (and, for the service, in the learner and actor crates).
 
 mod bench;
+mod bench_flood;
 mod bench_transport;
 mod cmd_bc;
 mod cmd_demos;

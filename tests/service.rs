@@ -434,14 +434,18 @@ fn terminate(t: Child) -> Value {
     finished(t)
 }
 
+/// `dpail train --resume` on a run folder (its saved config), with 2 actors.
+fn resume_command(run_dir: &Path) -> std::process::Command {
+    let mut c = dpail();
+    c.args(["train", "--resume", "--listen", "127.0.0.1:0"])
+        .args(["--actors", "2", "--quiet", "--run-dir"])
+        .arg(run_dir);
+    c
+}
+
 /// `dpail train --resume` on a run folder (its saved config), to the end; its summary line.
 fn resume(run_dir: &Path) -> Value {
-    let out = dpail()
-        .args(["train", "--resume", "--listen", "127.0.0.1:0"])
-        .args(["--actors", "2", "--quiet", "--run-dir"])
-        .arg(run_dir)
-        .output()
-        .unwrap();
+    let out = resume_command(run_dir).output().unwrap();
     assert!(
         out.status.success(),
         "{}",
@@ -1144,4 +1148,489 @@ fn a_tls_learner_refuses_plaintext_and_other_cas_and_trains_with_its_own() {
     assert!(out.status.success());
     assert_eq!(record()["resumed"], true);
     assert_eq!(last_json_line(&out.stdout)["iteration"], 1);
+}
+
+/// The learner's peak resident memory so far, in KiB (VmHWM of /proc/PID/status).
+fn peak_rss_kib(pid: u32) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap()
+}
+
+/// Floods of hostile messages over both transports (`dpail bench flood`: NaN, wrong sizes,
+/// unknown and stale versions, unknown actors, too long, bad boundaries, empty, and over gRPC
+/// past the message limit) while two honest actors train: none reaches a batch (the honest
+/// actors' accounting is exact), each is counted under its own reason, the run completes, and
+/// the learner's memory stays bounded. The long form is in docs/results.md#floods.
+#[test]
+fn floods_of_hostile_messages_are_refused_by_reason_while_honest_actors_train() {
+    // DPAIL_FLOOD_SCALE=N: N times the messages and the iterations (the long form).
+    let scale: u64 = std::env::var("DPAIL_FLOOD_SCALE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
+        .max(1);
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let iterations = 3 * scale;
+    let args = tiny("shm", iterations, 20_000);
+    let mut l = learner(&run_dir, &args);
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let actors: Vec<Child> = (0..2).map(|i| actor(&addr, i, &args)).collect();
+    // Past the first snapshot, so that version 0 is stale and the flood sends that kind too.
+    wait_until(&addr, "the second iteration's collection", |s| {
+        s["phase"] == "collecting"
+            && s["snapshot_version"].as_u64() >= Some(1)
+            && s["transitions_this_iteration"].as_u64() > Some(0)
+    });
+    // The honest actors' rate (transitions taken per second, collection and updates
+    // together) over a stretch of the run, before and during the floods.
+    let taken = |addr: &str| {
+        (
+            Instant::now(),
+            status(addr)["transitions_total"].as_u64().unwrap(),
+        )
+    };
+    let rate = |(t0, n0): (Instant, u64), (t1, n1): (Instant, u64)| {
+        (n1 - n0) as f64 / (t1 - t0).as_secs_f64()
+    };
+    let quiet = (scale > 1).then(|| {
+        let a = taken(&addr);
+        std::thread::sleep(Duration::from_secs(20));
+        rate(a, taken(&addr))
+    });
+    let before = peak_rss_kib(l.id());
+    let flood_start = taken(&addr);
+    let mut sent: std::collections::BTreeMap<String, u64> = Default::default();
+    let (grpc, shm) = (700 * scale, 1400 * scale);
+    for (transport, messages) in [("grpc", grpc), ("shm", shm)] {
+        let out = dpail()
+            .args(["bench", "flood", "--addr", &addr, "--config", CONFIG])
+            .args([
+                "--transport",
+                transport,
+                "--messages",
+                &messages.to_string(),
+            ])
+            .args(["--oversized", "2"])
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{transport}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r = last_json_line(&out.stdout);
+        eprintln!("flood: {r}");
+        let kinds = r["sent"].as_object().unwrap();
+        assert!(kinds.contains_key("stale_version"), "{r}");
+        if transport == "grpc" {
+            // Over gRPC each refusal comes back to the sender under its own reason.
+            assert_eq!(r["answered"], r["sent"], "{r}");
+            assert_eq!(kinds["oversized"], 2);
+        }
+        for (kind, n) in kinds {
+            *sent.entry(kind.clone()).or_default() += n.as_u64().unwrap();
+        }
+    }
+    let flooded = rate(flood_start, taken(&addr));
+    eprintln!(
+        "honest transitions/s: {quiet:?} before the floods, {flooded:.0} during them; learner peak RSS {before} KiB before"
+    );
+    assert_eq!(sent.values().sum::<u64>(), grpc + 2 + shm);
+    let reports: Vec<(u32, Value)> = actors
+        .into_iter()
+        .map(|a| {
+            let pid = a.id();
+            let out = a.wait_with_output().unwrap();
+            assert!(out.status.success(), "an honest actor failed");
+            (pid, last_json_line(&out.stdout))
+        })
+        .collect();
+    let s = wait_until(&addr, "the shared-memory refusals counted", |s| {
+        s["phase"] == "finished"
+            && s["rejected"].as_object().is_some_and(|r| {
+                r.values().filter_map(Value::as_u64).sum::<u64>() >= grpc + 2 + shm
+            })
+    });
+    let rejected: std::collections::BTreeMap<String, u64> = s["rejected"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_u64().unwrap()))
+        .collect();
+    assert_eq!(
+        rejected, sent,
+        "refusals by reason vs what the floods sent: {s}"
+    );
+    // Nothing of the floods reached a batch: what the learner took is the honest actors' own.
+    let mut total = 0;
+    for (pid, report) in &reports {
+        let a = s["actors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["pid"].as_u64() == Some(*pid as u64))
+            .unwrap_or_else(|| panic!("actor {pid} not in status {s}"));
+        let took = a["transitions"].as_u64().unwrap();
+        total += took;
+        assert_eq!(
+            took + a["surplus_transitions"].as_u64().unwrap()
+                + a["stale_transitions"].as_u64().unwrap(),
+            report["transitions_sent"].as_u64().unwrap(),
+            "actor {pid}: {s} vs {report}"
+        );
+    }
+    assert_eq!(s["transitions_total"].as_u64().unwrap(), total, "{s}");
+    // The oversized messages (each 8 × the longest allowed) are refused before they are held.
+    let after = peak_rss_kib(l.id());
+    eprintln!("learner peak RSS {after} KiB after the floods");
+    assert!(
+        after < before + 256 * 1024,
+        "the learner's peak memory grew from {before} KiB to {after} KiB"
+    );
+    let out = l.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(last_json_line(&out.stdout)["completed"], true);
+    assert_eq!(
+        metrics_versions(&run_dir),
+        (1..=iterations).collect::<Vec<_>>()
+    );
+}
+
+/// Whether process `pid` is gone (exited, or a zombie no one has reaped yet).
+fn gone(pid: u64) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| {
+            s.rsplit(')')
+                .next()
+                .unwrap_or("")
+                .trim_start()
+                .starts_with('Z')
+        })
+        .unwrap_or(true)
+}
+
+/// Waits up to 20 s for every process in `pids` to be gone; whether they all went.
+fn all_gone(pids: &[u64]) -> bool {
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(20) {
+        if pids.iter().all(|&p| gone(p)) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    false
+}
+
+/// The learner's pid as its learner.json names it.
+fn learner_pid(run_dir: &Path) -> u64 {
+    let text = std::fs::read_to_string(run_dir.join("learner.json")).unwrap();
+    serde_json::from_str::<Value>(&text).unwrap()["pid"]
+        .as_u64()
+        .unwrap()
+}
+
+/// `dpail train` killed outright (SIGKILL: no chance to stop its children) takes its learner
+/// and actors with it (they get SIGTERM from the kernel, so the learner checkpoints), and
+/// `--resume` finishes the run; before, they went on running against the run folder.
+#[test]
+fn a_supervisor_killed_outright_leaves_no_process_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut t = train(&run_dir, &tiny("shm", 3, 4000));
+    let addr = wait_for_learner(&run_dir, &mut t);
+    // Past the first checkpoint, mid-collection with both actors.
+    let s = wait_until(&addr, "both actors in the second iteration", |s| {
+        s["iteration"].as_u64() >= Some(1)
+            && s["phase"] == "collecting"
+            && s["actors"].as_array().is_some_and(|a| a.len() == 2)
+    });
+    let mut pids: Vec<u64> = s["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|a| a["pid"].as_u64())
+        .collect();
+    pids.push(learner_pid(&run_dir));
+    assert_eq!(pids.len(), 3, "{s}");
+    signal(t.id(), "-KILL");
+    let _ = t.wait();
+    assert!(all_gone(&pids), "left behind: {pids:?}");
+    let summary = resume(&run_dir);
+    assert_eq!(summary["completed"], true, "{summary}");
+    assert_eq!(metrics_versions(&run_dir), vec![1, 2, 3]);
+}
+
+/// What one chaos run injected and what it ended with.
+#[derive(Debug, Default)]
+struct Chaos {
+    actor_kills: u32,
+    actor_freezes: u32,
+    learner_kills: u32,
+    corrupted: u32,
+    /// Launches that ended because a lockstep slot used up its restarts.
+    slots_given_up: u32,
+    launches: u32,
+    summary: Value,
+}
+
+/// `dpail train` of `args` into `run_dir` under faults until it completes: every 0.1–0.4 s a
+/// random live actor is SIGKILLed (`dpail train` restarts it) or, once, frozen with SIGSTOP for
+/// a second and let go; at each of `learner_kills` points (spread over the iterations) the
+/// learner is SIGKILLed and the run resumed with `--resume`, and before the second resume the
+/// newest checkpoint is damaged: the resume must refuse it, naming it, and the run goes on
+/// from the one before once the damaged file is moved aside.
+fn chaos(run_dir: &Path, args: &[String], iterations: u64, learner_kills: u32, seed: u64) -> Chaos {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut c = Chaos::default();
+    let mut t = train(run_dir, args);
+    loop {
+        c.launches += 1;
+        let addr = wait_for_learner(run_dir, &mut t);
+        let lpid = learner_pid(run_dir);
+        // The iteration at which to kill the learner in this launch, if any are left.
+        let kill_at = (c.learner_kills < learner_kills).then(|| {
+            1 + (c.learner_kills as u64 + 1) * (iterations - 1) / (learner_kills as u64 + 1)
+        });
+        let status = loop {
+            if let Some(st) = t.try_wait().unwrap() {
+                break st;
+            }
+            std::thread::sleep(Duration::from_millis(rng.random_range(100..400)));
+            let Ok(out) = dpail().args(["status", "--json", "--addr", &addr]).output() else {
+                continue;
+            };
+            let Ok(s) = serde_json::from_slice::<Value>(&out.stdout) else {
+                continue;
+            };
+            let iteration = s["iteration"].as_u64().unwrap_or(0);
+            if kill_at.is_some_and(|k| iteration >= k) && !gone(lpid) {
+                signal(lpid, "-KILL");
+                c.learner_kills += 1;
+                continue;
+            }
+            let live: Vec<u64> = s["actors"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .filter(|a| a["live"] == true)
+                        .filter_map(|a| a["pid"].as_u64())
+                        .filter(|&p| !gone(p))
+                        .collect()
+                })
+                .unwrap_or_default();
+            if live.is_empty() || s["phase"] != "collecting" {
+                continue;
+            }
+            let pid = live[rng.random_range(0..live.len())];
+            if c.actor_freezes == 0 && iteration >= 1 {
+                signal(pid, "-STOP");
+                std::thread::sleep(Duration::from_secs(1));
+                signal(pid, "-CONT");
+                c.actor_freezes += 1;
+            } else if std::process::Command::new("kill")
+                .args(["-KILL", &pid.to_string()])
+                .status()
+                .is_ok_and(|st| st.success())
+            {
+                c.actor_kills += 1;
+            }
+        };
+        let out = t.wait_with_output().unwrap();
+        if status.success() {
+            c.summary = last_json_line(&out.stdout);
+            return c;
+        }
+        // A launch ends early for one of two reasons, each resumed: the learner was killed,
+        // or a lockstep slot used up its restarts (the run stops with its checkpoint kept).
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("no iteration can end without it") {
+            c.slots_given_up += 1;
+        } else {
+            assert!(
+                err.contains("the learner failed") && gone(lpid),
+                "a launch failed for another reason: {err}"
+            );
+        }
+        assert!(all_gone(&[lpid]), "the killed learner is still there");
+        if c.learner_kills == 2 && c.corrupted == 0 {
+            let newest = dpail_learner::Checkpoint::files(&run_dir.join("checkpoints"))
+                .unwrap()
+                .pop()
+                .expect("a checkpoint to damage");
+            let mut bytes = std::fs::read(&newest).unwrap();
+            let mid = bytes.len() / 2;
+            bytes[mid] ^= 0xff;
+            std::fs::write(&newest, &bytes).unwrap();
+            let log = run_dir.join("logs/learner.log");
+            let before = std::fs::read(&log).map_or(0, |b| b.len());
+            let out = resume_command(run_dir).output().unwrap();
+            // The learner's own error: what this launch added to its log.
+            let log = std::fs::read(&log).unwrap();
+            let err = String::from_utf8_lossy(&log[before..]);
+            let name = newest.file_name().unwrap().to_string_lossy();
+            assert!(
+                !out.status.success(),
+                "a damaged checkpoint was resumed from"
+            );
+            assert!(err.contains(&*name), "the refusal names no file: {err}");
+            std::fs::rename(&newest, newest.with_extension("damaged")).unwrap();
+            c.corrupted += 1;
+        }
+        // The dead learner's learner.json would name its address until the resume's learner
+        // writes its own.
+        let _ = std::fs::remove_file(run_dir.join("learner.json"));
+        t = resume_command(run_dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+    }
+}
+
+/// The chaos run, short form (docs/results.md#chaos for the long one, `DPAIL_CHAOS_SCALE=N`
+/// multiplying its iterations and learner kills): on each transport, a lockstep run under
+/// actor kills, a freeze, learner kills with resumes and a damaged checkpoint ends at the
+/// iteration and snapshot version of an uninterrupted run from the same seed, every
+/// iteration holding exactly its lockstep share from every slot.
+#[test]
+fn a_run_under_many_faults_ends_where_an_uninterrupted_one_does() {
+    let scale: u64 = std::env::var("DPAIL_CHAOS_SCALE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
+        .max(1);
+    let dir = tempfile::tempdir().unwrap();
+    for (k, transport) in ["shm", "grpc"].into_iter().enumerate() {
+        let iterations = 6 * scale;
+        let args = tiny(transport, iterations, 12_000);
+        let whole = dir.path().join(format!("{transport}-whole"));
+        let reference = finished(train(&whole, &args));
+        let run = dir.path().join(format!("{transport}-chaos"));
+        let started = Instant::now();
+        let c = chaos(&run, &args, iterations, 2 * scale as u32, k as u64);
+        eprintln!(
+            "chaos {transport}: {} iterations in {:.0} s, {} actor kills, {} freezes, {} learner \
+             kills, {} damaged checkpoints, {} launches ({} ended by a slot past its restarts), {} \
+             actor restarts in the last launch",
+            iterations,
+            started.elapsed().as_secs_f64(),
+            c.actor_kills,
+            c.actor_freezes,
+            c.learner_kills,
+            c.corrupted,
+            c.launches,
+            c.slots_given_up,
+            c.summary["actor_restarts"]
+        );
+        assert_eq!(c.summary["completed"], true, "{transport}: {c:?}");
+        assert_eq!(
+            (&c.summary["iteration"], &c.summary["version"]),
+            (&reference["iteration"], &reference["version"]),
+            "{transport}: {c:?} vs {reference}"
+        );
+        assert!(
+            c.learner_kills >= 2 && c.corrupted == 1,
+            "{transport}: {c:?}"
+        );
+        assert_eq!(
+            c.launches,
+            1 + c.learner_kills + c.slots_given_up,
+            "{transport}: {c:?}"
+        );
+        assert!(c.actor_kills >= 3, "{transport}: too few faults: {c:?}");
+        assert_eq!(
+            metrics_versions(&run),
+            (1..=iterations).collect::<Vec<_>>(),
+            "{transport}"
+        );
+        // A killed actor's part of an iteration is whole messages: its slot's restarted actor
+        // sends the rest of the share, so each iteration holds what the uninterrupted run's
+        // did, and no more.
+        let took =
+            |r: &Path| -> Vec<Value> { learning(r).into_iter().map(|l| l[1].clone()).collect() };
+        assert_eq!(took(&run), took(&whole), "{transport}");
+    }
+}
+
+/// 32 synthetic actors on each transport (`dpail bench flood --synthetic 32`) send valid
+/// subtrajectories as fast as their links take them to a learner slowed on purpose (400
+/// updates an iteration for 5000 transitions): what it cannot use is counted as surplus (or
+/// stale, at a version change) in `dpail status` instead of held, every actor's account is
+/// exact, and the learner's memory stays bounded.
+#[test]
+fn thirty_two_actors_flooding_a_slow_learner_are_counted_not_held() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = tiny("shm", 1000, 5000);
+    args.extend(["--set".into(), "learner.updates_per_iteration=400".into()]);
+    let mut l = learner(&run_dir, &args);
+    let addr = wait_for_learner(&run_dir, &mut l);
+    let before = peak_rss_kib(l.id());
+    let mut sent: std::collections::BTreeMap<u64, u64> = Default::default();
+    for transport in ["shm", "grpc"] {
+        let out = dpail()
+            .args(["bench", "flood", "--addr", &addr, "--config", CONFIG])
+            .args([
+                "--transport",
+                transport,
+                "--synthetic",
+                "32",
+                "--seconds",
+                "3",
+            ])
+            .args(["--len", "32"])
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{transport}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r = last_json_line(&out.stdout);
+        let by_actor = r["transitions_sent"].as_object().unwrap();
+        assert_eq!(by_actor.len(), 32, "{r}");
+        for (id, n) in by_actor {
+            sent.insert(id.parse().unwrap(), n.as_u64().unwrap());
+        }
+        eprintln!(
+            "{transport}: {} transitions/s from 32 actors, learner peak RSS {} KiB",
+            r["value"],
+            peak_rss_kib(l.id())
+        );
+    }
+    let s = status(&addr);
+    let actors = s["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 64, "{s}");
+    for a in actors {
+        let id = a["actor_id"].as_u64().unwrap();
+        let accounted = a["transitions"].as_u64().unwrap()
+            + a["surplus_transitions"].as_u64().unwrap()
+            + a["stale_transitions"].as_u64().unwrap();
+        assert_eq!(Some(&accounted), sent.get(&id), "actor {id}: {a}");
+    }
+    let surplus = s["surplus_transitions"].as_u64().unwrap();
+    let total: u64 = sent.values().sum();
+    assert!(
+        surplus > total / 2,
+        "the excess is not counted as surplus: {s}"
+    );
+    let rejected = s["rejected"].as_object().unwrap();
+    assert!(
+        rejected.keys().all(|k| k == "stale_version"),
+        "valid messages refused: {s}"
+    );
+    let after = peak_rss_kib(l.id());
+    assert!(
+        after < before + 256 * 1024,
+        "the learner's peak memory grew from {before} KiB to {after} KiB"
+    );
+    signal(l.id(), "-TERM");
+    assert!(l.wait().unwrap().success());
 }

@@ -73,17 +73,30 @@ impl ProcessSpec {
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err);
-        if self.nice != 0 {
-            use std::os::unix::process::CommandExt;
-            let inc = self.nice;
-            // SAFETY: nice(2) in the child between fork and exec; it touches no memory of the
-            // parent and allocates nothing.
-            unsafe {
-                c.pre_exec(move || {
+        use std::os::unix::process::CommandExt;
+        let inc = self.nice;
+        // SAFETY: getpid(2) here, then prctl(2), getppid(2) and nice(2) in the child between
+        // fork and exec; they touch no memory of the parent and allocate nothing.
+        let parent = unsafe { libc::getpid() };
+        unsafe {
+            c.pre_exec(move || {
+                // A supervisor killed outright (SIGKILL, OOM) must not leave its learner and
+                // actors running: they would hold the run folder and its shared memory against
+                // the `--resume` that follows. The child gets SIGTERM (it checkpoints and
+                // exits) when the thread that started it dies, and a supervisor gone before
+                // this point is seen by its parent pid having changed. Every spawn happens
+                // on the supervisor's main thread, which lives as long as it does.
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                if libc::getppid() != parent {
+                    return Err(std::io::Error::other("the supervisor exited"));
+                }
+                if inc != 0 {
                     libc::nice(inc);
-                    Ok(())
-                });
-            }
+                }
+                Ok(())
+            });
         }
         c.spawn().map_err(|source| LaunchError::Spawn {
             name: self.name.clone(),

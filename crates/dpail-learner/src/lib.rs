@@ -29,7 +29,6 @@ use dpail_transport::shm::{ShmLearnerEnd, ShmLimits, prefix_for_run};
 use dpail_transport::{LearnerState, Phase, Reject, Subtrajectory};
 use rand::SeedableRng;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 
 pub use checkpoint::Checkpoint;
@@ -385,6 +384,14 @@ fn shm_pump(hub: Arc<Hub>, end: ShmLearnerEnd, done: Arc<std::sync::atomic::Atom
 /// service, which serve only while the run takes data.
 pub const LIVENESS_SERVICE: &str = "liveness";
 
+/// The accepted connections of `listener` with TCP_NODELAY set: tonic applies its own
+/// `tcp_nodelay` default only to listeners it binds, and without it every short exchange (a
+/// refusal, a status call, a snapshot chunk's acknowledgement) waits on Nagle's algorithm and
+/// the peer's delayed ACK, tens of milliseconds each.
+fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
 /// Serves a hub until `stop` resolves: the learner service, grpc.health.v1 (NOT_SERVING until
 /// the first snapshot and again once the run ends; [`LIVENESS_SERVICE`] SERVING throughout),
 /// reflection v1 and v1alpha, and, with `shm`, the shared-memory ingest. With
@@ -480,7 +487,7 @@ pub async fn serve(
         tokio::spawn(
             tonic::transport::Server::builder()
                 .add_service(service)
-                .serve_with_incoming(TcpListenerStream::new(l)),
+                .serve_with_incoming(incoming(l)),
         )
     });
     let mut builder = tonic::transport::Server::builder()
@@ -494,7 +501,7 @@ pub async fn serve(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(learner)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop)
+        .serve_with_incoming_shutdown(incoming(listener), stop)
         .await;
     if let Some(p) = probe_port {
         p.abort();
@@ -539,6 +546,8 @@ pub async fn run(
         .map(|a| a.to_string());
     let record = serde_json::json!({
         "run_id": facts.run_id,
+        // The process to signal (a supervisor's or an operator's), beside the address.
+        "pid": std::process::id(),
         "env": facts.env,
         "seed": facts.seed,
         "resumed": opts.resume,

@@ -149,6 +149,10 @@ impl Services {
             .publish_subscribe::<[f32]>()
             .max_publishers(limits.max_actors.max(1) + 1)
             .max_subscribers(2)
+            // Every actor process is a node of its own (iceoryx2's default, 20, stopped the
+            // 20th actor on a host with ExceedsMaxNumberOfNodes); the learner, and a
+            // benchmark's or a test's extra node, besides.
+            .max_nodes(limits.max_actors.max(1) + 2)
             .subscriber_max_buffer_size(limits.buffer.max(1))
             .history_size(0)
             .enable_safe_overflow(false)
@@ -162,6 +166,7 @@ impl Services {
             .publish_subscribe::<[u8]>()
             .max_publishers(2)
             .max_subscribers(limits.max_actors.max(1) + 2)
+            .max_nodes(limits.max_actors.max(1) + 2)
             .subscriber_max_buffer_size(1)
             .history_size(1)
             .enable_safe_overflow(true)
