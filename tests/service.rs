@@ -1159,6 +1159,24 @@ fn peak_rss_kib(pid: u32) -> u64 {
         .unwrap()
 }
 
+/// `dpail bench flood` against the learner at `addr` over `transport` with `flags`, on the
+/// run's config overrides `args`; its JSON line.
+fn bench_flood(addr: &str, transport: &str, flags: &[&str], args: &[String]) -> Value {
+    let out = dpail()
+        .args(["bench", "flood", "--addr", addr, "--config", CONFIG])
+        .args(["--transport", transport])
+        .args(flags)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{transport}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    last_json_line(&out.stdout)
+}
+
 /// Floods of hostile messages over both transports (`dpail bench flood`: NaN, wrong sizes,
 /// unknown and stale versions, unknown actors, too long, bad boundaries, empty, and over gRPC
 /// past the message limit) while two honest actors train: none reaches a batch (the honest
@@ -1206,24 +1224,13 @@ fn floods_of_hostile_messages_are_refused_by_reason_while_honest_actors_train() 
     let mut sent: std::collections::BTreeMap<String, u64> = Default::default();
     let (grpc, shm) = (700 * scale, 1400 * scale);
     for (transport, messages) in [("grpc", grpc), ("shm", shm)] {
-        let out = dpail()
-            .args(["bench", "flood", "--addr", &addr, "--config", CONFIG])
-            .args([
-                "--transport",
-                transport,
-                "--messages",
-                &messages.to_string(),
-            ])
-            .args(["--oversized", "2"])
-            .args(&args)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{transport}: {}",
-            String::from_utf8_lossy(&out.stderr)
+        let n = messages.to_string();
+        let r = bench_flood(
+            &addr,
+            transport,
+            &["--messages", &n, "--oversized", "2"],
+            &args,
         );
-        let r = last_json_line(&out.stdout);
         eprintln!("flood: {r}");
         let kinds = r["sent"].as_object().unwrap();
         assert!(kinds.contains_key("stale_version"), "{r}");
@@ -1574,26 +1581,12 @@ fn thirty_two_actors_flooding_a_slow_learner_are_counted_not_held() {
     let before = peak_rss_kib(l.id());
     let mut sent: std::collections::BTreeMap<u64, u64> = Default::default();
     for transport in ["shm", "grpc"] {
-        let out = dpail()
-            .args(["bench", "flood", "--addr", &addr, "--config", CONFIG])
-            .args([
-                "--transport",
-                transport,
-                "--synthetic",
-                "32",
-                "--seconds",
-                "3",
-            ])
-            .args(["--len", "32"])
-            .args(&args)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{transport}: {}",
-            String::from_utf8_lossy(&out.stderr)
+        let r = bench_flood(
+            &addr,
+            transport,
+            &["--synthetic", "32", "--seconds", "3", "--len", "32"],
+            &args,
         );
-        let r = last_json_line(&out.stdout);
         let by_actor = r["transitions_sent"].as_object().unwrap();
         assert_eq!(by_actor.len(), 32, "{r}");
         for (id, n) in by_actor {
