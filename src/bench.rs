@@ -125,7 +125,7 @@ fn emit(
     (value, min, max): (f64, f64, f64),
     unit: &str,
     extra: serde_json::Value,
-) {
+) -> std::io::Result<()> {
     let mut rec = serde_json::json!({
         "bench": bench, "env": env, "batch": 1, "horizon": null,
         "value": value, "min": min, "max": max, "unit": unit,
@@ -134,7 +134,7 @@ fn emit(
     if let (Some(r), Some(e)) = (rec.as_object_mut(), extra.as_object()) {
         r.extend(e.clone());
     }
-    println!("{rec}");
+    outln!("{rec}")
 }
 
 fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyhow::Result<()> {
@@ -184,7 +184,7 @@ fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyh
                     "threads": t, "runs": runs,
                     "blas": if dpail_model::ops::blas::openblas() { "openblas" } else { "gemm" },
                 }),
-            );
+            )?;
         }
     }
     Ok(())
@@ -225,7 +225,7 @@ fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {
             "steps/s",
             serde_json::json!({"window_s": seconds, "runs": runs,
                 "episodes_per_1k_steps": 1000.0 * episodes as f64 / steps.max(1) as f64}),
-        );
+        )?;
     }
     // Raw mj_step on each distinct model, no environment logic around it.
     for name in [
@@ -255,7 +255,7 @@ fn bench_env(seconds: f64, runs: usize) -> anyhow::Result<()> {
             "mj_step/s",
             serde_json::json!({"window_s": seconds, "runs": runs, "timestep": sim.timestep(),
                 "note": "ctrl re-drawn every 5 steps; state is never reset"}),
-        );
+        )?;
     }
     Ok(())
 }
@@ -341,7 +341,7 @@ fn bench_model(
                             r.extend(e.clone());
                         }
                     }
-                    println!("{rec}");
+                    outln!("{rec}")
                 };
             let net = burn::module::Module::valid(&policy.net);
             for b in [1usize, 64, 256] {
@@ -351,7 +351,7 @@ fn bench_model(
                 let (sec, st) = timed(runs, 0.25, || {
                     let _ = net.forward(x.clone(), t.clone()).into_data();
                 });
-                emit_rec("forward", b, sec * 1e3, "ms/forward", st);
+                emit_rec("forward", b, sec * 1e3, "ms/forward", st)?;
             }
             let mut rng = ChaCha8Rng::seed_from_u64(0);
             for &k in sample_steps {
@@ -370,14 +370,14 @@ fn bench_model(
                     if k > 0 {
                         st["sample_steps"] = k.into();
                     }
-                    emit_rec("sample_loop", b, sec, "s/loop", st.clone());
+                    emit_rec("sample_loop", b, sec, "s/loop", st.clone())?;
                     emit_rec(
                         "sample_actions",
                         b,
                         (b * horizon) as f64 / sec,
                         "actions/s",
                         st,
-                    );
+                    )?;
                 }
             }
             for &b in train_batches {
@@ -404,7 +404,7 @@ fn bench_model(
                         },
                     );
                 });
-                emit_rec("dpail_update", b, 1.0 / sec, "updates/s", st);
+                emit_rec("dpail_update", b, 1.0 / sec, "updates/s", st)?;
             }
         }
     }

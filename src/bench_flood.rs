@@ -184,7 +184,7 @@ pub fn run(a: FloodArgs) -> anyhow::Result<()> {
     }
     let secs = start.elapsed().as_secs_f64();
     let n: u64 = sent.values().sum();
-    println!(
+    outln!(
         "{}",
         serde_json::json!({
             "bench": "flood",
@@ -197,7 +197,7 @@ pub fn run(a: FloodArgs) -> anyhow::Result<()> {
             "value": n as f64 / secs,
             "unit": "messages/s",
         })
-    );
+    )?;
     Ok(())
 }
 
@@ -271,7 +271,7 @@ fn synthetic(a: &FloodArgs, cfg: &RunConfig) -> anyhow::Result<()> {
     let secs = start.elapsed().as_secs_f64();
     let total: u64 = sent.iter().map(|(_, n)| n).sum();
     let by_actor: BTreeMap<String, u64> = sent.iter().map(|(id, n)| (id.to_string(), *n)).collect();
-    println!(
+    outln!(
         "{}",
         serde_json::json!({
             "bench": "flood-synthetic",
@@ -283,7 +283,7 @@ fn synthetic(a: &FloodArgs, cfg: &RunConfig) -> anyhow::Result<()> {
             "value": total as f64 / secs,
             "unit": "transitions/s",
         })
-    );
+    )?;
     Ok(())
 }
 

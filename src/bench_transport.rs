@@ -106,18 +106,18 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         link.send(&sub)?;
         sent += 1;
     }
-    println!(
+    outln!(
         "{}",
         serde_json::json!({ "sent": sent, "secs": start.elapsed().as_secs_f64() })
-    );
+    )?;
     let mut have = 0;
     while have < a.snapshots {
         if let Some(s) = link.newest_snapshot()? {
             if s.version > 0 {
-                println!(
+                outln!(
                     "{}",
                     serde_json::json!({ "version": s.version, "held_ns": now_ns().to_string(), "bytes": s.bytes.len() })
-                );
+                )?;
                 have = s.version;
             }
         } else {
@@ -247,14 +247,14 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
             let subs = got_transitions as f64 / a.len as f64;
             let bytes_per_sub = (a.len * 6 * 4 + 40) as f64;
             let rate = subs / secs;
-            println!(
+            outln!(
                 "{}",
                 serde_json::json!({
                     "bench": "transport_throughput", "transport": transport, "actors": n,
                     "subtrajectory_len": a.len, "value": rate, "unit": "subtrajectories/s",
                     "mb_per_s": rate * bytes_per_sub / 1e6, "sent": sent, "received": subs,
                 })
-            );
+            )?;
             // Snapshot fan-out: publish, then wait for every peer to say it holds it.
             let mut lat = Vec::new();
             for v in 1..=a.snapshots {
@@ -277,14 +277,14 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 lat.push(worst as f64 / 1e6);
             }
             lat.sort_by(f64::total_cmp);
-            println!(
+            outln!(
                 "{}",
                 serde_json::json!({
                     "bench": "snapshot_to_all_actors", "transport": transport, "actors": n,
                     "snapshot_bytes": a.snapshot_bytes, "value": lat[lat.len() / 2], "unit": "ms",
                     "max_ms": lat.last(), "runs": lat.len(),
                 })
-            );
+            )?;
             for mut p in peers {
                 let _ = p.wait();
             }

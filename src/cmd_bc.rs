@@ -53,6 +53,6 @@ pub fn run(args: BcArgs) -> anyhow::Result<()> {
     };
     let stop = dpail_io::process::stop_on_signal();
     let summary = bc::run(&opts, &stop)?;
-    println!("{}", serde_json::to_string(&summary)?);
+    outln!("{}", serde_json::to_string(&summary)?)?;
     Ok(())
 }

@@ -168,12 +168,12 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             bar.finish_and_clear();
             ds.write(&out)
                 .with_context(|| format!("writing {}", out.display()))?;
-            println!("{}", serde_json::to_string(&summary(&ds, &out))?);
+            outln!("{}", serde_json::to_string(&summary(&ds, &out))?)?;
             Ok(())
         }
         DemosCommand::Info { file } => {
             let ds = Dataset::read(&file)?;
-            println!("{}", serde_json::to_string_pretty(&summary(&ds, &file))?);
+            outln!("{}", serde_json::to_string_pretty(&summary(&ds, &file))?)?;
             Ok(())
         }
         DemosCommand::Merge { files, out } => {
@@ -183,7 +183,7 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let ds = Dataset::merge(parts)?;
             ds.write(&out)?;
-            println!("{}", serde_json::to_string(&summary(&ds, &out))?);
+            outln!("{}", serde_json::to_string(&summary(&ds, &out))?)?;
             Ok(())
         }
         DemosCommand::Import {
@@ -195,17 +195,17 @@ pub fn run(cmd: DemosCommand) -> anyhow::Result<()> {
             let modes = (!modes.is_empty()).then_some(modes.as_slice());
             let ds = dpail_data::demos::import_demos(&files, modes, &env)?;
             ds.write(&out)?;
-            println!("{}", serde_json::to_string(&summary(&ds, &out))?);
+            outln!("{}", serde_json::to_string(&summary(&ds, &out))?)?;
             Ok(())
         }
         DemosCommand::Replay { file, episodes } => replay(&file, episodes),
         DemosCommand::Plot { file, out } => {
             let ds = Dataset::read(&file)?;
             crate::cmd_plot::dataset_picture(&ds, &out)?;
-            println!(
+            outln!(
                 "{}",
                 serde_json::json!({ "pictures": [out.display().to_string()] })
-            );
+            )?;
             Ok(())
         }
     }
@@ -450,7 +450,7 @@ fn record_to<D: dpail_experts::Demonstrator>(
     ds.write(out)
         .with_context(|| format!("writing {}", out.display()))?;
     let _ = std::fs::remove_file(&partial);
-    println!("{}", serde_json::to_string(&summary(&ds, out))?);
+    outln!("{}", serde_json::to_string(&summary(&ds, out))?)?;
     Ok(())
 }
 
@@ -549,7 +549,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
             "one_step_max_qpos_diff": one_qpos, "one_step_max_reward_diff": one_reward,
             "one_step_mean_qpos_diff": sum_qpos, "one_step_mean_reward_diff": sum_reward,
         });
-        println!("{row}");
+        outln!("{row}")?;
         rows.push((
             recorded,
             ret,
@@ -561,7 +561,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
         ));
     }
     let n = rows.len().max(1) as f64;
-    println!(
+    outln!(
         "{}",
         serde_json::json!({
             "file": file, "env": ds.meta.env, "episodes": rows.len(),
@@ -574,7 +574,7 @@ fn replay(file: &std::path::Path, episodes: Option<usize>) -> anyhow::Result<()>
             "one_step_mean_reward_diff": rows.iter().map(|r| r.6).sum::<f64>() / n,
             "max_episode_steps": spec.max_episode_steps,
         })
-    );
+    )?;
     Ok(())
 }
 

@@ -45,7 +45,7 @@ pub fn run(cmd: EnvCommand) -> anyhow::Result<()> {
     match cmd {
         EnvCommand::List => {
             for name in ENV_NAMES {
-                println!("{}", serde_json::to_string(&env::spec_of(name)?)?);
+                outln!("{}", serde_json::to_string(&env::spec_of(name)?)?)?;
             }
             Ok(())
         }
@@ -103,7 +103,7 @@ pub fn run(cmd: EnvCommand) -> anyhow::Result<()> {
             if out["obs"].as_array().is_some_and(|a| a.is_empty()) && !actions.is_empty() {
                 bail!("no step was taken");
             }
-            println!("{out}");
+            outln!("{out}")?;
             Ok(())
         }
     }

@@ -289,14 +289,14 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             tracing::warn!("could not report the evaluation to {addr}: {e}");
         }
     }
-    println!(
+    outln!(
         "{}",
         serde_json::to_string(&serde_json::json!({
             "eval": out.display().to_string(),
             "score": result["score"], "entropy": result["entropy"], "mmd": result["mmd"],
             "version": result["version"],
         }))?
-    );
+    )?;
     Ok(())
 }
 

@@ -58,7 +58,7 @@ pub fn run(cmd: ExpertsCommand) -> anyhow::Result<()> {
         ExpertsCommand::Eval(a) => eval_expert(a),
         ExpertsCommand::Plot { run_dir } => {
             let out = learning_curve(&run_dir)?;
-            println!("{}", out.display());
+            outln!("{}", out.display())?;
             Ok(())
         }
     }
@@ -149,14 +149,14 @@ fn train_expert(a: TrainArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let png = learning_curve(&a.run_dir)?;
-    println!(
+    outln!(
         "{}",
         serde_json::json!({
             "run_dir": a.run_dir, "env": e.env, "mode": e.mode, "seed": e.seed,
             "step": run.step, "episode": run.episode, "stopped": run.step < e.steps,
             "learning_curve": png,
         })
-    );
+    )?;
     Ok(())
 }
 
@@ -169,7 +169,7 @@ fn eval_expert(a: EvalArgs) -> anyhow::Result<()> {
     let (mut policy, meta) = ExpertPolicy::load(&path)?;
     let mut env = dpail_env::make(&policy.env, Some(policy.mode))?;
     let r = train::evaluate(&mut policy, env.as_mut(), a.episodes)?;
-    println!(
+    outln!(
         "{}",
         serde_json::json!({
             "expert": path, "env": policy.env, "mode": policy.mode,
@@ -178,7 +178,7 @@ fn eval_expert(a: EvalArgs) -> anyhow::Result<()> {
             "progress_mean": r.progress_mean, "displacement_mean": r.displacement_mean,
             "terminated": r.terminated, "successes": r.successes,
         })
-    );
+    )?;
     Ok(())
 }
 

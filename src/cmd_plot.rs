@@ -499,10 +499,10 @@ pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
 pub fn plot(args: PlotArgs) -> anyhow::Result<()> {
     let files = plot_run(&args.run)?;
-    println!(
+    outln!(
         "{}",
         serde_json::json!({ "pictures": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>() })
-    );
+    )?;
     Ok(())
 }
 

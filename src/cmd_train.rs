@@ -176,38 +176,41 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     let tls = args.tls.client_tls();
     let s = rt.block_on(fetch_status(&args.learner, token.as_ref(), tls.as_ref()))?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
+        outln!("{}", serde_json::to_string_pretty(&status_json(&s))?)?;
         return Ok(());
     }
     let st = s.state.unwrap_or_default();
     let u = s.last_update.clone().unwrap_or_default();
-    println!(
+    outln!(
         "run {} ({}, seed {}), up {:.0} s",
-        s.run_id, s.env, s.seed, s.uptime_s
-    );
-    println!(
+        s.run_id,
+        s.env,
+        s.seed,
+        s.uptime_s
+    )?;
+    outln!(
         "iteration {}/{} {}, snapshot version {}",
         st.iteration,
         st.iterations,
         phase_name(st.phase),
         s.snapshot_version.map_or("none".into(), |v| v.to_string())
-    );
+    )?;
     if let Some(w) = &s.warm_start {
-        println!(
+        outln!(
             "{}{}",
             warm_start_line(w),
             if w.done { " (done)" } else { "" }
-        );
+        )?;
     }
-    println!(
+    outln!(
         "transitions: {}/{} this iteration, {} in total ({} surplus), {:.0}/s while collecting",
         s.transitions_this_iteration,
         s.transitions_per_iteration,
         s.transitions_total,
         s.surplus_transitions,
         s.transitions_per_s
-    );
-    println!(
+    )?;
+    outln!(
         "last iteration: collect {:.2} s, update {:.2} s ({} steps, {:.2}/s); loss {:.4} (expert {:.4}, generated {:.4}, gap {:.4})",
         s.last_collect_s,
         s.last_update_s,
@@ -217,12 +220,12 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         u.l_expert,
         u.l_generated,
         u.gap_expert
-    );
+    )?;
     let q = |v: &[f64]| match v {
         [a, b, c] => format!("{a:.1} / {b:.1} / {c:.1}"),
         _ => "-".into(),
     };
-    println!(
+    outln!(
         "terms: κ·gap 10/50/90 % expert {}, generated {} (κ_G {:.1}); saturated {:.0} % / {:.0} %; gradient norm {:.3} / {:.3}",
         q(&u.arg_expert),
         q(&u.arg_generated),
@@ -231,20 +234,24 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         100.0 * u.saturated_generated,
         u.grad_norm_expert,
         u.grad_norm_generated
-    );
+    )?;
     if let Some(e) = s.last_evaluation {
-        println!(
+        outln!(
             "last evaluation (version {}): score {:.3}, entropy {:.3}, mmd {:.4} over {} episodes",
-            e.version, e.score, e.entropy, e.mmd, e.episodes
-        );
+            e.version,
+            e.score,
+            e.entropy,
+            e.mmd,
+            e.episodes
+        )?;
     }
     if s.lockstep_actors > 0 {
-        println!(
+        outln!(
             "actors (lockstep over slots 0..{}, each owing its quota of every iteration):",
             s.lockstep_actors - 1
-        );
+        )?;
     } else {
-        println!("actors (first come, first taken):");
+        outln!("actors (first come, first taken):")?;
     }
     for a in &s.actors {
         let quota = if a.quota > 0 {
@@ -252,7 +259,7 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
         } else {
             String::new()
         };
-        println!(
+        outln!(
             "  #{:<3} slot {:<2} {:<4} {}:{} {} envs: {} transitions ({}{quota} this iteration), {} subtrajectories, seen {:.1} s ago",
             a.actor_id,
             a.slot,
@@ -264,17 +271,17 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
             a.transitions_this_iteration,
             a.subtrajectories,
             a.last_seen_s
-        );
+        )?;
     }
     if s.rejected.is_empty() {
-        println!("rejected: none");
+        outln!("rejected: none")?;
     } else {
         let r: Vec<String> = s
             .rejected
             .iter()
             .map(|r| format!("{} {}", r.reason, r.count))
             .collect();
-        println!("rejected: {}", r.join(", "));
+        outln!("rejected: {}", r.join(", "))?;
     }
     Ok(())
 }
@@ -642,6 +649,6 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let mut v: serde_json::Value = serde_json::from_str(&summary)?;
     v["run_dir"] = run_dir.display().to_string().into();
     v["actor_restarts"] = actors.restarts().into();
-    println!("{}", serde_json::to_string(&v)?);
+    outln!("{}", serde_json::to_string(&v)?)?;
     Ok(())
 }

@@ -1,5 +1,14 @@
-//! `dpail`: the one front-end command. Subcommands are thin: the work lives in `dpail-common`
+//! `dpail`: the one front-end command. Subcommands are thin: the work lives in the library crates
 //! (and, for the service, in the learner and actor crates).
+
+/// `println!` that returns the write's error instead of panicking, so that a reader who closes
+/// the pipe early (`dpail status | head`) ends the command quietly ([`main`]).
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($t)*)
+    }};
+}
 
 mod bench;
 mod bench_flood;
@@ -59,7 +68,7 @@ fn main() -> anyhow::Result<()> {
     dpail_io::process::init_logging();
     dpail_env::route_mujoco_logs();
     dpail_model::backend::init_cpu_threads();
-    match Cli::parse().command {
+    let result = match Cli::parse().command {
         Command::Env(c) => cmd_env::run(c),
         Command::Experts(c) => cmd_experts::run(c),
         Command::Demos(c) => cmd_demos::run(c),
@@ -71,5 +80,17 @@ fn main() -> anyhow::Result<()> {
         Command::Plot(a) => cmd_plot::plot(a),
         Command::Learner(f) => dpail_learner::cli::run_flags(f),
         Command::Actor(f) => dpail_actor::cli::run_flags(f),
+    };
+    // A closed stdout is the reader's choice, not a failure of the command (as for `cat`).
+    match result {
+        Err(e) if is_broken_pipe(&e) => Ok(()),
+        r => r,
     }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }

@@ -17,6 +17,24 @@ fn run_ok(cmd: &mut Command) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+#[test]
+fn a_reader_closing_the_pipe_early_ends_a_command_quietly() {
+    // `dpail env list | head -0`: the pipe's reading end is closed before dpail writes, so
+    // its first line meets EPIPE. Rust ignores SIGPIPE, so without care println! panics
+    // (exit 101, "failed printing to stdout"); the command is expected to stop quietly.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = dpail()
+        .args(["env", "list"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{}: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
 #[derive(serde::Deserialize)]
 struct Reference {
     env: String,

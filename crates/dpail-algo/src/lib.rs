@@ -6,6 +6,6 @@ pub mod eval;
 pub mod objective;
 
 pub use objective::{
-    DpailConfig, GeneratedOldError, RestoreError, SATURATED_ARG, SnapshotUpdate, StepStats,
-    TermDiagnostics, Trainer, TrainerState, WindowErrors,
+    DpailConfig, ErrorSpace, GeneratedOldError, RestoreError, SATURATED_ARG, SnapshotUpdate,
+    StepStats, TermDiagnostics, Trainer, TrainerState, WindowErrors,
 };

@@ -9,7 +9,8 @@
 //! with κ = N·C_i held constant (the authors' coef·N = 100), κ_G = κ unless
 //! `generated_kappa` says otherwise (or `generated_median_arg` adapts it during the run), and
 //! ê_old the snapshot's error on generated windows as configured ([`GeneratedOldError`]).
-//! `generated_term = false` leaves the second term out.
+//! `generated_term = false` leaves the second term out; `error_space = "prediction"` measures
+//! e(τ) as the x0 error when the network predicts the sample ([`ErrorSpace`]).
 //!
 //! Each step also reports where the two terms sit on their sigmoids ([`TermDiagnostics`]): a
 //! term whose argument is far right of 0 is saturated, log σ ≈ 0 with no gradient, and an
@@ -36,6 +37,24 @@ pub enum GeneratedOldError {
     Zero,
     /// θ_old's error as it is.
     Raw,
+}
+
+/// In what terms a window's error e(τ) is measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorSpace {
+    /// The paper's Eq. 9/10: the noise error ε − ε_θ, implied from the x0 estimate when the
+    /// network predicts the sample. For an x0-predicting network that is the x0 error
+    /// weighted by the step's signal-to-noise ratio ᾱ/(1 − ᾱ), which spans about three
+    /// orders of magnitude over a cosine schedule, so the surrogate learns almost only from
+    /// the least-noised steps.
+    #[default]
+    Noise,
+    /// The error of the network's own output: the noise error for an ε-predicting network
+    /// (the same as `noise`), the x0 error for an x0-predicting one, every step weighted
+    /// alike, as Diffusion-BC trains it. The constant κ already drops the bound's per-step
+    /// weights (as Diffusion-DPO does); this drops them in the network's parameterisation.
+    Prediction,
 }
 
 /// How θ_old follows θ after each iteration.
@@ -80,6 +99,13 @@ pub struct DpailConfig {
     /// Leave the conditioned first state out of the error (it is given, not denoised); the
     /// authors' code keeps it in.
     pub mask_condition: bool,
+    /// Weight of the first transition's action entries in both terms' errors (Diffuser's
+    /// locomotion `action_weight`, as `learner.bc_action_weight` is for Diffusion-BC): the
+    /// first action is the one an actor executes first, and with weight 1 it is 6 of ~190
+    /// entries of a HalfCheetah window, so the surrogate barely watches it. 1: the paper's error.
+    pub action_weight: f64,
+    /// In what terms e(τ) is measured ([`ErrorSpace`]; the paper's: `noise`).
+    pub error_space: ErrorSpace,
     /// Global gradient-norm clip (authors: 0.5); 0 turns it off.
     pub grad_clip: f64,
     pub lr: f64,
@@ -103,6 +129,8 @@ impl Default for DpailConfig {
             snapshot_update: SnapshotUpdate::Copy,
             shared_noise: true,
             mask_condition: true,
+            action_weight: 1.0,
+            error_space: ErrorSpace::Noise,
             grad_clip: 0.5,
             lr: 2e-4,
             seed: 0,
@@ -346,7 +374,7 @@ impl Trainer {
 
     /// The error's per-entry weights, B × H × D: the given first state left out when
     /// `mask_condition` is set, the first transition's actions weighted by
-    /// `first_action_weight` (Diffusion-BC's action weight; 1 for the DPAIL surrogate).
+    /// `first_action_weight` (Diffusion-BC's `bc_action_weight`, the surrogate's `action_weight`).
     /// `None` when every weight would be 1.
     fn entry_weights(&self, b: usize, first_action_weight: f32) -> Option<Tensor<3>> {
         if !self.config.mask_condition && first_action_weight == 1.0 {
@@ -390,6 +418,7 @@ impl Trainer {
         Draw {
             be,
             bg,
+            x0,
             steps,
             xt,
             eps,
@@ -416,28 +445,34 @@ impl Trainer {
         let t_f: Vec<f32> = draw.steps[rows.clone()].iter().map(|&s| s as f32).collect();
         let t_ad = Tensor::<1>::from_data(TensorData::new(t_f.clone(), [b]), &ad);
         let t_plain = Tensor::<1>::from_data(TensorData::new(t_f, [b]), plain);
-        let mask = self.entry_weights(b, 1.0);
+        let mask = self.entry_weights(b, self.config.action_weight as f32);
         let (xt_old, eps_old) = match &draw.old {
             Some((x, e)) => (part(x), part(e)),
             None => (part(&draw.xt), part(&draw.eps)),
         };
         let steps = &draw.steps[rows.clone()];
+        let out_theta = theta.forward(tens(part(&draw.xt), &ad), t_ad);
+        let out_old = self.snapshot.forward(tens(xt_old.clone(), plain), t_plain);
+        if self.config.error_space == ErrorSpace::Prediction
+            && self.model.prediction == Prediction::Sample
+        {
+            let x0 = part(&draw.x0);
+            let e_theta = window_error(
+                tens(x0.clone(), &ad),
+                out_theta,
+                mask.clone().map(|m| m.to_device(&ad)),
+            );
+            let e_old = window_error(tens(x0, plain), out_old, mask);
+            return (e_theta, e_old);
+        }
         let e_theta = window_error(
             tens(part(&draw.eps), &ad),
-            self.implied_noise(
-                theta.forward(tens(part(&draw.xt), &ad), t_ad),
-                tens(part(&draw.xt), &ad),
-                steps,
-            ),
+            self.implied_noise(out_theta, tens(part(&draw.xt), &ad), steps),
             mask.clone().map(|m| m.to_device(&ad)),
         );
         let e_old = window_error(
             tens(eps_old, plain),
-            self.implied_noise(
-                self.snapshot.forward(tens(xt_old.clone(), plain), t_plain),
-                tens(xt_old, plain),
-                steps,
-            ),
+            self.implied_noise(out_old, tens(xt_old, plain), steps),
             mask,
         );
         (e_theta, e_old)
@@ -828,6 +863,8 @@ fn scalar(t: Tensor<1>) -> f64 {
 struct Draw {
     be: usize,
     bg: usize,
+    /// The clean windows, expert then generated.
+    x0: Vec<f32>,
     steps: Vec<usize>,
     xt: Vec<f32>,
     eps: Vec<f32>,

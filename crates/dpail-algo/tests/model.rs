@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 use dpail_algo::objective::Windows;
-use dpail_algo::{DpailConfig, GeneratedOldError, Trainer};
+use dpail_algo::{DpailConfig, ErrorSpace, GeneratedOldError, Trainer};
 use dpail_model::{
     DiffusionPolicy, ModelConfig, Normalizer, Prediction, Sampler, load_policy, save_policy,
 };
@@ -929,5 +929,125 @@ fn bc_action_weight_scales_only_the_first_action_entries() {
     assert!(
         ((l3 - l1) - 2.0 * slope).abs() <= 1e-4 * (1.0 + l1.abs()),
         "{l1} {l2} {l3}"
+    );
+}
+
+#[test]
+fn surrogate_action_weight_scales_only_the_first_action_entries_of_both_terms() {
+    // e(τ) = Σ other entries + w · Σ first-action entries at the same θ and noise, so every
+    // window's error, expert and generated, θ's and θ_old's, is affine in w with a positive
+    // slope; w = 1 is the paper's error.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 34);
+    let (ex, gen_) = (random_windows(4, 8 * 5, 5), random_windows(3, 8 * 5, 6));
+    let errors = |w: f64| {
+        let dcfg = DpailConfig {
+            action_weight: w,
+            ..DpailConfig::default()
+        };
+        let t = Trainer::new(&p, dcfg, &Device::flex());
+        let e = t.window_errors(
+            Windows {
+                data: &ex,
+                count: 4,
+            },
+            Windows {
+                data: &gen_,
+                count: 3,
+            },
+            11,
+        );
+        [
+            e.expert_theta,
+            e.expert_old,
+            e.generated_theta,
+            e.generated_old,
+        ]
+        .concat()
+    };
+    let (e1, e2, e3) = (errors(1.0), errors(2.0), errors(3.0));
+    assert_eq!(e1.len(), 14);
+    for k in 0..e1.len() {
+        let slope = e2[k] - e1[k];
+        assert!(
+            slope > 1e-6,
+            "window {k}: the first action carries error: {e1:?} {e2:?}"
+        );
+        assert!(
+            ((e3[k] - e1[k]) - 2.0 * slope).abs() <= 1e-4 * (1.0 + e1[k].abs()),
+            "window {k}: {} {} {}",
+            e1[k],
+            e2[k],
+            e3[k]
+        );
+    }
+}
+
+#[test]
+fn prediction_error_space_is_the_noise_error_without_its_signal_to_noise_weight() {
+    // For an x0-predicting network the implied noise error is √ᾱ/√(1−ᾱ)·(x0 − x̂0) on every
+    // denoised entry, so each window's noise-space error is its prediction-space error times
+    // the SNR ᾱ/(1−ᾱ) of its step; for an ε-predicting network the two spaces are one.
+    let (ex, gen_) = (random_windows(5, 8 * 5, 7), random_windows(4, 8 * 5, 8));
+    let errors = |cfg: &ModelConfig, space: ErrorSpace| {
+        let p = policy(cfg, 35);
+        let dcfg = DpailConfig {
+            error_space: space,
+            ..DpailConfig::default()
+        };
+        let t = Trainer::new(&p, dcfg, &Device::flex());
+        let e = t.window_errors(
+            Windows {
+                data: &ex,
+                count: 5,
+            },
+            Windows {
+                data: &gen_,
+                count: 4,
+            },
+            12,
+        );
+        let snr: Vec<f64> = (0..t.schedule.len())
+            .map(|i| (t.schedule.sqrt_acp[i] / t.schedule.sqrt_1m_acp[i]).powi(2))
+            .collect();
+        let all = [
+            e.expert_theta,
+            e.expert_old,
+            e.generated_theta,
+            e.generated_old,
+        ]
+        .concat();
+        (all, snr)
+    };
+    let sample = ModelConfig {
+        prediction: Prediction::Sample,
+        ..small(3, 2, 8)
+    };
+    let (noise, snr) = errors(&sample, ErrorSpace::Noise);
+    let (pred, _) = errors(&sample, ErrorSpace::Prediction);
+    assert_eq!(noise.len(), 18);
+    let mut ratios = Vec::new();
+    for (k, (n, p)) in noise.iter().zip(&pred).enumerate() {
+        assert!(*p > 1e-6, "window {k}: x0 error {p}");
+        let r = n / p;
+        assert!(
+            snr.iter().any(|s| (r - s).abs() <= 2e-3 * s),
+            "window {k}: ratio {r} is no step's SNR {snr:?}"
+        );
+        ratios.push(r);
+    }
+    assert!(
+        ratios
+            .iter()
+            .any(|r| (r - ratios[0]).abs() > 1e-3 * ratios[0]),
+        "the windows' steps differ, so their weights do: {ratios:?}"
+    );
+    let eps = ModelConfig {
+        prediction: Prediction::Epsilon,
+        ..small(3, 2, 8)
+    };
+    assert_eq!(
+        errors(&eps, ErrorSpace::Noise).0,
+        errors(&eps, ErrorSpace::Prediction).0
     );
 }

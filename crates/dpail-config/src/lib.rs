@@ -324,6 +324,12 @@ impl RunConfig {
                 return bad(format!("[dpail] {key} {k} must be positive"));
             }
         }
+        if !(d.action_weight.is_finite() && d.action_weight > 0.0) {
+            return bad(format!(
+                "[dpail] action_weight {} must be a positive number (1: unweighted)",
+                d.action_weight
+            ));
+        }
         if !(d.generated_median_arg.is_finite() && d.generated_median_arg >= 0.0) {
             return bad(format!(
                 "[dpail] generated_median_arg {} must be 0 (κ_G fixed) or positive",
@@ -490,6 +496,16 @@ mod tests {
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=0".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["learner.bc_action_weight=10".into()], "t").is_ok());
         assert!(RunConfig::from_toml("", &["dpail.threads=0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["dpail.action_weight=0".into()], "t").is_err());
+        assert!(RunConfig::from_toml("", &["dpail.action_weight=-1".into()], "t").is_err());
+        let weighted = RunConfig::from_toml("", &["dpail.action_weight=10".into()], "t");
+        assert_eq!(weighted.unwrap().dpail.action_weight, 10.0);
+        let space = RunConfig::from_toml("", &["dpail.error_space=\"prediction\"".into()], "t");
+        assert_eq!(
+            space.unwrap().dpail.error_space,
+            dpail_algo::ErrorSpace::Prediction
+        );
+        assert!(RunConfig::from_toml("", &["dpail.error_space=\"x0\"".into()], "t").is_err());
         assert!(RunConfig::from_toml("", &["dpail.generated_median_arg=-1".into()], "t").is_err());
         let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
         assert_eq!(adaptive.unwrap().dpail.generated_median_arg, 2.0);
