@@ -9,7 +9,7 @@ use dpail_proto::{self as proto, learner_client::LearnerClient};
 use serde_json::Value;
 
 mod support;
-use support::{CONFIG, Reaped, dpail, signal, train_command};
+use support::{CONFIG, Reaped, dpail, run_ok, signal, train_command};
 
 /// A model and budget small enough for a test to train in seconds.
 fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
@@ -56,16 +56,7 @@ fn wait_for_learner(run_dir: &Path, child: &mut Child) -> String {
 }
 
 fn status(addr: &str) -> Value {
-    let out = dpail()
-        .args(["status", "--json", "--addr", addr])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    serde_json::from_str(&run_ok(dpail().args(["status", "--json", "--addr", addr]))).unwrap()
 }
 
 fn last_json_line(out: &[u8]) -> Value {
@@ -1162,19 +1153,14 @@ fn peak_rss_kib(pid: u32) -> u64 {
 /// `dpail bench flood` against the learner at `addr` over `transport` with `flags`, on the
 /// run's config overrides `args`; its JSON line.
 fn bench_flood(addr: &str, transport: &str, flags: &[&str], args: &[String]) -> Value {
-    let out = dpail()
-        .args(["bench", "flood", "--addr", addr, "--config", CONFIG])
-        .args(["--transport", transport])
-        .args(flags)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{transport}: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = run_ok(
+        dpail()
+            .args(["bench", "flood", "--addr", addr, "--config", CONFIG])
+            .args(["--transport", transport])
+            .args(flags)
+            .args(args),
     );
-    last_json_line(&out.stdout)
+    last_json_line(out.as_bytes())
 }
 
 /// Floods of hostile messages over both transports (`dpail bench flood`: NaN, wrong sizes,

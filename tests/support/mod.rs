@@ -29,6 +29,19 @@ pub fn train_command(run: &Path, actors: usize) -> Command {
     c
 }
 
+/// Runs `cmd`, which must succeed; its standard output.
+#[allow(dead_code)] // each test binary compiles this module; not all of them use it
+pub fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("dpail runs");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).expect("UTF-8 output")
+}
+
 /// Sends `sig` (e.g. "-TERM") to process `pid` with kill(1), which must succeed.
 pub fn signal(pid: impl std::fmt::Display, sig: &str) {
     assert!(

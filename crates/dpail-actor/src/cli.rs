@@ -1,5 +1,6 @@
 //! The actor's command line, shared by `dpail-actor` and `dpail actor`.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 
 use dpail_config::RunConfig;
@@ -89,7 +90,12 @@ pub fn run_flags(flags: ActorFlags) -> anyhow::Result<()> {
         metrics_listen: flags.metrics_listen,
     };
     let summary = crate::run(&opts, stop.clone())?;
-    println!("{}", serde_json::to_string(&summary)?);
+    // An error, not println!'s panic, when the reader has gone: `dpail` ends quietly on it.
+    writeln!(
+        std::io::stdout().lock(),
+        "{}",
+        serde_json::to_string(&summary)?
+    )?;
     if flags.idle_when_finished && summary.finished {
         tracing::info!("the run has ended; idle until stopped");
         while !stop.load(std::sync::atomic::Ordering::SeqCst) {

@@ -447,34 +447,38 @@ impl Trainer {
         let t_plain = Tensor::<1>::from_data(TensorData::new(t_f, [b]), plain);
         let mask = self.entry_weights(b, self.config.action_weight as f32);
         let (xt_old, eps_old) = match &draw.old {
-            Some((x, e)) => (part(x), part(e)),
-            None => (part(&draw.xt), part(&draw.eps)),
+            Some((x, e)) => (x, e),
+            None => (&draw.xt, &draw.eps),
         };
         let steps = &draw.steps[rows.clone()];
-        let out_theta = theta.forward(tens(part(&draw.xt), &ad), t_ad);
-        let out_old = self.snapshot.forward(tens(xt_old.clone(), plain), t_plain);
-        if self.config.error_space == ErrorSpace::Prediction
+        let xt = tens(part(&draw.xt), &ad);
+        let xt_old = tens(part(xt_old), plain);
+        let out_theta = theta.forward(xt.clone(), t_ad);
+        let out_old = self.snapshot.forward(xt_old.clone(), t_plain);
+        // What each output is measured against: the clean window in x0 terms, else the noise.
+        let ((target, estimate), (target_old, estimate_old)) = if self.config.error_space
+            == ErrorSpace::Prediction
             && self.model.prediction == Prediction::Sample
         {
             let x0 = part(&draw.x0);
-            let e_theta = window_error(
-                tens(x0.clone(), &ad),
-                out_theta,
-                mask.clone().map(|m| m.to_device(&ad)),
-            );
-            let e_old = window_error(tens(x0, plain), out_old, mask);
-            return (e_theta, e_old);
-        }
-        let e_theta = window_error(
-            tens(part(&draw.eps), &ad),
-            self.implied_noise(out_theta, tens(part(&draw.xt), &ad), steps),
-            mask.clone().map(|m| m.to_device(&ad)),
-        );
-        let e_old = window_error(
-            tens(eps_old, plain),
-            self.implied_noise(out_old, tens(xt_old, plain), steps),
-            mask,
-        );
+            (
+                (tens(x0.clone(), &ad), out_theta),
+                (tens(x0, plain), out_old),
+            )
+        } else {
+            (
+                (
+                    tens(part(&draw.eps), &ad),
+                    self.implied_noise(out_theta, xt, steps),
+                ),
+                (
+                    tens(part(eps_old), plain),
+                    self.implied_noise(out_old, xt_old, steps),
+                ),
+            )
+        };
+        let e_theta = window_error(target, estimate, mask.clone().map(|m| m.to_device(&ad)));
+        let e_old = window_error(target_old, estimate_old, mask);
         (e_theta, e_old)
     }
 

@@ -932,6 +932,24 @@ fn bc_action_weight_scales_only_the_first_action_entries() {
     );
 }
 
+/// Every window's error under `t` (expert θ, expert θ_old, generated θ, generated θ_old, in
+/// that order) with the noise of `seed`.
+fn every_window_error(t: &Trainer, ex: &[f32], gen_: &[f32], seed: u64) -> Vec<f64> {
+    let width = t.model.horizon * t.model.transition_dim();
+    let windows = |v| Windows {
+        data: v,
+        count: v.len() / width,
+    };
+    let e = t.window_errors(windows(ex), windows(gen_), seed);
+    [
+        e.expert_theta,
+        e.expert_old,
+        e.generated_theta,
+        e.generated_old,
+    ]
+    .concat()
+}
+
 #[test]
 fn surrogate_action_weight_scales_only_the_first_action_entries_of_both_terms() {
     // e(τ) = Σ other entries + w · Σ first-action entries at the same θ and noise, so every
@@ -945,25 +963,7 @@ fn surrogate_action_weight_scales_only_the_first_action_entries_of_both_terms() 
             action_weight: w,
             ..DpailConfig::default()
         };
-        let t = Trainer::new(&p, dcfg, &Device::flex());
-        let e = t.window_errors(
-            Windows {
-                data: &ex,
-                count: 4,
-            },
-            Windows {
-                data: &gen_,
-                count: 3,
-            },
-            11,
-        );
-        [
-            e.expert_theta,
-            e.expert_old,
-            e.generated_theta,
-            e.generated_old,
-        ]
-        .concat()
+        every_window_error(&Trainer::new(&p, dcfg, &Device::flex()), &ex, &gen_, 11)
     };
     let (e1, e2, e3) = (errors(1.0), errors(2.0), errors(3.0));
     assert_eq!(e1.len(), 14);
@@ -996,28 +996,10 @@ fn prediction_error_space_is_the_noise_error_without_its_signal_to_noise_weight(
             ..DpailConfig::default()
         };
         let t = Trainer::new(&p, dcfg, &Device::flex());
-        let e = t.window_errors(
-            Windows {
-                data: &ex,
-                count: 5,
-            },
-            Windows {
-                data: &gen_,
-                count: 4,
-            },
-            12,
-        );
         let snr: Vec<f64> = (0..t.schedule.len())
             .map(|i| (t.schedule.sqrt_acp[i] / t.schedule.sqrt_1m_acp[i]).powi(2))
             .collect();
-        let all = [
-            e.expert_theta,
-            e.expert_old,
-            e.generated_theta,
-            e.generated_old,
-        ]
-        .concat();
-        (all, snr)
+        (every_window_error(&t, &ex, &gen_, 12), snr)
     };
     let sample = ModelConfig {
         prediction: Prediction::Sample,

@@ -1,5 +1,6 @@
 //! The learner's command line, shared by `dpail-learner` and `dpail learner`.
 
+use std::io::Write as _;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
@@ -156,7 +157,12 @@ pub fn run_flags(flags: LearnerFlags) -> anyhow::Result<()> {
             .await
             .map_err(anyhow::Error::from)
     })?;
-    println!("{}", serde_json::to_string(&summary)?);
+    // An error, not println!'s panic, when the reader has gone: `dpail` ends quietly on it.
+    writeln!(
+        std::io::stdout().lock(),
+        "{}",
+        serde_json::to_string(&summary)?
+    )?;
     Ok(())
 }
 
