@@ -18,6 +18,9 @@
 #   BC_LABEL=48k BC_STEPS=48000 scripts/locomotion.sh   # a longer start, runs named halfcheetah-bc48k-s0
 #   DPAIL_LABEL=kg DPAIL_SET="dpail.generated_median_arg=2" scripts/locomotion.sh
 #                                                  # DPAIL with other settings, runs named …-dpail-kg-s0
+#   SELECT=1 scripts/locomotion.sh                 # keep every iteration's θ_old, choose the iteration
+#                                                  # on seeds 0–4 (SELECT_EPISODES per seed, the start
+#                                                  # included), evaluate it in full: RUN/chosen/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DPAIL=${DPAIL:-target/release/dpail}
@@ -32,6 +35,8 @@ LABEL=${LABEL:-}       # a name part for runs on another dataset
 BC_LABEL=${BC_LABEL:-}         # a name part for the Diffusion-BC start (e.g. its length)
 DPAIL_LABEL=${DPAIL_LABEL:-}   # a name part for DPAIL runs with DPAIL_SET
 DPAIL_SET=${DPAIL_SET:-}       # space-separated SECTION.KEY=VALUE overrides for the DPAIL runs
+SELECT=${SELECT:-}             # 1: choose the DPAIL iteration on seeds 0–4
+SELECT_EPISODES=${SELECT_EPISODES:-10}
 mkdir -p "$ROOT"
 
 log() { echo "[locomotion $(date -u +%H:%M:%S)] $*" >&2; }
@@ -49,12 +54,55 @@ evaluate() {
   "$DPAIL" plot "$run" >/dev/null
 }
 
+# The iteration of a DPAIL run (its θ_old after that iteration, or the start it began from)
+# that scores best on evaluation seeds 0–4 with SELECT_EPISODES episodes each, then that
+# policy's full evaluation on seeds 0–4 and fresh seeds 5–9 (RUN/chosen/eval-s*.json). Only
+# seeds 0–4 decide, so seeds 5–9 stay fresh for the chosen policy.
+choose() {
+  local run=$1 start=$2 ck name
+  mkdir -p "$run/select"
+  for ck in "$start/policy.safetensors" "$run"/checkpoints/iter-*.ckpt; do
+    name=$(basename "$ck" .ckpt)
+    [ "$ck" = "$start/policy.safetensors" ] && name=start
+    [ -f "$run/select/$name.json" ] && continue
+    log "choosing: $run $name on seeds 0–4 ($SELECT_EPISODES episodes each)"
+    "$DPAIL" eval --run "$run" --checkpoint "$ck" --episodes "$SELECT_EPISODES" --seeds 5 --seed 0 \
+      --out "$run/select/$name.json" >/dev/null
+  done
+  python3 - "$run" "$start/policy.safetensors" <<'EOF'
+import json, os, sys
+run, start = sys.argv[1], sys.argv[2]
+sel = os.path.join(run, "select")
+scores = {f[:-5]: json.load(open(os.path.join(sel, f)))["score"]["mean"]
+          for f in sorted(os.listdir(sel)) if f == "start.json" or f.startswith("iter-")}
+best = max(scores, key=scores.get)
+path = start if best == "start" else os.path.join(run, "checkpoints", best + ".ckpt")
+tmp = os.path.join(run, "chosen.json.tmp")
+json.dump({"chosen": best, "checkpoint": path, "scores_seeds_0_4": scores}, open(tmp, "w"), indent=1)
+os.replace(tmp, os.path.join(run, "chosen.json"))
+EOF
+  ck=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["checkpoint"])' "$run/chosen.json")
+  # The start's and the last iteration's policies were evaluated already (same weights, same
+  # seeds: the same figures).
+  local same=
+  [ "$ck" = "$start/policy.safetensors" ] && same=$start
+  [ "$ck" = "$run/checkpoints/iter-$(printf %06d "$ITERATIONS").ckpt" ] && same=$run
+  mkdir -p "$run/chosen"
+  for first in 0 5; do
+    [ -f "$run/chosen/eval-s$first.json" ] && continue
+    if [ -n "$same" ]; then cp "$same/eval-s$first.json" "$run/chosen/eval-s$first.json"; continue; fi
+    log "evaluating $run's chosen policy ($ck) on seeds $first–$((first + 4))"
+    "$DPAIL" eval --run "$run" --checkpoint "$ck" --episodes "$EPISODES" --seeds 5 --seed $first \
+      --out "$run/chosen/eval-s$first.json" >/dev/null
+  done
+}
+
 table() {
   python3 - "$ROOT" <<'EOF'
 import json, os, sys
 root = sys.argv[1]
-def cell(run, s):
-    p = os.path.join(root, run, f"eval-s{s}.json")
+def cell(run, s, sub=""):
+    p = os.path.join(root, run, sub, f"eval-s{s}.json")
     if not os.path.exists(p):
         return "–"
     d = json.load(open(p))
@@ -64,6 +112,10 @@ print("| run | seeds 0–4: score / entropy | seeds 5–9: score / entropy |")
 print("|---|---|---|")
 for r in runs:
     print(f"| {r} | {cell(r, 0)} | {cell(r, 5)} |")
+    c = os.path.join(root, r, "chosen.json")
+    if os.path.exists(c):
+        chosen = json.load(open(c))["chosen"]
+        print(f"| {r}, chosen: {chosen} | {cell(r, 0, 'chosen')} | {cell(r, 5, 'chosen')} |")
 EOF
 }
 
@@ -90,6 +142,9 @@ for task in $TASKS; do
     run="$ROOT/$name-dpail${BC_LABEL:+-from$BC_LABEL}${DPAIL_LABEL:+-$DPAIL_LABEL}-s$seed"
     extra=()
     for kv in $DPAIL_SET; do extra+=(--set "$kv"); done
+    if [ -n "$SELECT" ]; then
+      extra+=(--set learner.checkpoint_every=1 --set "learner.keep_checkpoints=$ITERATIONS")
+    fi
     if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
       log "$task seed $seed: DPAIL, $ITERATIONS iterations from $bc"
       if [ -d "$run/checkpoints" ]; then
@@ -102,6 +157,7 @@ for task in $TASKS; do
       fi
     fi
     evaluate "$run"
+    if [ -n "$SELECT" ]; then choose "$run" "$bc"; fi
   done
 done
 table
