@@ -2,19 +2,15 @@
 
 use std::process::Command;
 
+// Only `run_ok` is used here; the other helpers serve the service and eval tests.
+#[allow(dead_code)]
+mod support;
+use support::run_ok;
+
+// Not `support::dpail`, which sets RUST_LOG for the service tests: these check the command's
+// output as a user sees it.
 fn dpail() -> Command {
     Command::new(env!("CARGO_BIN_EXE_dpail"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("dpail runs");
-    assert!(
-        out.status.success(),
-        "dpail failed: {}\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
 }
 
 #[test]
