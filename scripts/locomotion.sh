@@ -69,7 +69,7 @@ choose() {
     "$DPAIL" eval --run "$run" --checkpoint "$ck" --episodes "$SELECT_EPISODES" --seeds 5 --seed 0 \
       --out "$run/select/$name.json" >/dev/null
   done
-  python3 - "$run" "$start/policy.safetensors" <<'EOF'
+  ck=$(python3 - "$run" "$start/policy.safetensors" <<'EOF'
 import json, os, sys
 run, start = sys.argv[1], sys.argv[2]
 sel = os.path.join(run, "select")
@@ -80,8 +80,9 @@ path = start if best == "start" else os.path.join(run, "checkpoints", best + ".c
 tmp = os.path.join(run, "chosen.json.tmp")
 json.dump({"chosen": best, "checkpoint": path, "scores_seeds_0_4": scores}, open(tmp, "w"), indent=1)
 os.replace(tmp, os.path.join(run, "chosen.json"))
+print(path)
 EOF
-  ck=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["checkpoint"])' "$run/chosen.json")
+)
   # The start's and the last iteration's policies were evaluated already (same weights, same
   # seeds: the same figures).
   local same=
