@@ -1,5 +1,6 @@
-//! `dpail bc`: the Diffusion-BC baseline (paper Eq. 3) trained into a run folder that
-//! `dpail eval` and `dpail plot` read like a DPAIL run.
+//! `dpail bc`: the Diffusion-BC baseline (paper Eq. 3), or with `--set learner.method=bc` the
+//! Gaussian-policy BC baseline, trained into a run folder that `dpail eval` and `dpail plot`
+//! read like a DPAIL run.
 
 use std::path::PathBuf;
 
@@ -41,7 +42,8 @@ pub fn run(args: BcArgs) -> anyhow::Result<()> {
         steps,
         seed = l.seed,
         run_dir = %args.run_dir.display(),
-        "training the Diffusion-BC baseline"
+        method = if l.method == dpail_config::Method::Bc { "bc" } else { "diffusion-bc" },
+        "training a behaviour-cloning baseline"
     );
     let opts = BcOptions {
         config,

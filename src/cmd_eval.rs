@@ -9,7 +9,7 @@ use dpail_algo::eval::{self, EpisodeRecord, RolloutSpec};
 use dpail_config::RunConfig;
 use dpail_data::Dataset;
 use dpail_learner::checkpoint::{CHECKPOINT_FORMAT, Checkpoint};
-use dpail_model::load_policy;
+use dpail_model::{Policy, load_any_policy, load_policy};
 use rand::SeedableRng;
 
 #[derive(clap::Args, Debug)]
@@ -85,13 +85,13 @@ fn policy_to_evaluate(
     run: &Path,
     cfg: &RunConfig,
     device: &burn::tensor::Device,
-) -> anyhow::Result<(dpail_model::DiffusionPolicy, dpail_io::Metadata)> {
+) -> anyhow::Result<(Policy, dpail_io::Metadata)> {
     let is_checkpoint = dpail_io::TensorFile::read(path)
         .ok()
         .and_then(|f| f.meta_str("format").ok().map(|s| s == CHECKPOINT_FORMAT))
         .unwrap_or(false);
     if !is_checkpoint {
-        return Ok(load_policy(path, Some(&cfg.model), device)?);
+        return Ok(load_any_policy(path, Some(&cfg.model), device)?);
     }
     let ck = Checkpoint::read(path)?;
     let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
@@ -123,7 +123,7 @@ fn policy_to_evaluate(
     meta.insert("version".into(), ck.version.into());
     meta.insert("iteration".into(), ck.iteration.into());
     meta.insert("run_id".into(), ck.run_id.into());
-    Ok((policy, meta))
+    Ok((Policy::Diffusion(policy), meta))
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
@@ -134,8 +134,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| args.run.join("policy.safetensors"));
     let (mut policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
-    policy.sampler = cfg.actor.sampler();
-    let ddpm = policy.sampler.steps == 0;
+    policy.set_sampler(cfg.actor.sampler());
     let expert = expert_for(&args.run, &cfg)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
@@ -151,7 +150,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut expert_pts = expert.transition_rows();
     let action_error =
         expert_action_error(&policy, &expert_pts, d, cfg.actor.temperature, args.seed);
-    policy.normalizer.normalize(&mut expert_pts, d);
+    policy.normalizer().normalize(&mut expert_pts, d);
     let rollout = RolloutSpec {
         env: cfg.env().to_string(),
         execute: cfg.actor.execute,
@@ -189,7 +188,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         };
         let entropy = eval::mode_entropy(&labels);
         let mut pts = rows_of(&eps, o, a);
-        policy.normalizer.normalize(&mut pts, d);
+        policy.normalizer().normalize(&mut pts, d);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let xs = eval::subsample(&expert_pts, d, args.mmd_points, &mut rng);
         let ys = eval::subsample(&pts, d, args.mmd_points, &mut rng);
@@ -235,10 +234,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "mmd_bandwidths": bandwidths,
         "mmd_points": args.mmd_points,
         "per_seed": per_seed,
-        "sampler": {"execute": rollout.execute, "temperature": rollout.temperature,
-            "kind": if ddpm { "ddpm" } else { "ddim" },
-            "steps": if ddpm { cfg.model.steps } else { policy.sampler.steps },
-            "eta": policy.sampler.eta},
+        "policy_kind": policy.kind().name(),
+        "sampler": sampler_json(&policy, &rollout, cfg.model.steps),
         "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
     });
@@ -308,13 +305,13 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 /// actions). A policy whose rollouts fail while this is small fails by compounding error; one
 /// for which it is near the baseline has not learned the expert's actions.
 fn expert_action_error(
-    policy: &dpail_model::DiffusionPolicy,
+    policy: &Policy,
     rows: &[f32],
     d: usize,
     temperature: f64,
     seed: u64,
 ) -> serde_json::Value {
-    let (o, a) = (policy.config.obs_dim, policy.config.act_dim);
+    let (o, a) = (policy.obs_dim(), policy.act_dim());
     let count = rows.len() / d;
     if count == 0 {
         return serde_json::Value::Null;
@@ -328,7 +325,7 @@ fn expert_action_error(
         states.extend_from_slice(&row[..o]);
         actions.extend_from_slice(&row[o..]);
     }
-    let h = policy.config.horizon;
+    let h = policy.horizon();
     let mut planned = Vec::with_capacity(actions.len());
     for chunk in states.chunks(256 * o) {
         let acts = policy.sample_actions(chunk, temperature, &mut rng);
@@ -362,6 +359,19 @@ fn expert_action_error(
         .sum::<f64>()
         / (n * a as f64);
     serde_json::json!({"transitions": picked.len(), "mse": mse, "baseline_mse": baseline})
+}
+
+/// How the policy was sampled: the diffusion policy's reverse process (all N DDPM steps or a
+/// DDIM-style subsequence), or a Gaussian policy's one action per state.
+fn sampler_json(policy: &Policy, rollout: &RolloutSpec, steps: usize) -> serde_json::Value {
+    let (execute, temperature) = (rollout.execute.min(policy.horizon()), rollout.temperature);
+    match policy.sampler() {
+        Some(s) if s.steps == 0 => serde_json::json!({"execute": execute,
+            "temperature": temperature, "kind": "ddpm", "steps": steps, "eta": s.eta}),
+        Some(s) => serde_json::json!({"execute": execute, "temperature": temperature,
+            "kind": "ddim", "steps": s.steps, "eta": s.eta}),
+        None => serde_json::json!({"execute": 1, "temperature": temperature, "kind": "gaussian"}),
+    }
 }
 
 /// Per-mode Σ progress of the expert data, the paper's score normaliser: the dataset's

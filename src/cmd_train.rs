@@ -315,6 +315,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         (Some(c), _) => RunConfig::load(c, &args.overrides)?,
         (None, false) => bail!("--config is required (e.g. configs/maze2d-medium.toml)"),
     };
+    dpail_learner::check_method(&config)?;
     if args.actors as usize > dpail_learner::hub::MAX_LIVE_ACTORS {
         bail!(
             "--actors {}: one learner takes at most {} live actors",

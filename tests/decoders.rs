@@ -20,7 +20,10 @@ use dpail_data::demos::{MazeDemoConfig, generate_maze_demos};
 use dpail_io::{Metadata, RngState, TensorData, TensorFile, write_tensor_file};
 use dpail_learner::Checkpoint;
 use dpail_model::checkpoint::{net_from_bytes, weights_to_bytes};
-use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, load_policy, save_policy};
+use dpail_model::{
+    DiffusionPolicy, GaussianConfig, GaussianPolicy, ModelConfig, Normalizer, load_any_policy,
+    load_policy, save_gaussian_policy, save_policy,
+};
 use dpail_transport::{
     Snapshot, SnapshotAssembler, SnapshotChunk, Subtrajectory, chunk_snapshot, convert,
 };
@@ -735,6 +738,36 @@ fn policy_files_never_panic_their_reader_and_what_it_accepts_samples() {
                     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
                     let actions = policy.sample_actions(&states, 0.5, &mut rng);
                     assert_eq!(actions.len(), cfg.horizon * cfg.act_dim);
+                }
+                true
+            }
+            Err(_) => false,
+        }
+    });
+}
+
+#[test]
+fn gaussian_policy_files_never_panic_their_reader_and_what_it_accepts_samples() {
+    let dir = tempfile::tempdir().unwrap();
+    let valid = dir.path().join("bc-policy.safetensors");
+    let shape = GaussianConfig {
+        obs_dim: 4,
+        act_dim: 2,
+        hidden: 8,
+        ..GaussianConfig::default()
+    };
+    let policy = GaussianPolicy::new(shape, Normalizer::identity(6), &Device::flex());
+    save_gaussian_policy(&valid, &policy, Metadata::new()).unwrap();
+    let device = Device::flex();
+    mutated_files_never_panic("gaussian-policy", &valid, 400, |p| {
+        match load_any_policy(p, None, &device) {
+            Ok((policy, _)) => {
+                let (o, a) = (policy.obs_dim(), policy.act_dim());
+                if o * a <= 4096 {
+                    let states = vec![0.1; o];
+                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+                    let actions = policy.sample_actions(&states, 0.5, &mut rng);
+                    assert_eq!(actions.len(), policy.horizon() * a);
                 }
                 true
             }

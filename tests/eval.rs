@@ -353,3 +353,100 @@ fn a_locomotion_run_is_scored_by_progress_and_drawn_over_time() {
     assert_eq!(p["pictures"].as_array().unwrap().len(), 2);
     assert_eq!(png_size(&run.join("trajectories.png")), (1200, 520));
 }
+
+/// The BC baseline (`learner.method = "bc"`, a Gaussian MLP policy): `dpail bc` trains it into
+/// a run folder that resumes exactly, `dpail eval` and `dpail plot` read it as they read a
+/// diffusion policy's, and neither `dpail train` nor a DPAIL start takes it.
+#[test]
+fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = [
+        "learner.method=bc",
+        "gaussian.hidden=16",
+        "bc.batch_size=32",
+    ];
+    let bc = |run: &std::path::Path, steps: &str, resume: bool| {
+        let mut c = dpail();
+        c.args([
+            "bc",
+            "--config",
+            CONFIG,
+            "--save-every",
+            "20",
+            "--steps",
+            steps,
+        ]);
+        c.arg("--run-dir").arg(run);
+        if resume {
+            c.arg("--resume");
+        }
+        for s in small {
+            c.args(["--set", s]);
+        }
+        ok(&mut c)
+    };
+    let losses = |run: &std::path::Path| -> Vec<(u64, f64)> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+            })
+            .collect()
+    };
+    let straight = dir.path().join("straight");
+    let s = bc(&straight, "60", false);
+    assert_eq!(s["completed"], true, "{s}");
+    let split = dir.path().join("split");
+    bc(&split, "40", false);
+    bc(&split, "60", true);
+    // 40 steps, a new process, 20 more: the same batches and weights as 60 in one go.
+    assert_eq!(losses(&split), losses(&straight));
+    let l = losses(&straight);
+    assert_eq!(l.iter().map(|x| x.0).collect::<Vec<_>>(), vec![20, 40, 60]);
+    assert!(l[2].1 < l[0].1, "maximum likelihood lowers the loss: {l:?}");
+
+    let e = ok(dpail()
+        .args(["eval", "--episodes", "2", "--seeds", "1", "--out"])
+        .arg(straight.join("eval-test.json"))
+        .arg("--run")
+        .arg(&straight));
+    assert!(
+        e["score"]["mean"].as_f64().is_some_and(f64::is_finite),
+        "{e}"
+    );
+    let full: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(straight.join("eval-test.json")).unwrap()).unwrap();
+    assert_eq!(full["policy_kind"], "gaussian");
+    assert_eq!(full["sampler"]["kind"], "gaussian");
+    assert!(
+        full["action_error"]["mse"]
+            .as_f64()
+            .is_some_and(f64::is_finite)
+    );
+    let p = ok(dpail().arg("plot").arg(&straight));
+    assert_eq!(p["pictures"].as_array().unwrap().len(), 2);
+
+    // A Gaussian policy is not a DPAIL start, and `dpail train` does not train BC.
+    let policy = straight.join("policy.safetensors");
+    let mut start = dpail();
+    start.args(["bc", "--config", CONFIG, "--steps", "1"]);
+    start.arg("--run-dir").arg(dir.path().join("from-bc"));
+    start
+        .arg("--set")
+        .arg(format!("learner.init_policy={}", policy.display()));
+    let out = start.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("gaussian policy, not a diffusion one"),
+        "{err}"
+    );
+    let mut train = train_command(&dir.path().join("train-bc"), 1);
+    train.args(["--set", "learner.method=bc"]);
+    let out = train.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("trained offline by `dpail bc`"), "{err}");
+}

@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use dpail_env::{EnvError, make};
-use dpail_model::DiffusionPolicy;
+use dpail_model::Policy;
 
 /// Natural-log entropy of the mode labels' empirical distribution (0 for ≤ 1 label).
 pub fn mode_entropy(labels: &[usize]) -> f64 {
@@ -135,14 +135,13 @@ pub struct RolloutSpec {
 
 /// `episodes` episodes from resets seeded `seed`, `seed + 1`, …
 pub fn run_episodes(
-    policy: &DiffusionPolicy,
+    policy: &Policy,
     spec: &RolloutSpec,
     episodes: usize,
     seed: u64,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<EpisodeRecord>, EnvError> {
-    let cfg = &policy.config;
-    let (o, h) = (cfg.obs_dim, cfg.horizon);
+    let (o, h) = (policy.obs_dim(), policy.horizon());
     let execute = spec.execute.clamp(1, h);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e7a1);
     let mut out = Vec::with_capacity(episodes);

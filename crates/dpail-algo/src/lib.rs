@@ -1,7 +1,9 @@
-//! What trains and judges a diffusion policy: the DPAIL objective with its Diffusion-BC special
-//! case and the θ_old snapshot it is taken against ([`objective`]), and evaluation of a policy
-//! in its environment ([`eval`]). The policy itself is `dpail-model`'s.
+//! What trains and judges a policy: the DPAIL objective with its Diffusion-BC special case and
+//! the θ_old snapshot it is taken against ([`objective`]), the BC baseline's maximum
+//! likelihood on a Gaussian policy ([`bc`]), and evaluation of a policy of either kind in its
+//! environment ([`eval`]). The policies themselves are `dpail-model`'s.
 
+pub mod bc;
 pub mod eval;
 pub mod objective;
 

@@ -949,9 +949,9 @@ impl ModuleVisitor for AddGrads<'_> {
     }
 }
 
-struct GradNorm<'a> {
-    grads: &'a GradientsParams,
-    sum: f64,
+pub(crate) struct GradNorm<'a> {
+    pub(crate) grads: &'a GradientsParams,
+    pub(crate) sum: f64,
 }
 
 impl ModuleVisitor for GradNorm<'_> {
@@ -968,9 +968,9 @@ impl ModuleVisitor for GradNorm<'_> {
     }
 }
 
-struct ScaleGrads<'a> {
-    grads: &'a mut GradientsParams,
-    factor: f64,
+pub(crate) struct ScaleGrads<'a> {
+    pub(crate) grads: &'a mut GradientsParams,
+    pub(crate) factor: f64,
 }
 
 impl ModuleVisitor for ScaleGrads<'_> {

@@ -3,11 +3,11 @@
 
 use burn::prelude::*;
 use dpail_algo::eval::{RolloutSpec, run_episodes};
-use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer};
+use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, Policy};
 
 /// An untrained policy for ant-v3 (29 + 8): its actions are noise, which is enough to move the
 /// body and so to give each mode a different progress.
-fn ant_policy() -> DiffusionPolicy {
+fn ant_policy() -> Policy {
     let cfg = ModelConfig {
         obs_dim: 29,
         act_dim: 8,
@@ -19,7 +19,7 @@ fn ant_policy() -> DiffusionPolicy {
     };
     let device = Device::flex();
     device.seed(0);
-    DiffusionPolicy::new(cfg, Normalizer::identity(37), &device)
+    Policy::Diffusion(DiffusionPolicy::new(cfg, Normalizer::identity(37), &device))
 }
 
 fn spec(modes: Vec<usize>) -> RolloutSpec {

@@ -6,7 +6,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use dpail_algo::DpailConfig;
+pub use dpail_algo::bc::BcConfig;
 use dpail_data::demos::MazeDemoConfig;
+pub use dpail_model::GaussianConfig;
 use dpail_model::ModelConfig;
 pub use dpail_transport::TransportKind;
 
@@ -29,10 +31,36 @@ pub enum ConfigError {
 
 /// How an actor reaches the learner for subtrajectories and snapshots (registration and status
 /// always use gRPC).
+/// What a run trains: the paper's method or one of its baselines (`learner.method`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// DPAIL (`dpail train`), with Diffusion-BC as its warm start; `dpail bc` trains
+    /// Diffusion-BC for it.
+    #[default]
+    Dpail,
+    /// Diffusion-BC (paper Eq. 3), the "Diffusion" baseline: `dpail bc`.
+    DiffusionBc,
+    /// BC, a Gaussian MLP policy by maximum likelihood (`[gaussian]`, `[bc]`): `dpail bc`.
+    Bc,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Dpail => "dpail",
+            Method::DiffusionBc => "diffusion-bc",
+            Method::Bc => "bc",
+        }
+    }
+}
+
 /// Algorithm 1's loop: iterations, rollout budget, update steps, checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc").
+    pub method: Method,
     /// Expert dataset; empty: generate one from `[demos]` into the run folder.
     pub dataset: String,
     /// K, iterations (paper Table 2: 200).
@@ -102,6 +130,7 @@ impl LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
+            method: Method::Dpail,
             dataset: String::new(),
             iterations: 200,
             transitions_per_iteration: 5000,
@@ -208,9 +237,22 @@ pub struct RunConfig {
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
     pub eval: EvalConfig,
+    /// The Gaussian MLP policy of the BC baseline (its obs_dim and act_dim: 0, from [model]).
+    pub gaussian: GaussianConfig,
+    /// BC's hyperparameters.
+    pub bc: BcConfig,
 }
 
 impl RunConfig {
+    /// The Gaussian policy's shape, its dimensions the environment's (from [model]).
+    pub fn gaussian_shape(&self) -> GaussianConfig {
+        GaussianConfig {
+            obs_dim: self.model.obs_dim,
+            act_dim: self.model.act_dim,
+            ..self.gaussian.clone()
+        }
+    }
+
     /// The shared-memory sizes for this run's subtrajectories (the learner and its actors
     /// compute the same).
     pub fn shm_limits(&self) -> dpail_transport::shm::ShmLimits {
@@ -268,6 +310,19 @@ impl RunConfig {
                 self.model.obs_dim, self.model.act_dim, spec.name, spec.obs_dim, spec.act_dim
             ));
         }
+        let g = &self.gaussian;
+        if (g.obs_dim, g.act_dim) != (0, 0)
+            && (g.obs_dim, g.act_dim) != (self.model.obs_dim, self.model.act_dim)
+        {
+            return bad(format!(
+                "[gaussian] obs_dim/act_dim {}/{} do not match [model]'s {}/{} (leave them 0)",
+                g.obs_dim, g.act_dim, self.model.obs_dim, self.model.act_dim
+            ));
+        }
+        self.gaussian_shape()
+            .validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.bc.validate().map_err(ConfigError::Invalid)?;
         let l = &self.learner;
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
             return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());

@@ -101,8 +101,13 @@ pub struct BcSummary {
 /// expert data, `policy.safetensors`, `metrics.jsonl` with one line per `save_every` steps,
 /// resumable checkpoints), so `dpail eval` and `dpail plot` read it the same way. A checkpoint's
 /// `iteration` counts BC steps here. `stop` ends it after the current step, saved.
+/// With `learner.method = "bc"` the run is the Gaussian-policy BC baseline instead
+/// ([`crate::gaussian_bc`]).
 pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerError> {
     let cfg = &opts.config;
+    if cfg.learner.method == dpail_config::Method::Bc {
+        return crate::gaussian_bc::run(opts, stop);
+    }
     let Setup {
         mut policy,
         mut trainer,

@@ -7,6 +7,7 @@
 pub mod bc;
 pub mod checkpoint;
 pub mod cli;
+pub mod gaussian_bc;
 pub mod hub;
 pub mod metrics;
 pub mod service;
@@ -74,6 +75,9 @@ pub enum LearnerError {
     Tls(#[from] dpail_transport::tls::TlsError),
     #[error("the training thread panicked")]
     Panicked,
+    /// The config names a method this entry point does not train.
+    #[error("{0}")]
+    Method(String),
 }
 
 /// What the learner is told to do.
@@ -101,7 +105,7 @@ pub struct LearnerOptions {
 
 /// The expert data: the configured file, or demonstrations generated into the run folder
 /// (kept there, so a resumed run reads the same ones).
-fn expert_dataset(cfg: &RunConfig, run_dir: &Path) -> Result<Dataset, LearnerError> {
+pub(crate) fn expert_dataset(cfg: &RunConfig, run_dir: &Path) -> Result<Dataset, LearnerError> {
     let spec = dpail_env::spec_of(cfg.env())?;
     if !cfg.learner.dataset.is_empty() {
         return Ok(Dataset::read_for_env(
@@ -230,9 +234,23 @@ pub(crate) fn restore(
     Ok(())
 }
 
+/// The learner trains DPAIL; the behaviour-cloning baselines learn from the demonstrations
+/// alone and are trained by `dpail bc` (their rollouts are evaluation's, not the actors').
+pub fn check_method(cfg: &RunConfig) -> Result<(), LearnerError> {
+    match cfg.learner.method {
+        dpail_config::Method::Dpail => Ok(()),
+        m => Err(LearnerError::Method(format!(
+            "learner.method = \"{}\" is trained offline by `dpail bc`; `dpail train` and the \
+             learner service train \"dpail\"",
+            m.name()
+        ))),
+    }
+}
+
 /// Builds the training state: a fresh run, or the newest checkpoint's.
 pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
     let cfg = &opts.config;
+    check_method(cfg)?;
     let Setup {
         policy,
         normalizer,

@@ -9,6 +9,8 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor};
 
 use super::{DiffusionPolicy, ModelConfig, Normalizer, TemporalUnet};
+use crate::gaussian::{GaussianConfig, GaussianMlp, GaussianPolicy};
+use crate::kind::{Policy, PolicyKind};
 use dpail_io::{Metadata, TensorData, TensorFile, TensorFileError, write_tensor_file};
 
 pub const POLICY_FORMAT: &str = "dpail-policy";
@@ -30,6 +32,11 @@ pub enum CheckpointError {
 
 /// The weights of a net as bytes (burnpack), as snapshots travel.
 pub fn weights_to_bytes(net: &TemporalUnet) -> Vec<u8> {
+    module_to_bytes(net)
+}
+
+/// Any module's weights as burnpack bytes.
+pub fn module_to_bytes<M: Module>(net: &M) -> Vec<u8> {
     net.clone()
         .into_record()
         .into_bytes()
@@ -55,8 +62,22 @@ pub fn net_from_bytes(
     bytes: &[u8],
     device: &Device,
 ) -> Result<TemporalUnet, WeightsError> {
+    module_from_bytes(TemporalUnet::new(config, device), bytes)
+}
+
+/// Loads weights bytes into a Gaussian policy's network built from `config`, refused as
+/// [`net_from_bytes`] refuses.
+pub fn gaussian_from_bytes(
+    config: &GaussianConfig,
+    bytes: &[u8],
+    device: &Device,
+) -> Result<GaussianMlp, WeightsError> {
+    module_from_bytes(GaussianMlp::new(config, device), bytes)
+}
+
+fn module_from_bytes<M: Module>(empty: M, bytes: &[u8]) -> Result<M, WeightsError> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))?;
-    let net = TemporalUnet::new(config, device).try_load_record(record)?;
+    let net = empty.try_load_record(record)?;
     let mut check = FiniteCheck::default();
     net.visit(&mut check);
     match check.first {
@@ -119,14 +140,38 @@ pub fn save_policy(
     Ok(())
 }
 
-/// Reads a policy. With `expect`, a file of another model shape is refused (clearly) instead
-/// of being loaded.
-pub fn load_policy(
+/// Writes a Gaussian policy as [`save_policy`] writes a diffusion one: the same format, with
+/// `policy_kind = "gaussian"` and its shape under `gaussian`.
+pub fn save_gaussian_policy(
     path: &Path,
-    expect: Option<&ModelConfig>,
-    device: &Device,
-) -> Result<(DiffusionPolicy, Metadata), CheckpointError> {
-    let f = TensorFile::read(path)?;
+    policy: &GaussianPolicy,
+    extra: Metadata,
+) -> Result<(), CheckpointError> {
+    let bytes = module_to_bytes(&policy.net);
+    let mut meta = extra;
+    meta.insert("format".into(), POLICY_FORMAT.into());
+    meta.insert("format_version".into(), POLICY_VERSION.into());
+    meta.insert("policy_kind".into(), PolicyKind::Gaussian.name().into());
+    meta.insert(
+        "gaussian".into(),
+        serde_json::to_value(&policy.config).expect("config serialises"),
+    );
+    meta.insert(
+        "normalizer".into(),
+        serde_json::to_value(&policy.normalizer).expect("normaliser serialises"),
+    );
+    meta.insert("num_params".into(), policy.net.num_params().into());
+    write_tensor_file(
+        path,
+        meta,
+        &[("weights", vec![bytes.len()], TensorData::U8(&bytes))],
+    )?;
+    Ok(())
+}
+
+/// The kind of policy a policy file holds (files without the key are diffusion policies),
+/// after its format and version are checked.
+fn kind_of(f: &TensorFile) -> Result<PolicyKind, CheckpointError> {
     let bad = |reason: String| CheckpointError::Invalid {
         path: f.path.clone(),
         reason,
@@ -141,6 +186,115 @@ pub fn load_policy(
     if version != POLICY_VERSION {
         return Err(bad(format!(
             "policy format version {version}, this build reads {POLICY_VERSION}"
+        )));
+    }
+    match f.metadata.get("policy_kind") {
+        None => Ok(PolicyKind::Diffusion),
+        Some(v) => v
+            .as_str()
+            .and_then(PolicyKind::parse)
+            .ok_or_else(|| bad(format!("unknown policy_kind {v}"))),
+    }
+}
+
+/// Reads a policy of either kind. With `expect`, a diffusion policy of another model shape is
+/// refused; a Gaussian one must have the model's obs_dim and act_dim.
+pub fn load_any_policy(
+    path: &Path,
+    expect: Option<&ModelConfig>,
+    device: &Device,
+) -> Result<(Policy, Metadata), CheckpointError> {
+    let f = TensorFile::read(path)?;
+    match kind_of(&f)? {
+        PolicyKind::Diffusion => {
+            let (p, meta) = diffusion_from_file(&f, expect, device)?;
+            Ok((Policy::Diffusion(p), meta))
+        }
+        PolicyKind::Gaussian => {
+            let (p, meta) = gaussian_from_file(&f, device)?;
+            if let Some(want) = expect
+                && (want.obs_dim, want.act_dim) != (p.config.obs_dim, p.config.act_dim)
+            {
+                return Err(CheckpointError::ShapeMismatch {
+                    path: f.path.clone(),
+                    found: serde_json::to_string(&p.config).unwrap_or_default(),
+                    expected: format!("obs_dim {}, act_dim {}", want.obs_dim, want.act_dim),
+                });
+            }
+            Ok((Policy::Gaussian(p), meta))
+        }
+    }
+}
+
+/// Reads a Gaussian policy file.
+pub fn load_gaussian_policy(
+    path: &Path,
+    device: &Device,
+) -> Result<(GaussianPolicy, Metadata), CheckpointError> {
+    let f = TensorFile::read(path)?;
+    match kind_of(&f)? {
+        PolicyKind::Gaussian => gaussian_from_file(&f, device),
+        other => Err(CheckpointError::Invalid {
+            path: f.path.clone(),
+            reason: format!("holds a {} policy, not a gaussian one", other.name()),
+        }),
+    }
+}
+
+fn gaussian_from_file(
+    f: &TensorFile,
+    device: &Device,
+) -> Result<(GaussianPolicy, Metadata), CheckpointError> {
+    let bad = |reason: String| CheckpointError::Invalid {
+        path: f.path.clone(),
+        reason,
+    };
+    let config: GaussianConfig = serde_json::from_value(f.meta("gaussian")?.clone())
+        .map_err(|e| bad(format!("gaussian config: {e}")))?;
+    config.validate().map_err(|e| bad(e.to_string()))?;
+    let normalizer: Normalizer = serde_json::from_value(f.meta("normalizer")?.clone())
+        .map_err(|e| bad(format!("normaliser: {e}")))?;
+    normalizer
+        .check(config.obs_dim + config.act_dim)
+        .map_err(|e| bad(format!("{e} (the policy's transitions)")))?;
+    let (_, bytes) = f.u8("weights")?;
+    let net =
+        gaussian_from_bytes(&config, &bytes, device).map_err(|e| bad(format!("weights: {e}")))?;
+    Ok((
+        GaussianPolicy {
+            config,
+            net,
+            normalizer,
+        },
+        f.metadata.clone(),
+    ))
+}
+
+/// Reads a diffusion policy. With `expect`, a file of another model shape is refused (clearly)
+/// instead of being loaded.
+pub fn load_policy(
+    path: &Path,
+    expect: Option<&ModelConfig>,
+    device: &Device,
+) -> Result<(DiffusionPolicy, Metadata), CheckpointError> {
+    let f = TensorFile::read(path)?;
+    diffusion_from_file(&f, expect, device)
+}
+
+fn diffusion_from_file(
+    f: &TensorFile,
+    expect: Option<&ModelConfig>,
+    device: &Device,
+) -> Result<(DiffusionPolicy, Metadata), CheckpointError> {
+    let bad = |reason: String| CheckpointError::Invalid {
+        path: f.path.clone(),
+        reason,
+    };
+    let kind = kind_of(f)?;
+    if kind != PolicyKind::Diffusion {
+        return Err(bad(format!(
+            "holds a {} policy, not a diffusion one",
+            kind.name()
         )));
     }
     let config: ModelConfig = serde_json::from_value(f.meta("model")?.clone())

@@ -1,19 +1,27 @@
 //! The diffusion policy: Diffuser's temporal U-Net as ε_θ, a DDPM over windows of H
 //! transitions [state, action], first-state inpainting, its custom kernels ([`ops`]) and its
-//! files. The objectives that train it are in `dpail-algo`.
+//! files; beside it the baselines' Gaussian MLP policy ([`gaussian`]) and the [`Policy`] that
+//! samples with either ([`kind`]). The objectives that train them are in `dpail-algo`.
 //!
 //! Model code is backend-free (burn 0.22: the `Device` picks the backend); see [`backend`].
 
 pub mod backend;
 pub mod checkpoint;
 pub mod diffusion;
+pub mod gaussian;
+pub mod kind;
 pub mod normalizer;
 pub mod ops;
 pub mod policy;
 pub mod unet;
 
-pub use checkpoint::{CheckpointError, WeightsError, load_policy, save_policy};
+pub use checkpoint::{
+    CheckpointError, WeightsError, load_any_policy, load_gaussian_policy, load_policy,
+    save_gaussian_policy, save_policy,
+};
 pub use diffusion::{BetaSchedule, Prediction, Schedule};
+pub use gaussian::{GaussianConfig, GaussianPolicy};
+pub use kind::{Policy, PolicyKind};
 pub use normalizer::Normalizer;
 pub use policy::{DiffusionPolicy, Sampler};
 pub use unet::TemporalUnet;

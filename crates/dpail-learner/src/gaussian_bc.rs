@@ -1,0 +1,168 @@
+//! `dpail bc` with `learner.method = "bc"`: the paper's BC baseline, a Gaussian MLP policy
+//! fitted to the expert's (state, action) pairs ([`dpail_algo::bc`]), trained into a run folder
+//! laid out as Diffusion-BC's (config.toml, `policy.safetensors`, `metrics.jsonl`, resumable
+//! checkpoints), so `dpail eval` and `dpail plot` read it the same way.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use dpail_algo::TrainerState;
+use dpail_algo::bc::{Batch, BcTrainer, Pairs};
+use dpail_config::{Method, RunConfig};
+use dpail_io::Metadata;
+use dpail_model::{GaussianPolicy, Normalizer, save_gaussian_policy};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::LearnerError;
+use crate::bc::{BcOptions, BcSummary};
+use crate::checkpoint::{self, Checkpoint, RngState};
+
+/// The expert's pairs, normalised as the policy reads them.
+struct ExpertPairs {
+    states: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+fn expert_pairs(rows: &[f32], o: usize, a: usize, normalizer: &Normalizer) -> ExpertPairs {
+    let mut rows = rows.to_vec();
+    normalizer.normalize(&mut rows, o + a);
+    let mut pairs = ExpertPairs {
+        states: Vec::with_capacity(rows.len() / (o + a) * o),
+        actions: Vec::with_capacity(rows.len() / (o + a) * a),
+    };
+    for r in rows.chunks_exact(o + a) {
+        pairs.states.extend_from_slice(&r[..o]);
+        pairs.actions.extend_from_slice(&r[o..]);
+    }
+    pairs
+}
+
+/// A BC trainer's state in the learner's checkpoint: θ and Adam, no θ_old and no noise stream
+/// (maximum likelihood draws none; the batch stream is the checkpoint's own).
+fn as_trainer_state(t: &BcTrainer) -> TrainerState {
+    let s = t.state();
+    TrainerState {
+        theta: s.theta,
+        snapshot: Vec::new(),
+        optimizer: s.optimizer,
+        rng_seed: [0; 32],
+        rng_stream: 0,
+        rng_word_pos: 0,
+        steps_done: s.steps_done,
+        kappa_generated: None,
+    }
+}
+
+pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerError> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    std::fs::create_dir_all(&opts.run_dir).map_err(|source| LearnerError::RunFile {
+        path: opts.run_dir.clone(),
+        source,
+    })?;
+    let device = dpail_model::backend::device(&opts.backend)?;
+    let dataset = crate::expert_dataset(cfg, &opts.run_dir)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    let rows = dataset.transition_rows();
+    if rows.is_empty() {
+        return Err(LearnerError::EpisodesTooShort { horizon: 1 });
+    }
+    let normalizer = Normalizer::fit(&rows, o + a, o, false);
+    let expert = expert_pairs(&rows, o, a, &normalizer);
+    device.seed(cfg.learner.seed);
+    let mut policy = GaussianPolicy::new(cfg.gaussian_shape(), normalizer, &device);
+    let mut trainer = BcTrainer::new(&policy, cfg.bc.clone(), &device);
+    let mut batch_rng = ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    dpail_io::atomic_write(&opts.run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+    let dir = opts.run_dir.join("checkpoints");
+    let (mut done, mut elapsed_before, mut run_id) = (0, 0.0, crate::new_run_id(cfg.learner.seed));
+    if opts.resume {
+        if let Some((path, ck)) = Checkpoint::newest(&dir)? {
+            let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+            if saved.learner.method != Method::Bc || saved.gaussian_shape() != cfg.gaussian_shape()
+            {
+                return Err(LearnerError::Resume(format!(
+                    "{} was not written by BC with the [gaussian] given now",
+                    path.display()
+                )));
+            }
+            trainer
+                .restore(&dpail_algo::bc::BcState {
+                    theta: ck.trainer.theta.clone(),
+                    optimizer: ck.trainer.optimizer.clone(),
+                    steps_done: ck.trainer.steps_done,
+                })
+                .map_err(|e| LearnerError::Resume(format!("{}: {e}", path.display())))?;
+            batch_rng = ck.batch_rng.rng();
+            (done, elapsed_before, run_id) = (ck.iteration, ck.elapsed_s, ck.run_id);
+            crate::truncate_metrics_by(&opts.run_dir, "step", done)?;
+            tracing::info!(path = %path.display(), steps = done, "resuming BC");
+        }
+    } else {
+        let _ = std::fs::remove_file(opts.run_dir.join("metrics.jsonl"));
+    }
+    let started = Instant::now();
+    let wall = |before: f64| before + started.elapsed().as_secs_f64();
+    let mut batch = Batch::default();
+    let all = Pairs {
+        states: &expert.states,
+        actions: &expert.actions,
+    };
+    let (mut loss, total) = (f64::NAN, opts.steps);
+    let mut last_log = Instant::now();
+    while done < total && !stop.load(Ordering::SeqCst) {
+        let end = (done + opts.save_every.max(1)).min(total);
+        let (t, first, mut sum, mut n) = (Instant::now(), done, 0.0, 0u64);
+        while done < end && !stop.load(Ordering::SeqCst) {
+            batch.draw(all, (o, a), cfg.bc.batch_size, &mut batch_rng);
+            let (l, _) = trainer.step(batch.pairs());
+            (sum, n, done) = (sum + l, n + 1, done + 1);
+            if last_log.elapsed().as_secs_f64() > 10.0 || done == total {
+                last_log = Instant::now();
+                let rate = (done - first) as f64 / t.elapsed().as_secs_f64();
+                tracing::info!(
+                    "BC {done}/{total}: loss {l:.4} ({rate:.0} steps/s, eta {:.0} s)",
+                    (total - done) as f64 / rate
+                );
+            }
+        }
+        if n == 0 {
+            break;
+        }
+        loss = sum / n as f64;
+        let rate = n as f64 / t.elapsed().as_secs_f64();
+        let ck = Checkpoint {
+            iteration: done,
+            version: 0,
+            trainer: as_trainer_state(&trainer),
+            batch_rng: RngState::of(&batch_rng),
+            transitions_total: 0,
+            run_id: run_id.clone(),
+            config: cfg.to_toml(),
+            elapsed_s: wall(elapsed_before),
+        };
+        ck.write(&checkpoint::path_for(&dir, done))?;
+        checkpoint::prune(&dir, cfg.learner.keep_checkpoints)?;
+        policy.net = trainer.policy_net();
+        let mut meta = Metadata::new();
+        meta.insert("version".into(), 0.into());
+        meta.insert("iteration".into(), 0.into());
+        meta.insert("bc_steps".into(), done.into());
+        meta.insert("run_id".into(), run_id.clone().into());
+        meta.insert("seed".into(), cfg.learner.seed.into());
+        meta.insert("method".into(), Method::Bc.name().into());
+        save_gaussian_policy(&opts.run_dir.join("policy.safetensors"), &policy, meta)?;
+        let line = serde_json::json!({
+            "step": done, "loss": loss, "steps_per_s": rate, "wall_s": wall(elapsed_before),
+        });
+        dpail_io::append_json_line(&opts.run_dir.join("metrics.jsonl"), &line)?;
+    }
+    Ok(BcSummary {
+        run_id,
+        steps: done,
+        loss,
+        wall_s: wall(elapsed_before),
+        completed: done >= total,
+    })
+}

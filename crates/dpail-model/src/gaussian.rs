@@ -1,0 +1,251 @@
+//! The Gaussian MLP policy of the paper's BC baseline (and the policy of its adversarial
+//! baselines): a state → (mean, log σ) network over one action, the network of ASAF's
+//! `GaussianPolicy` (reference.md D.1): obs → 256 → 256 → 2·act_dim with ReLU, the last layer's
+//! weights ×0.1 and its bias zero, log σ clamped to [−20, 2], no squashing.
+//!
+//! It reads and writes the same normalised space as the diffusion policy (the run's
+//! [`Normalizer`] over transitions [state, action]), so one dataset, one normaliser and one
+//! evaluation serve both kinds.
+
+use burn::module::Initializer;
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::policy::normal_vec;
+use crate::{MAX_WIDTH, Normalizer};
+
+/// The shape of a Gaussian policy: what its file must match to be loaded.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaussianConfig {
+    /// Filled in from the environment.
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Width of each hidden layer (ASAF: 256).
+    pub hidden: usize,
+    /// Hidden layers (ASAF: 2).
+    pub layers: usize,
+    /// log σ is clamped to this range (ASAF: [−20, 2]).
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+}
+
+impl Default for GaussianConfig {
+    fn default() -> Self {
+        Self {
+            obs_dim: 0,
+            act_dim: 0,
+            hidden: 256,
+            layers: 2,
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum GaussianConfigError {
+    #[error("[gaussian] obs_dim and act_dim must be positive (got {obs_dim} and {act_dim})")]
+    Dims { obs_dim: usize, act_dim: usize },
+    #[error("[gaussian] hidden and layers must be positive (got {hidden} and {layers})")]
+    Layers { hidden: usize, layers: usize },
+    #[error("[gaussian] log_std_min {min} must be below log_std_max {max}, both finite")]
+    LogStd { min: f64, max: f64 },
+    /// A shape no file should ask for (a damaged header must not allocate gigabytes).
+    #[error(
+        "[gaussian] too large: obs_dim, act_dim and hidden at most {MAX_WIDTH}, layers at most {MAX_LAYERS}, at most {MAX_WEIGHTS} weights"
+    )]
+    TooLarge,
+}
+
+/// The largest hidden layer count a policy may have.
+pub const MAX_LAYERS: usize = 16;
+/// The most weights a policy may have (64 Mi: 256 MiB of f32).
+pub const MAX_WEIGHTS: usize = 1 << 26;
+
+impl GaussianConfig {
+    /// The network's weight count (matrices and biases).
+    pub fn weights(&self) -> usize {
+        let (o, h, a) = (self.obs_dim, self.hidden, self.act_dim);
+        let hidden = (o + 1) * h + self.layers.saturating_sub(1) * (h + 1) * h;
+        hidden.saturating_add((h + 1) * 2 * a)
+    }
+
+    pub fn validate(&self) -> Result<(), GaussianConfigError> {
+        if self.obs_dim == 0 || self.act_dim == 0 {
+            return Err(GaussianConfigError::Dims {
+                obs_dim: self.obs_dim,
+                act_dim: self.act_dim,
+            });
+        }
+        if self.hidden == 0 || self.layers == 0 {
+            return Err(GaussianConfigError::Layers {
+                hidden: self.hidden,
+                layers: self.layers,
+            });
+        }
+        if [self.obs_dim, self.act_dim, self.hidden]
+            .iter()
+            .any(|&w| w > MAX_WIDTH)
+            || self.layers > MAX_LAYERS
+            || self.weights() > MAX_WEIGHTS
+        {
+            return Err(GaussianConfigError::TooLarge);
+        }
+        let (min, max) = (self.log_std_min, self.log_std_max);
+        if !(min.is_finite() && max.is_finite() && min < max) {
+            return Err(GaussianConfigError::LogStd { min, max });
+        }
+        Ok(())
+    }
+}
+
+/// ½·ln(2π), the Gaussian density's constant per dimension.
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+/// The network: normalised states (B, obs) → mean and clamped log σ of the normalised action.
+#[derive(Module, Debug)]
+pub struct GaussianMlp {
+    hidden: Vec<Linear>,
+    head: Linear,
+    log_std_min: f64,
+    log_std_max: f64,
+}
+
+impl GaussianMlp {
+    pub fn new(cfg: &GaussianConfig, device: &Device) -> Self {
+        cfg.validate().expect("valid Gaussian policy config");
+        let mut hidden = Vec::with_capacity(cfg.layers);
+        let mut width = cfg.obs_dim;
+        for _ in 0..cfg.layers {
+            hidden.push(LinearConfig::new(width, cfg.hidden).init(device));
+            width = cfg.hidden;
+        }
+        let mut head = LinearConfig::new(width, 2 * cfg.act_dim).init(device);
+        // ASAF's initialisation: a small last layer starts every state near N(0, 1).
+        head.weight = head.weight.map(|w| w * 0.1);
+        head.bias = Some(Initializer::Zeros.init([2 * cfg.act_dim], device));
+        Self {
+            hidden,
+            head,
+            log_std_min: cfg.log_std_min,
+            log_std_max: cfg.log_std_max,
+        }
+    }
+
+    /// Mean and log σ, each (B, act).
+    pub fn forward(&self, states: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let mut x = states;
+        for layer in &self.hidden {
+            x = relu(layer.forward(x));
+        }
+        let out = self.head.forward(x);
+        let [b, two_a] = out.dims();
+        let a = two_a / 2;
+        let mean = out.clone().slice([0..b, 0..a]);
+        let log_std = out
+            .slice([0..b, a..two_a])
+            .clamp(self.log_std_min, self.log_std_max);
+        (mean, log_std)
+    }
+
+    /// log π(a | s) per row, (B,): the diagonal Gaussian's density summed over the action.
+    pub fn log_prob(&self, states: Tensor<2>, actions: Tensor<2>) -> Tensor<1> {
+        let (mean, log_std) = self.forward(states);
+        let [b, _] = mean.dims();
+        let z = (actions - mean) / log_std.clone().exp();
+        let per = z.square() * (-0.5) - log_std - HALF_LN_2PI;
+        per.sum_dim(1).reshape([b])
+    }
+}
+
+/// A trained Gaussian policy: its network and the run's normaliser.
+#[derive(Clone, Debug)]
+pub struct GaussianPolicy {
+    pub config: GaussianConfig,
+    pub net: GaussianMlp,
+    pub normalizer: Normalizer,
+}
+
+impl GaussianPolicy {
+    pub fn new(config: GaussianConfig, normalizer: Normalizer, device: &Device) -> Self {
+        Self {
+            net: GaussianMlp::new(&config, device),
+            config,
+            normalizer,
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.net
+            .devices()
+            .first()
+            .cloned()
+            .unwrap_or_else(Device::flex)
+    }
+
+    /// The states (B × obs, raw) as the network reads them.
+    fn normalised_states(&self, states: &[f32]) -> Vec<f32> {
+        let (o, a) = (self.config.obs_dim, self.config.act_dim);
+        let b = states.len() / o;
+        assert_eq!(b * o, states.len(), "states must be B × obs_dim");
+        let mut rows = vec![0f32; b * (o + a)];
+        for i in 0..b {
+            rows[i * (o + a)..i * (o + a) + o].copy_from_slice(&states[i * o..(i + 1) * o]);
+        }
+        self.normalizer.normalize(&mut rows, o + a);
+        rows.chunks_exact(o + a)
+            .flat_map(|r| r[..o].to_vec())
+            .collect()
+    }
+
+    /// One action per state (B × act, raw): the mean plus `temperature`·σ·ε (0: the mean; 1:
+    /// the policy's own density), clamped to the data's range ([−1, 1] normalised), as the
+    /// diffusion policy's samples are.
+    pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        let (o, a) = (self.config.obs_dim, self.config.act_dim);
+        let b = states.len() / o;
+        let device = self.device();
+        let x = Tensor::<2>::from_data(
+            TensorData::new(self.normalised_states(states), [b, o]),
+            &device,
+        );
+        let (mean, log_std) = self.net.forward(x);
+        let mean = mean.into_data().try_to_vec::<f32>().expect("f32 data");
+        let std: Vec<f32> = log_std
+            .exp()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 data");
+        let eps = normal_vec(rng, b * a, temperature);
+        let mut rows = vec![0f32; b * (o + a)];
+        for i in 0..b {
+            for j in 0..a {
+                let k = i * a + j;
+                rows[i * (o + a) + o + j] = (mean[k] + std[k] * eps[k]).clamp(-1.0, 1.0);
+            }
+        }
+        self.normalizer.unnormalize(&mut rows, o + a);
+        rows.chunks_exact(o + a)
+            .flat_map(|r| r[o..].to_vec())
+            .collect()
+    }
+}
+
+/// The mean and log σ of one state, for tests and diagnostics.
+pub fn mean_and_log_std(policy: &GaussianPolicy, state: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let o = policy.config.obs_dim;
+    let device = policy.device();
+    let x = Tensor::<2>::from_data(
+        TensorData::new(policy.normalised_states(state), [1, o]),
+        &device,
+    );
+    let (m, s) = policy.net.forward(x);
+    (
+        m.into_data().try_to_vec::<f32>().expect("f32 data"),
+        s.into_data().try_to_vec::<f32>().expect("f32 data"),
+    )
+}

@@ -1,0 +1,137 @@
+//! A policy of either kind the project trains, behind one sampling interface: the diffusion
+//! policy (DPAIL, Diffusion-BC) plans windows of H actions, the Gaussian MLP policy (BC and the
+//! adversarial baselines) one action per state. Evaluation, and whatever else only samples,
+//! takes a [`Policy`] and does not ask which.
+
+use std::collections::VecDeque;
+
+use rand::Rng;
+
+use crate::gaussian::GaussianPolicy;
+use crate::{DiffusionPolicy, Normalizer, Sampler};
+
+/// Which network a policy file holds (its `policy_kind` header entry).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyKind {
+    Diffusion,
+    Gaussian,
+}
+
+impl PolicyKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Diffusion => "diffusion",
+            PolicyKind::Gaussian => "gaussian",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "diffusion" => Some(PolicyKind::Diffusion),
+            "gaussian" => Some(PolicyKind::Gaussian),
+            _ => None,
+        }
+    }
+}
+
+// One policy per evaluation or actor, built once and borrowed: the size of the diffusion
+// variant costs nothing, and boxing it would only add an indirection to every use.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Debug)]
+pub enum Policy {
+    Diffusion(DiffusionPolicy),
+    Gaussian(GaussianPolicy),
+}
+
+impl Policy {
+    pub fn kind(&self) -> PolicyKind {
+        match self {
+            Policy::Diffusion(_) => PolicyKind::Diffusion,
+            Policy::Gaussian(_) => PolicyKind::Gaussian,
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        match self {
+            Policy::Diffusion(p) => p.config.obs_dim,
+            Policy::Gaussian(p) => p.config.obs_dim,
+        }
+    }
+
+    pub fn act_dim(&self) -> usize {
+        match self {
+            Policy::Diffusion(p) => p.config.act_dim,
+            Policy::Gaussian(p) => p.config.act_dim,
+        }
+    }
+
+    /// Actions one plan holds at most: the window's H, or 1 for a per-state policy.
+    pub fn horizon(&self) -> usize {
+        match self {
+            Policy::Diffusion(p) => p.config.horizon,
+            Policy::Gaussian(_) => 1,
+        }
+    }
+
+    pub fn normalizer(&self) -> &Normalizer {
+        match self {
+            Policy::Diffusion(p) => &p.normalizer,
+            Policy::Gaussian(p) => &p.normalizer,
+        }
+    }
+
+    pub fn num_params(&self) -> usize {
+        match self {
+            Policy::Diffusion(p) => p.num_params(),
+            Policy::Gaussian(p) => burn::module::Module::num_params(&p.net),
+        }
+    }
+
+    /// The diffusion policy's reverse process; a Gaussian policy has none and ignores it.
+    pub fn set_sampler(&mut self, sampler: Sampler) {
+        if let Policy::Diffusion(p) = self {
+            p.sampler = sampler;
+        }
+    }
+
+    /// The sampler windows are drawn with (None for a Gaussian policy).
+    pub fn sampler(&self) -> Option<Sampler> {
+        match self {
+            Policy::Diffusion(p) => Some(p.sampler),
+            Policy::Gaussian(_) => None,
+        }
+    }
+
+    /// Plans for the environments `need` (indices into `obs`): each gets up to `execute`
+    /// actions (a Gaussian policy: one, sampled again at the next state).
+    pub fn plan(
+        &self,
+        obs: &[Vec<f64>],
+        need: &[usize],
+        execute: usize,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<VecDeque<Vec<f64>>> {
+        match self {
+            Policy::Diffusion(p) => p.plan(obs, need, execute, temperature, rng),
+            Policy::Gaussian(p) => {
+                let states: Vec<f32> = need
+                    .iter()
+                    .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
+                    .collect();
+                p.sample_actions(&states, temperature, rng)
+                    .chunks_exact(p.config.act_dim)
+                    .map(|r| VecDeque::from([r.iter().map(|&x| x as f64).collect()]))
+                    .collect()
+            }
+        }
+    }
+
+    /// B × horizon × act_dim actions (raw) for B states.
+    pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        match self {
+            Policy::Diffusion(p) => p.sample_actions(states, temperature, rng),
+            Policy::Gaussian(p) => p.sample_actions(states, temperature, rng),
+        }
+    }
+}
