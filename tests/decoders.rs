@@ -851,8 +851,10 @@ fn checkpoints_never_panic_the_resume_that_reads_them() {
         let mut t = trainer();
         if t.restore(&ck.trainer).is_ok() {
             let _ = ck.batch_rng.rng();
-            let s = t.dpail_step(w(), w());
-            assert!(s.loss.is_finite() || s.loss.is_nan());
+            // A flipped exponent bit leaves a finite weight of 1e38, so the loss may come out
+            // finite, infinite or NaN: the property is that the resume and the step do not
+            // panic.
+            let _ = t.dpail_step(w(), w());
         }
         true
     });

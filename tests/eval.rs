@@ -28,6 +28,18 @@ fn ok(c: &mut Command) -> serde_json::Value {
     serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: the last line of {c:?}: {last:?}"))
 }
 
+/// (step, loss) of each line of a `dpail bc` run's metrics.jsonl.
+fn bc_losses(run: &std::path::Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
+
 /// Width and height from a PNG's IHDR chunk, after checking the signature.
 fn png_size(path: &std::path::Path) -> (u32, u32) {
     let b = std::fs::read(path).unwrap();
@@ -146,16 +158,6 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
         }
         ok(&mut c)
     };
-    let losses = |run: &std::path::Path| -> Vec<(u64, f64)> {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let v: serde_json::Value = serde_json::from_str(l).unwrap();
-                (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
-            })
-            .collect()
-    };
     let straight = dir.path().join("straight");
     let s = bc(&straight, "9", false);
     assert_eq!(
@@ -164,7 +166,7 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
     );
     let split = dir.path().join("split");
     bc(&split, "6", false);
-    assert_eq!(losses(&split).len(), 2);
+    assert_eq!(bc_losses(&split).len(), 2);
     let r = bc(&split, "9", true);
     assert_eq!(
         r["run_id"],
@@ -172,9 +174,9 @@ fn diffusion_bc_baseline_resumes_exactly_and_warm_starts_dpail() {
         "resume keeps the run id"
     );
     // 6 steps, a new process, 3 more: the same batches, noise and weights as 9 in one go.
-    assert_eq!(losses(&split), losses(&straight));
+    assert_eq!(bc_losses(&split), bc_losses(&straight));
     assert_eq!(
-        losses(&straight).iter().map(|l| l.0).collect::<Vec<_>>(),
+        bc_losses(&straight).iter().map(|l| l.0).collect::<Vec<_>>(),
         vec![3, 6, 9]
     );
 
@@ -385,16 +387,6 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
         }
         ok(&mut c)
     };
-    let losses = |run: &std::path::Path| -> Vec<(u64, f64)> {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let v: serde_json::Value = serde_json::from_str(l).unwrap();
-                (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
-            })
-            .collect()
-    };
     let straight = dir.path().join("straight");
     let s = bc(&straight, "60", false);
     assert_eq!(s["completed"], true, "{s}");
@@ -402,8 +394,8 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
     bc(&split, "40", false);
     bc(&split, "60", true);
     // 40 steps, a new process, 20 more: the same batches and weights as 60 in one go.
-    assert_eq!(losses(&split), losses(&straight));
-    let l = losses(&straight);
+    assert_eq!(bc_losses(&split), bc_losses(&straight));
+    let l = bc_losses(&straight);
     assert_eq!(l.iter().map(|x| x.0).collect::<Vec<_>>(), vec![20, 40, 60]);
     assert!(l[2].1 < l[0].1, "maximum likelihood lowers the loss: {l:?}");
 

@@ -75,6 +75,58 @@ pub fn steps(
     (sum / n.max(1) as f64, end)
 }
 
+/// One saved stage of a `dpail bc` run (either method): where it stands.
+pub(crate) struct Stage<'a> {
+    pub done: u64,
+    pub loss: f64,
+    pub steps_per_s: f64,
+    pub wall_s: f64,
+    pub run_id: &'a str,
+    pub method: dpail_config::Method,
+}
+
+impl Stage<'_> {
+    /// Writes the stage: the checkpoint (a resume takes the same steps from it; older ones
+    /// pruned), the policy file through `save` with the run's header entries, and the
+    /// metrics line. A checkpoint's `iteration` counts BC steps.
+    pub fn save(
+        &self,
+        opts: &BcOptions,
+        trainer: dpail_algo::TrainerState,
+        batch_rng: &ChaCha8Rng,
+        save: impl FnOnce(&std::path::Path, Metadata) -> Result<(), dpail_model::CheckpointError>,
+    ) -> Result<(), LearnerError> {
+        let cfg = &opts.config;
+        let dir = opts.run_dir.join("checkpoints");
+        let ck = Checkpoint {
+            iteration: self.done,
+            version: 0,
+            trainer,
+            batch_rng: RngState::of(batch_rng),
+            transitions_total: 0,
+            run_id: self.run_id.to_string(),
+            config: cfg.to_toml(),
+            elapsed_s: self.wall_s,
+        };
+        ck.write(&checkpoint::path_for(&dir, self.done))?;
+        checkpoint::prune(&dir, cfg.learner.keep_checkpoints)?;
+        let mut meta = Metadata::new();
+        meta.insert("version".into(), 0.into());
+        meta.insert("iteration".into(), 0.into());
+        meta.insert("bc_steps".into(), self.done.into());
+        meta.insert("run_id".into(), self.run_id.into());
+        meta.insert("seed".into(), cfg.learner.seed.into());
+        meta.insert("method".into(), self.method.name().into());
+        save(&opts.run_dir.join("policy.safetensors"), meta)?;
+        let line = serde_json::json!({
+            "step": self.done, "loss": self.loss, "steps_per_s": self.steps_per_s,
+            "wall_s": self.wall_s,
+        });
+        dpail_io::append_json_line(&opts.run_dir.join("metrics.jsonl"), &line)?;
+        Ok(())
+    }
+}
+
 /// What `dpail bc` is told to do.
 #[derive(Clone, Debug)]
 pub struct BcOptions {
@@ -168,31 +220,18 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         if cfg.learner.bc_ema <= 0.0 {
             trainer.update_snapshot();
         }
-        let ck = Checkpoint {
-            iteration: done,
-            version: 0,
-            trainer: trainer.state(),
-            batch_rng: RngState::of(&batch_rng),
-            transitions_total: 0,
-            run_id: run_id.clone(),
-            config: cfg.to_toml(),
-            elapsed_s: wall(elapsed_before),
-        };
-        ck.write(&checkpoint::path_for(&dir, done))?;
-        checkpoint::prune(&dir, cfg.learner.keep_checkpoints)?;
         policy.net = trainer.snapshot.clone();
-        let mut meta = Metadata::new();
-        meta.insert("version".into(), 0.into());
-        meta.insert("iteration".into(), 0.into());
-        meta.insert("bc_steps".into(), done.into());
-        meta.insert("run_id".into(), run_id.clone().into());
-        meta.insert("seed".into(), cfg.learner.seed.into());
-        meta.insert("method".into(), "diffusion-bc".into());
-        save_policy(&opts.run_dir.join("policy.safetensors"), &policy, meta)?;
-        let line = serde_json::json!({
-            "step": done, "loss": loss, "steps_per_s": rate, "wall_s": wall(elapsed_before),
-        });
-        dpail_io::append_json_line(&opts.run_dir.join("metrics.jsonl"), &line)?;
+        let stage = Stage {
+            done,
+            loss,
+            steps_per_s: rate,
+            wall_s: wall(elapsed_before),
+            run_id: &run_id,
+            method: dpail_config::Method::DiffusionBc,
+        };
+        stage.save(opts, trainer.state(), &batch_rng, |path, meta| {
+            save_policy(path, &policy, meta)
+        })?;
     }
     Ok(BcSummary {
         run_id,

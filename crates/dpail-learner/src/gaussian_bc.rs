@@ -9,14 +9,13 @@ use std::time::Instant;
 use dpail_algo::TrainerState;
 use dpail_algo::bc::{Batch, BcTrainer, Pairs};
 use dpail_config::{Method, RunConfig};
-use dpail_io::Metadata;
 use dpail_model::{GaussianPolicy, Normalizer, save_gaussian_policy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::LearnerError;
-use crate::bc::{BcOptions, BcSummary};
-use crate::checkpoint::{self, Checkpoint, RngState};
+use crate::bc::{BcOptions, BcSummary, Stage};
+use crate::checkpoint::Checkpoint;
 
 /// The expert's pairs, normalised as the policy reads them.
 struct ExpertPairs {
@@ -132,31 +131,21 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
         }
         loss = sum / n as f64;
         let rate = n as f64 / t.elapsed().as_secs_f64();
-        let ck = Checkpoint {
-            iteration: done,
-            version: 0,
-            trainer: as_trainer_state(&trainer),
-            batch_rng: RngState::of(&batch_rng),
-            transitions_total: 0,
-            run_id: run_id.clone(),
-            config: cfg.to_toml(),
-            elapsed_s: wall(elapsed_before),
-        };
-        ck.write(&checkpoint::path_for(&dir, done))?;
-        checkpoint::prune(&dir, cfg.learner.keep_checkpoints)?;
         policy.net = trainer.policy_net();
-        let mut meta = Metadata::new();
-        meta.insert("version".into(), 0.into());
-        meta.insert("iteration".into(), 0.into());
-        meta.insert("bc_steps".into(), done.into());
-        meta.insert("run_id".into(), run_id.clone().into());
-        meta.insert("seed".into(), cfg.learner.seed.into());
-        meta.insert("method".into(), Method::Bc.name().into());
-        save_gaussian_policy(&opts.run_dir.join("policy.safetensors"), &policy, meta)?;
-        let line = serde_json::json!({
-            "step": done, "loss": loss, "steps_per_s": rate, "wall_s": wall(elapsed_before),
-        });
-        dpail_io::append_json_line(&opts.run_dir.join("metrics.jsonl"), &line)?;
+        let stage = Stage {
+            done,
+            loss,
+            steps_per_s: rate,
+            wall_s: wall(elapsed_before),
+            run_id: &run_id,
+            method: Method::Bc,
+        };
+        stage.save(
+            opts,
+            as_trainer_state(&trainer),
+            &batch_rng,
+            |path, meta| save_gaussian_policy(path, &policy, meta),
+        )?;
     }
     Ok(BcSummary {
         run_id,

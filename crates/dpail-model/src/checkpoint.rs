@@ -119,25 +119,14 @@ pub fn save_policy(
     policy: &DiffusionPolicy,
     extra: Metadata,
 ) -> Result<(), CheckpointError> {
-    let bytes = weights_to_bytes(&policy.net);
-    let mut meta = extra;
-    meta.insert("format".into(), POLICY_FORMAT.into());
-    meta.insert("format_version".into(), POLICY_VERSION.into());
-    meta.insert(
-        "model".into(),
-        serde_json::to_value(&policy.config).expect("config serialises"),
-    );
-    meta.insert(
-        "normalizer".into(),
-        serde_json::to_value(&policy.normalizer).expect("normaliser serialises"),
-    );
-    meta.insert("num_params".into(), policy.num_params().into());
-    write_tensor_file(
-        path,
-        meta,
-        &[("weights", vec![bytes.len()], TensorData::U8(&bytes))],
-    )?;
-    Ok(())
+    let shape = serde_json::to_value(&policy.config).expect("config serialises");
+    let header = PolicyHeader {
+        kind: PolicyKind::Diffusion,
+        shape,
+        normalizer: &policy.normalizer,
+        num_params: policy.num_params(),
+    };
+    header.write(path, extra, &weights_to_bytes(&policy.net))
 }
 
 /// Writes a Gaussian policy as [`save_policy`] writes a diffusion one: the same format, with
@@ -147,26 +136,49 @@ pub fn save_gaussian_policy(
     policy: &GaussianPolicy,
     extra: Metadata,
 ) -> Result<(), CheckpointError> {
-    let bytes = module_to_bytes(&policy.net);
-    let mut meta = extra;
-    meta.insert("format".into(), POLICY_FORMAT.into());
-    meta.insert("format_version".into(), POLICY_VERSION.into());
-    meta.insert("policy_kind".into(), PolicyKind::Gaussian.name().into());
-    meta.insert(
-        "gaussian".into(),
-        serde_json::to_value(&policy.config).expect("config serialises"),
-    );
-    meta.insert(
-        "normalizer".into(),
-        serde_json::to_value(&policy.normalizer).expect("normaliser serialises"),
-    );
-    meta.insert("num_params".into(), policy.net.num_params().into());
-    write_tensor_file(
-        path,
-        meta,
-        &[("weights", vec![bytes.len()], TensorData::U8(&bytes))],
-    )?;
-    Ok(())
+    let shape = serde_json::to_value(&policy.config).expect("config serialises");
+    let header = PolicyHeader {
+        kind: PolicyKind::Gaussian,
+        shape,
+        normalizer: &policy.normalizer,
+        num_params: policy.net.num_params(),
+    };
+    header.write(path, extra, &module_to_bytes(&policy.net))
+}
+
+/// What every policy file's header holds beside the caller's entries: the format, the kind,
+/// its shape (under `model` for a diffusion policy, `gaussian` for a Gaussian one), the
+/// normaliser and the parameter count.
+struct PolicyHeader<'a> {
+    kind: PolicyKind,
+    shape: serde_json::Value,
+    normalizer: &'a Normalizer,
+    num_params: usize,
+}
+
+impl PolicyHeader<'_> {
+    fn write(self, path: &Path, extra: Metadata, weights: &[u8]) -> Result<(), CheckpointError> {
+        let mut meta = extra;
+        meta.insert("format".into(), POLICY_FORMAT.into());
+        meta.insert("format_version".into(), POLICY_VERSION.into());
+        meta.insert("policy_kind".into(), self.kind.name().into());
+        let key = match self.kind {
+            PolicyKind::Diffusion => "model",
+            PolicyKind::Gaussian => "gaussian",
+        };
+        meta.insert(key.into(), self.shape);
+        meta.insert(
+            "normalizer".into(),
+            serde_json::to_value(self.normalizer).expect("normaliser serialises"),
+        );
+        meta.insert("num_params".into(), self.num_params.into());
+        write_tensor_file(
+            path,
+            meta,
+            &[("weights", vec![weights.len()], TensorData::U8(weights))],
+        )?;
+        Ok(())
+    }
 }
 
 /// The kind of policy a policy file holds (files without the key are diffusion policies),

@@ -115,10 +115,7 @@ impl Policy {
         match self {
             Policy::Diffusion(p) => p.plan(obs, need, execute, temperature, rng),
             Policy::Gaussian(p) => {
-                let states: Vec<f32> = need
-                    .iter()
-                    .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
-                    .collect();
+                let states = crate::policy::states_of(obs, need);
                 p.sample_actions(&states, temperature, rng)
                     .chunks_exact(p.config.act_dim)
                     .map(|r| VecDeque::from([r.iter().map(|&x| x as f64).collect()]))

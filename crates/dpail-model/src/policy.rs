@@ -93,6 +93,13 @@ fn substeps(s: &Schedule, sampler: Sampler) -> Vec<SubStep> {
         .collect()
 }
 
+/// The observations of the environments `need` (indices into `obs`) as one B × obs_dim batch.
+pub(crate) fn states_of(obs: &[Vec<f64>], need: &[usize]) -> Vec<f32> {
+    need.iter()
+        .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
+        .collect()
+}
+
 #[derive(Clone, Debug)]
 pub struct DiffusionPolicy {
     pub config: ModelConfig,
@@ -235,10 +242,7 @@ impl DiffusionPolicy {
         rng: &mut impl Rng,
     ) -> Vec<std::collections::VecDeque<Vec<f64>>> {
         let (a, h) = (self.config.act_dim, self.config.horizon);
-        let states: Vec<f32> = need
-            .iter()
-            .flat_map(|&i| obs[i].iter().map(|&x| x as f32))
-            .collect();
+        let states = states_of(obs, need);
         let acts = self.sample_actions(&states, temperature, rng);
         acts.chunks_exact(h * a)
             .map(|w| {
