@@ -125,7 +125,7 @@ fn emit(
     (value, min, max): (f64, f64, f64),
     unit: &str,
     extra: serde_json::Value,
-) -> std::io::Result<()> {
+) -> anyhow::Result<()> {
     let mut rec = serde_json::json!({
         "bench": bench, "env": env, "batch": 1, "horizon": null,
         "value": value, "min": min, "max": max, "unit": unit,

@@ -6,8 +6,33 @@
 macro_rules! outln {
     ($($t:tt)*) => {{
         use std::io::Write as _;
-        writeln!(std::io::stdout().lock(), $($t)*)
+        writeln!(std::io::stdout().lock(), $($t)*).map_err(crate::StdoutClosed::or_io)
     }};
+}
+
+/// Standard output was closed by its reader (`dpail status | head -1`): not a failure of the
+/// command. Only a write to stdout is marked so; a broken pipe anywhere else (a socket the
+/// learner closed) stays an error.
+#[derive(Debug)]
+pub(crate) struct StdoutClosed;
+
+impl std::fmt::Display for StdoutClosed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("standard output was closed")
+    }
+}
+
+impl std::error::Error for StdoutClosed {}
+
+impl StdoutClosed {
+    /// A failed write to stdout as an error: [`StdoutClosed`] for a broken pipe, else itself.
+    pub(crate) fn or_io(e: std::io::Error) -> anyhow::Error {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            anyhow::Error::new(StdoutClosed)
+        } else {
+            e.into()
+        }
+    }
 }
 
 mod bench;
@@ -89,8 +114,6 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn is_broken_pipe(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| {
-        c.downcast_ref::<std::io::Error>()
-            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
-    })
+    e.chain()
+        .any(|c| c.downcast_ref::<StdoutClosed>().is_some())
 }

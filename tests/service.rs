@@ -1098,7 +1098,13 @@ fn a_tls_learner_refuses_plaintext_and_other_cas_and_trains_with_its_own() {
     };
     let with_token = vec!["--token-file".to_string(), s(&token)];
     let plaintext = status(&with_token);
-    assert!(!plaintext.status.success(), "plaintext to a TLS learner");
+    assert!(
+        !plaintext.status.success(),
+        "plaintext to a TLS learner at {addr}: {:?} {} {}",
+        plaintext.status,
+        String::from_utf8_lossy(&plaintext.stdout),
+        String::from_utf8_lossy(&plaintext.stderr)
+    );
     let wrong_ca = status(&[with_token.clone(), vec!["--tls-ca".into(), s(&other_ca)]].concat());
     assert!(
         !wrong_ca.status.success(),
