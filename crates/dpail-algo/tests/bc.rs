@@ -3,7 +3,6 @@
 
 use burn::prelude::*;
 use dpail_algo::bc::{Batch, BcConfig, BcTrainer, Pairs};
-use dpail_model::gaussian::mean_and_log_std;
 use dpail_model::{
     GaussianConfig, GaussianPolicy, Normalizer, Policy, load_any_policy, load_gaussian_policy,
     load_policy, save_gaussian_policy,
@@ -44,7 +43,7 @@ fn a_fresh_policy_is_near_a_standard_normal_and_its_loss_is_that_density() {
     // ASAF's initialisation (last layer ×0.1, zero bias): mean ≈ 0 and log σ ≈ 0, so the loss
     // on a = 0 is close to the standard normal's −log density, act_dim · ½ ln 2π.
     let p = policy(1);
-    let (m, ls) = mean_and_log_std(&p, &[0.3, -0.2, 0.9]);
+    let (m, ls) = p.mean_and_log_std(&[0.3, -0.2, 0.9]);
     assert!(m.iter().chain(&ls).all(|v| v.abs() < 0.2), "{m:?} {ls:?}");
     let t = BcTrainer::new(&p, BcConfig::default(), &Device::flex());
     let loss = t.loss(Pairs {
@@ -82,7 +81,7 @@ fn steps_lower_the_loss_and_recover_the_experts_map() {
     }
     let mut fitted = policy(2);
     fitted.net = t.policy_net();
-    let (m, ls) = mean_and_log_std(&fitted, &[0.5, -0.25, 0.8]);
+    let (m, ls) = fitted.mean_and_log_std(&[0.5, -0.25, 0.8]);
     assert!(
         (m[0] - 0.75).abs() < 0.1 && (m[1] - 0.4).abs() < 0.1,
         "{m:?}"
@@ -121,8 +120,8 @@ fn a_restored_trainer_takes_the_same_steps() {
     (p1.net, p2.net) = (first.policy_net(), second.policy_net());
     let state_in = [0.2f32, -0.7, 0.4];
     assert_eq!(
-        mean_and_log_std(&p1, &state_in),
-        mean_and_log_std(&p2, &state_in)
+        p1.mean_and_log_std(&state_in),
+        p2.mean_and_log_std(&state_in)
     );
     // Damaged bytes are an error, not a crash.
     let mut bad = state.clone();
@@ -143,10 +142,7 @@ fn a_gaussian_policy_file_reads_back_as_itself_and_is_refused_as_a_diffusion_one
     let (back, meta) = load_gaussian_policy(&path, &device).unwrap();
     assert_eq!(meta["policy_kind"], "gaussian");
     let state = [0.1f32, 0.2, -0.3];
-    assert_eq!(
-        mean_and_log_std(&back, &state),
-        mean_and_log_std(&p, &state)
-    );
+    assert_eq!(back.mean_and_log_std(&state), p.mean_and_log_std(&state));
     let (any, _) = load_any_policy(&path, None, &device).unwrap();
     assert!(matches!(any, Policy::Gaussian(_)));
     assert_eq!((any.obs_dim(), any.act_dim(), any.horizon()), (3, 2, 1));

@@ -187,33 +187,35 @@ impl GaussianPolicy {
             .unwrap_or_else(Device::flex)
     }
 
-    /// The states (B × obs, raw) as the network reads them.
-    fn normalised_states(&self, states: &[f32]) -> Vec<f32> {
-        let (o, a) = (self.config.obs_dim, self.config.act_dim);
+    /// Mean and log σ of the normalised action for each state (B × obs, raw).
+    fn forward_raw(&self, states: &[f32]) -> (Tensor<2>, Tensor<2>) {
+        let o = self.config.obs_dim;
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
-        let mut rows = vec![0f32; b * (o + a)];
-        for i in 0..b {
-            rows[i * (o + a)..i * (o + a) + o].copy_from_slice(&states[i * o..(i + 1) * o]);
-        }
-        self.normalizer.normalize(&mut rows, o + a);
-        rows.chunks_exact(o + a)
-            .flat_map(|r| r[..o].to_vec())
-            .collect()
+        let x = Tensor::<2>::from_data(
+            TensorData::new(self.normalizer.normalize_states(states, o), [b, o]),
+            &self.device(),
+        );
+        self.net.forward(x)
+    }
+
+    /// The mean and log σ (normalised action space) for each state, B × act each: what the
+    /// policy samples from.
+    pub fn mean_and_log_std(&self, states: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let (m, s) = self.forward_raw(states);
+        (
+            m.into_data().try_to_vec::<f32>().expect("f32 data"),
+            s.into_data().try_to_vec::<f32>().expect("f32 data"),
+        )
     }
 
     /// One action per state (B × act, raw): the mean plus `temperature`·σ·ε (0: the mean; 1:
-    /// the policy's own density), clamped to the data's range ([−1, 1] normalised), as the
-    /// diffusion policy's samples are.
+    /// the policy's own density), clamped to the data's range ([−1, 1] normalised) by the
+    /// normaliser's inverse, as the diffusion policy's samples are.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
         let (o, a) = (self.config.obs_dim, self.config.act_dim);
         let b = states.len() / o;
-        let device = self.device();
-        let x = Tensor::<2>::from_data(
-            TensorData::new(self.normalised_states(states), [b, o]),
-            &device,
-        );
-        let (mean, log_std) = self.net.forward(x);
+        let (mean, log_std) = self.forward_raw(states);
         let mean = mean.into_data().try_to_vec::<f32>().expect("f32 data");
         let std: Vec<f32> = log_std
             .exp()
@@ -225,7 +227,7 @@ impl GaussianPolicy {
         for i in 0..b {
             for j in 0..a {
                 let k = i * a + j;
-                rows[i * (o + a) + o + j] = (mean[k] + std[k] * eps[k]).clamp(-1.0, 1.0);
+                rows[i * (o + a) + o + j] = mean[k] + std[k] * eps[k];
             }
         }
         self.normalizer.unnormalize(&mut rows, o + a);
@@ -233,19 +235,4 @@ impl GaussianPolicy {
             .flat_map(|r| r[o..].to_vec())
             .collect()
     }
-}
-
-/// The mean and log σ of one state, for tests and diagnostics.
-pub fn mean_and_log_std(policy: &GaussianPolicy, state: &[f32]) -> (Vec<f32>, Vec<f32>) {
-    let o = policy.config.obs_dim;
-    let device = policy.device();
-    let x = Tensor::<2>::from_data(
-        TensorData::new(policy.normalised_states(state), [1, o]),
-        &device,
-    );
-    let (m, s) = policy.net.forward(x);
-    (
-        m.into_data().try_to_vec::<f32>().expect("f32 data"),
-        s.into_data().try_to_vec::<f32>().expect("f32 data"),
-    )
 }

@@ -112,16 +112,9 @@ impl Policy {
         temperature: f64,
         rng: &mut impl Rng,
     ) -> Vec<VecDeque<Vec<f64>>> {
-        match self {
-            Policy::Diffusion(p) => p.plan(obs, need, execute, temperature, rng),
-            Policy::Gaussian(p) => {
-                let states = crate::policy::states_of(obs, need);
-                p.sample_actions(&states, temperature, rng)
-                    .chunks_exact(p.config.act_dim)
-                    .map(|r| VecDeque::from([r.iter().map(|&x| x as f64).collect()]))
-                    .collect()
-            }
-        }
+        let states = crate::policy::states_of(obs, need);
+        let actions = self.sample_actions(&states, temperature, rng);
+        crate::policy::plans_of(&actions, self.act_dim(), self.horizon(), execute)
     }
 
     /// B × horizon × act_dim actions (raw) for B states.

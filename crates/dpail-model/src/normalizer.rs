@@ -77,13 +77,26 @@ impl Normalizer {
     pub fn normalize(&self, rows: &mut [f32], width: usize) {
         for row in rows.chunks_exact_mut(width) {
             for (k, v) in row.iter_mut().enumerate() {
-                let (lo, hi) = (self.mins[k], self.maxs[k]);
-                *v = if hi - lo < EPS {
-                    0.0
-                } else {
-                    2.0 * (*v - lo) / (hi - lo) - 1.0
-                };
+                *v = self.normalized(k, *v);
             }
+        }
+    }
+
+    /// States alone (rows of `obs_dim`, the transitions' first entries), normalised: what a
+    /// policy conditions on.
+    pub fn normalize_states(&self, states: &[f32], obs_dim: usize) -> Vec<f32> {
+        states
+            .chunks_exact(obs_dim)
+            .flat_map(|row| row.iter().enumerate().map(|(k, &v)| self.normalized(k, v)))
+            .collect()
+    }
+
+    fn normalized(&self, k: usize, v: f32) -> f32 {
+        let (lo, hi) = (self.mins[k], self.maxs[k]);
+        if hi - lo < EPS {
+            0.0
+        } else {
+            2.0 * (v - lo) / (hi - lo) - 1.0
         }
     }
 

@@ -100,6 +100,25 @@ pub(crate) fn states_of(obs: &[Vec<f64>], need: &[usize]) -> Vec<f32> {
         .collect()
 }
 
+/// Plans from sampled actions (B × `horizon` × `act_dim`): the first `execute` actions (at
+/// least 1, at most `horizon`) of each, in order.
+pub(crate) fn plans_of(
+    actions: &[f32],
+    act_dim: usize,
+    horizon: usize,
+    execute: usize,
+) -> Vec<std::collections::VecDeque<Vec<f64>>> {
+    actions
+        .chunks_exact(horizon * act_dim)
+        .map(|w| {
+            w.chunks_exact(act_dim)
+                .take(execute.clamp(1, horizon))
+                .map(|r| r.iter().map(|&x| x as f64).collect())
+                .collect()
+        })
+        .collect()
+}
+
 #[derive(Clone, Debug)]
 pub struct DiffusionPolicy {
     pub config: ModelConfig,
@@ -147,15 +166,7 @@ impl DiffusionPolicy {
         let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
-        // Normalised states padded to a transition so the normaliser sees full rows.
-        let mut cond = vec![0f32; b * d];
-        for i in 0..b {
-            cond[i * d..i * d + o].copy_from_slice(&states[i * o..(i + 1) * o]);
-        }
-        self.normalizer.normalize(&mut cond, d);
-        let cond: Vec<f32> = (0..b)
-            .flat_map(|i| cond[i * d..i * d + o].to_vec())
-            .collect();
+        let cond = self.normalizer.normalize_states(states, o);
         // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;
         let plan = substeps(s, self.sampler);
@@ -242,16 +253,8 @@ impl DiffusionPolicy {
         rng: &mut impl Rng,
     ) -> Vec<std::collections::VecDeque<Vec<f64>>> {
         let (a, h) = (self.config.act_dim, self.config.horizon);
-        let states = states_of(obs, need);
-        let acts = self.sample_actions(&states, temperature, rng);
-        acts.chunks_exact(h * a)
-            .map(|w| {
-                w.chunks_exact(a)
-                    .take(execute.clamp(1, h))
-                    .map(|r| r.iter().map(|&x| x as f64).collect())
-                    .collect()
-            })
-            .collect()
+        let acts = self.sample_actions(&states_of(obs, need), temperature, rng);
+        plans_of(&acts, a, h, execute)
     }
 
     /// The H actions of each sampled window: B × H × act_dim, raw.
