@@ -1,25 +1,46 @@
 #!/usr/bin/env bash
-# The BC baseline (issue 22): per task and training seed, a Gaussian MLP policy fitted to the
-# expert's (state, action) pairs by maximum likelihood (`dpail bc --set learner.method=bc`),
-# saved after each of STAGES steps; every stage × temperature is evaluated as the paper does
-# (5 seeds × 50 episodes) on evaluation seeds 0–4, the best one is chosen there and evaluated on
-# fresh seeds 5–9.
+# The paper's Gaussian-policy baselines (issue 22), per task and training seed:
+# - METHOD=bc (the default): a Gaussian MLP policy fitted to the expert's (state, action) pairs
+#   by maximum likelihood (`dpail bc --set learner.method=bc`), saved after each of STAGES steps;
+# - METHOD=asaf: ASAF through the learner and 2 actors (`dpail train --set learner.method=asaf`)
+#   with the paper's settings where they fit (ASAF_SET), a checkpoint every ASAF_EVERY
+#   iterations, each one a stage.
+# Every stage × temperature is evaluated as the paper does (5 seeds × 50 episodes) on
+# evaluation seeds 0–4, the best one is chosen there and evaluated on fresh seeds 5–9.
 #
 # Resumable: each step is skipped when its output exists, and an unfinished run continues from
 # its checkpoint.
 #
 #   scripts/baselines.sh                       # both mazes, training seeds 0 1 2, into runs/baselines
 #   TASKS=maze2d-medium SEEDS=0 scripts/baselines.sh
+#   METHOD=asaf scripts/baselines.sh           # ASAF on both mazes, runs named maze2d-medium-asaf-s0, …
 #   scripts/baselines.sh table                 # the results so far (markdown, from eval files)
+#   TASKS="halfcheetah walker2d ant antgoal" scripts/baselines.sh   # the locomotion tasks
+#   TASKS=ant DATASET=ant-authors.safetensors LABEL=authors scripts/baselines.sh
+#                                              # another dataset (`dpail demos import` of the
+#                                              # authors' buffers), runs named ant-authors-bc-s0, …
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DPAIL=${DPAIL:-target/release/dpail}
 ROOT=${ROOT:-runs/baselines}
 TASKS=${TASKS:-maze2d-medium maze2d-large}
 SEEDS=${SEEDS:-0 1 2}
-STAGES=${STAGES:-10000 20000 40000 80000}
+METHOD=${METHOD:-bc}
+# ASAF as the paper runs it (Table 2: w = 64, lr 3e-4, m = 10 000 transitions per iteration,
+# K = 100 iterations on the mazes; its Gaussian policy [64, 64]), from a random policy sampled
+# at temperature 1 (the policy its discriminator assumes); 100 steps of 64 + 64 windows per
+# iteration (the paper gives none). subtrajectory_len 256 lets 193 windows start in each piece.
+ASAF_SET=${ASAF_SET:-learner.warm_start_steps=0 actor.temperature=1 actor.subtrajectory_len=256 learner.transitions_per_iteration=10000 learner.updates_per_iteration=100 learner.batch_size=64 learner.iterations=100 gaussian.hidden=64 eval.every=0}
+ASAF_EVERY=${ASAF_EVERY:-10}
+case $METHOD in
+  bc)   STAGES=${STAGES:-10000 20000 40000 80000}; KEY=step ;;
+  asaf) STAGES=${STAGES:-10 20 30 40 50 60 70 80 90 100}; KEY=iteration ;;
+  *) echo "METHOD is bc or asaf" >&2; exit 1 ;;
+esac
 TEMPERATURES=${TEMPERATURES:-0 0.5 1}
 EPISODES=${EPISODES:-50}
+DATASET=${DATASET:-}   # empty: the config's learner.dataset
+LABEL=${LABEL:-}       # a name part for runs on another dataset
 mkdir -p "$ROOT"
 
 log() { echo "[baselines $(date -u +%H:%M:%S)] $*" >&2; }
@@ -52,17 +73,37 @@ for task in $TASKS; do
   config=configs/$task-quick.toml
   [ -f "$config" ] || { echo "no $config" >&2; exit 1; }
   for seed in $SEEDS; do
-    run="$ROOT/$task-bc-s$seed"
+    run="$ROOT/$task${LABEL:+-$LABEL}-$METHOD-s$seed"
+    data=()
+    [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
     mkdir -p "$run/stages" "$run/select" "$run/chosen"
+    if [ "$METHOD" = asaf ]; then
+      last=${STAGES##* }
+      if [ ! -f "$run/stages/policy-$last.ckpt" ]; then
+        log "$task seed $seed: ASAF to iteration $last"
+        resume=()
+        [ -d "$run/checkpoints" ] && resume=(--resume)
+        sets=()
+        for kv in $ASAF_SET; do sets+=(--set "$kv"); done
+        "$DPAIL" train --config "$config" --run-dir "$run" --set learner.method=asaf "${sets[@]}" \
+          --set "learner.checkpoint_every=$ASAF_EVERY" --set learner.keep_checkpoints=1000 \
+          --set "learner.seed=$seed" --set "demos.seed=$seed" "${data[@]}" "${resume[@]}" >/dev/null
+        for it in $STAGES; do
+          ck=$(printf '%s/checkpoints/iter-%06d.ckpt' "$run" "$it")
+          cp "$ck" "$run/stages/policy-$it.ckpt.tmp" && mv "$run/stages/policy-$it.ckpt.tmp" "$run/stages/policy-$it.ckpt"
+        done
+      fi
+    fi
     for steps in $STAGES; do
       stage="$run/stages/policy-$steps.safetensors"
-      if [ ! -f "$stage" ]; then
+      [ "$METHOD" = asaf ] && stage="$run/stages/policy-$steps.ckpt"
+      if [ "$METHOD" = bc ] && [ ! -f "$stage" ]; then
         log "$task seed $seed: BC to $steps steps"
         resume=()
         [ -d "$run/checkpoints" ] && resume=(--resume)
         "$DPAIL" bc --config "$config" --run-dir "$run" --steps "$steps" --save-every 2000 \
           --set learner.method=bc --set "learner.seed=$seed" --set "demos.seed=$seed" \
-          "${resume[@]}" >/dev/null
+          "${data[@]}" "${resume[@]}" >/dev/null
         cp "$run/policy.safetensors" "$stage.tmp" && mv "$stage.tmp" "$stage"
       fi
       for t in $TEMPERATURES; do
@@ -75,9 +116,9 @@ for task in $TASKS; do
     done
     # The stage and temperature that score best on seeds 0–4 (ties: the higher entropy), then
     # their evaluation on fresh seeds 5–9.
-    read -r steps t < <(python3 - "$run" <<'PY'
+    read -r steps t < <(python3 - "$run" "$KEY" <<'PY'
 import json, os, sys
-run = sys.argv[1]
+run, key = sys.argv[1], sys.argv[2]
 sel = os.path.join(run, "select")
 rows = []
 for f in sorted(os.listdir(sel)):
@@ -89,7 +130,7 @@ for f in sorted(os.listdir(sel)):
     rows.append((d["score"]["mean"], d["entropy"]["mean"], int(steps), t))
 score, entropy, steps, t = max(rows)
 metrics = [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl"))]
-wall = next(m["wall_s"] for m in metrics if m["step"] == steps)
+wall = next(m["wall_s"] for m in metrics if m.get(key) == steps)
 tmp = os.path.join(run, "chosen.json.tmp")
 json.dump({"steps": steps, "temperature": float(t), "wall_s": wall,
            "screen": {f"{r[2]}-t{r[3]}": r[0] for r in rows}}, open(tmp, "w"), indent=1)
@@ -101,7 +142,9 @@ PY
     if [ ! -f "$fresh" ]; then
       log "$task seed $seed: the chosen policy ($steps steps, temperature $t) on seeds 5–9"
       mkdir -p "$run/fresh"
-      "$DPAIL" eval --run "$run" --checkpoint "$run/stages/policy-$steps.safetensors" \
+      stage="$run/stages/policy-$steps.safetensors"
+      [ "$METHOD" = asaf ] && stage="$run/stages/policy-$steps.ckpt"
+      "$DPAIL" eval --run "$run" --checkpoint "$stage" \
         --set "actor.temperature=$t" --episodes "$EPISODES" --seeds 5 --seed 5 \
         --out "$fresh" >/dev/null
       mv "$run/fresh/eval_trajectories.json" "${fresh%.json}.trajectories.json"

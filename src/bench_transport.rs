@@ -145,6 +145,8 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 act_dim: 2,
                 seed: 0,
                 model_json: serde_json::to_string(&cfg.model)?,
+                policy_kind: "diffusion".into(),
+                gaussian_json: String::new(),
                 normalizer_json: serde_json::to_string(&dpail_model::Normalizer::identity(6))?,
                 max_subtrajectory_len: 4096,
                 shm_prefix: prefix_for_run(&run_id),

@@ -9,7 +9,7 @@ use dpail_algo::eval::{self, EpisodeRecord, RolloutSpec};
 use dpail_config::RunConfig;
 use dpail_data::Dataset;
 use dpail_learner::checkpoint::{CHECKPOINT_FORMAT, Checkpoint};
-use dpail_model::{Policy, load_any_policy, load_policy};
+use dpail_model::{Policy, load_any_policy};
 use rand::SeedableRng;
 
 #[derive(clap::Args, Debug)]
@@ -95,15 +95,15 @@ fn policy_to_evaluate(
     }
     let ck = Checkpoint::read(path)?;
     let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
-    if saved.model != cfg.model {
+    if saved.model != cfg.model || saved.gaussian_shape() != cfg.gaussian_shape() {
         anyhow::bail!(
-            "{} was written with another [model] than {}",
+            "{} was written with another [model] or [gaussian] than {}",
             path.display(),
             run.join("config.toml").display()
         );
     }
     let run_policy = run.join("policy.safetensors");
-    let (mut policy, run_meta) = load_policy(&run_policy, Some(&cfg.model), device)
+    let (mut policy, run_meta) = load_any_policy(&run_policy, Some(&cfg.model), device)
         .with_context(|| format!("the run's normaliser, from {}", run_policy.display()))?;
     if run_meta.get("run_id").and_then(|v| v.as_str()) != Some(ck.run_id.as_str()) {
         anyhow::bail!(
@@ -117,13 +117,15 @@ fn policy_to_evaluate(
                 .unwrap_or("?")
         );
     }
-    policy.net = dpail_model::checkpoint::net_from_bytes(&cfg.model, &ck.trainer.snapshot, device)
+    // θ_old of the checkpoint, in the run's policy of either kind.
+    policy
+        .load_weights(&ck.trainer.snapshot)
         .map_err(|e| anyhow::anyhow!("{}: θ_old: {e}", path.display()))?;
     let mut meta = dpail_io::Metadata::new();
     meta.insert("version".into(), ck.version.into());
     meta.insert("iteration".into(), ck.iteration.into());
     meta.insert("run_id".into(), ck.run_id.into());
-    Ok((Policy::Diffusion(policy), meta))
+    Ok((policy, meta))
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {

@@ -183,31 +183,47 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         root.present().map_err(err)?;
         return Ok(());
     }
+    // The same statistics under each online method's names: DPAIL's bound, or ASAF's exact
+    // log-likelihood ratio S_θ − S_old.
+    let asaf = method_of(run) == "asaf";
+    let names = if asaf {
+        [
+            "ASAF loss (minimised)",
+            "cross-entropy terms (maximised)",
+            "expert, log D",
+            "generated, log(1 - D)",
+            "expert log-ratio S_theta - S_old",
+        ]
+    } else {
+        [
+            "DPAIL loss (minimised)",
+            "surrogate terms (maximised)",
+            "expert, Eq. 9",
+            "generated, Eq. 10",
+            "expert error gap e_old - e_theta",
+        ]
+    };
     panel(
         &panels[0],
-        "DPAIL loss (minimised)",
+        names[0],
         "iteration",
         &[("loss", series(&m, "iteration", "loss"), blue)],
     )
     .map_err(err)?;
     panel(
         &panels[1],
-        "surrogate terms (maximised)",
+        names[1],
         "iteration",
         &[
-            ("expert, Eq. 9", series(&m, "iteration", "l_expert"), orange),
-            (
-                "generated, Eq. 10",
-                series(&m, "iteration", "l_generated"),
-                green,
-            ),
+            (names[2], series(&m, "iteration", "l_expert"), orange),
+            (names[3], series(&m, "iteration", "l_generated"), green),
         ],
     )
     .map_err(err)?;
     if evals.is_empty() {
         panel(
             &panels[2],
-            "expert error gap e_old - e_theta",
+            names[4],
             "iteration",
             &[(
                 "gap on expert windows",
@@ -649,4 +665,19 @@ pub fn dataset_picture(ds: &dpail_data::Dataset, out: &Path) -> anyhow::Result<(
     root.present()
         .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
+}
+
+/// The run's `learner.method` ("dpail" when its config names none or cannot be read: the
+/// labels are all that depends on it).
+fn method_of(run: &Path) -> String {
+    std::fs::read_to_string(run.join("config.toml"))
+        .ok()
+        .and_then(|t| t.parse::<toml::Table>().ok())
+        .and_then(|t| {
+            t.get("learner")?
+                .get("method")?
+                .as_str()
+                .map(str::to_string)
+        })
+        .unwrap_or_else(|| "dpail".into())
 }

@@ -103,7 +103,7 @@ pub async fn fetch_status(
 fn warm_start_line(w: &proto::WarmStart) -> String {
     let eta = (w.steps - w.step.min(w.steps)) as f64 / w.steps_per_s.max(1e-9);
     format!(
-        "Diffusion-BC warm start {}/{}: loss {:.4} ({:.1} steps/s, eta {eta:.0} s)",
+        "warm start {}/{}: loss {:.4} ({:.1} steps/s, eta {eta:.0} s)",
         w.step, w.steps, w.loss, w.steps_per_s
     )
 }

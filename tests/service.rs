@@ -356,6 +356,19 @@ fn learning(run_dir: &Path) -> Vec<Value> {
         .collect()
 }
 
+/// Two complete runs `a` and `b` from the same arguments: what each learned per iteration.
+fn two_runs(dir: &Path, args: &[String]) -> Vec<Vec<Value>> {
+    ["a", "b"]
+        .iter()
+        .map(|name| {
+            let run = dir.join(name);
+            let summary = finished(train(&run, args));
+            assert_eq!(summary["completed"], true, "{summary}");
+            learning(&run)
+        })
+        .collect()
+}
+
 /// `dpail train` collects from its actors in lockstep: each slot sends its share of every
 /// iteration and no more, so two runs from one seed learn the same thing however the two
 /// actor processes happen to be scheduled.
@@ -363,16 +376,7 @@ fn learning(run_dir: &Path) -> Vec<Value> {
 fn lockstep_runs_reproduce_from_their_seed() {
     let dir = tempfile::tempdir().unwrap();
     // 1000 per iteration: 500 per slot, sent as 4 rounds of 4 environments × 32 transitions.
-    let args = tiny("shm", 3, 1000);
-    let runs: Vec<Vec<Value>> = ["a", "b"]
-        .iter()
-        .map(|name| {
-            let run = dir.path().join(name);
-            let summary = finished(train(&run, &args));
-            assert_eq!(summary["completed"], true, "{summary}");
-            learning(&run)
-        })
-        .collect();
+    let runs = two_runs(dir.path(), &tiny("shm", 3, 1000));
     assert_eq!(runs[0].len(), 3);
     for it in &runs[0] {
         assert_eq!(
@@ -1618,4 +1622,88 @@ fn thirty_two_actors_flooding_a_slow_learner_are_counted_not_held() {
     );
     signal(l.id(), "-TERM");
     assert!(l.wait().unwrap().success());
+}
+
+/// ASAF through the same service as DPAIL: its own config keys on top of `tiny`'s.
+fn tiny_asaf(iterations: u64, per_iteration: u64) -> Vec<String> {
+    let mut args = tiny("shm", iterations, per_iteration);
+    for kv in [
+        "learner.method=asaf",
+        "learner.warm_start_steps=0",
+        "asaf.window=8",
+        "gaussian.hidden=16",
+        "actor.temperature=1",
+    ] {
+        args.extend(["--set".to_string(), kv.to_string()]);
+    }
+    args
+}
+
+/// ASAF trains through the learner, actors, lockstep and checkpoints that train DPAIL: the
+/// actors sample its Gaussian policy (one action per state), the update separates expert from
+/// generated windows, two runs from one seed learn the same thing, a stopped run resumes to
+/// the end, and `dpail eval` reads its policy and its checkpoints' θ_old as Gaussian.
+#[test]
+fn asaf_trains_through_the_actors_reproduces_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = two_runs(dir.path(), &tiny_asaf(4, 1000));
+    assert_eq!(runs[0].len(), 4);
+    for it in &runs[0] {
+        // 2 slots × 4 rounds of 4 environments × 32 transitions; each 32-transition piece
+        // holds 25 windows of 8 unless an episode ended inside it.
+        assert_eq!(it[1], 1024, "{it}");
+        let windows = it[2].as_u64().unwrap();
+        assert!(windows > 0 && windows <= 32 * 25, "{it}");
+        let (loss, l_expert, l_generated) = (
+            it[4].as_f64().unwrap(),
+            it[5].as_f64().unwrap(),
+            it[6].as_f64().unwrap(),
+        );
+        // Cross-entropy terms: log σ(·) < 0 each, the loss their negated sum.
+        assert!(l_expert < 0.0 && l_generated < 0.0, "{it}");
+        assert!((loss + l_expert + l_generated).abs() < 1e-9, "{it}");
+        assert!(it[9].as_f64().unwrap() > 0.0, "a gradient: {it}");
+    }
+    // Within an iteration θ moves away from θ_old, so the expert gap ends positive on average.
+    assert!(
+        runs[0].iter().any(|it| it[7].as_f64().unwrap() > 0.0),
+        "{:?}",
+        runs[0]
+    );
+    assert_eq!(runs[0], runs[1], "lockstep ASAF runs reproduce");
+
+    // Updates slow enough (about a second an iteration) for the stop to land mid-run.
+    let stopped = dir.path().join("stopped");
+    let mut slow = tiny_asaf(6, 1000);
+    slow.extend(["--set".into(), "learner.updates_per_iteration=3000".into()]);
+    let mut t = train(&stopped, &slow);
+    let addr = wait_for_learner(&stopped, &mut t);
+    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    let b = terminate(t);
+    assert_eq!(b["completed"], false, "the stop came too late: {b}");
+    let c = resume(&stopped);
+    assert_eq!(
+        (c["completed"].clone(), c["version"].clone()),
+        (true.into(), 6.into())
+    );
+    assert_eq!(c["run_id"], b["run_id"]);
+
+    let run = dir.path().join("a");
+    for checkpoint in [None, Some(run.join("checkpoints/iter-000003.ckpt"))] {
+        let out_file = run.join("eval-test.json");
+        let mut e = dpail();
+        e.args(["eval", "--episodes", "2", "--seeds", "1", "--out"])
+            .arg(&out_file)
+            .arg("--run")
+            .arg(&run);
+        if let Some(ck) = &checkpoint {
+            e.arg("--checkpoint").arg(ck);
+        }
+        run_ok(&mut e);
+        let full: Value = serde_json::from_slice(&std::fs::read(&out_file).unwrap()).unwrap();
+        assert_eq!(full["policy_kind"], "gaussian", "{checkpoint:?}");
+        assert!(full["score"]["mean"].as_f64().is_some_and(f64::is_finite));
+        let version = if checkpoint.is_some() { 3 } else { 4 };
+        assert_eq!(full["version"], version, "{checkpoint:?}");
+    }
 }

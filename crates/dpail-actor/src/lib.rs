@@ -1,5 +1,6 @@
 //! The DPAIL actor (Algorithm 2): takes the newest snapshot θ_old, steps a vector of
-//! environments, samples one batch of windows for every environment that needs a plan,
+//! environments, samples one batch of windows for every environment that needs a plan (a
+//! Gaussian policy's, for ASAF, plans one action),
 //! executes the first `execute` actions of each, and streams the executed subtrajectories to
 //! the learner. Reconnects with backoff when the learner goes away.
 
@@ -13,8 +14,7 @@ use std::time::{Duration, Instant};
 
 use dpail_config::RunConfig;
 use dpail_env::VecEnv;
-use dpail_model::DiffusionPolicy;
-use dpail_model::checkpoint::net_from_bytes;
+use dpail_model::Policy;
 use dpail_transport::link::ActorInfo;
 use dpail_transport::shm::ShmLimits;
 use dpail_transport::{ActorLink, LinkError, Phase, Subtrajectory, connect};
@@ -203,10 +203,10 @@ fn rollouts(
     let cfg = &opts.config.actor;
     let reg = link.registration().clone();
     let device = dpail_model::backend::device(&opts.backend)?;
-    let mut policy = DiffusionPolicy::new(reg.model.clone(), reg.normalizer.clone(), &device);
-    policy.sampler = cfg.sampler();
-    let (o, a) = (reg.model.obs_dim, reg.model.act_dim);
-    let h = reg.model.horizon;
+    let mut policy = Policy::new(&reg.policy, reg.normalizer.clone(), &device);
+    policy.set_sampler(cfg.sampler());
+    let (o, a) = reg.policy.dims();
+    let h = policy.horizon();
     let execute = cfg.execute.min(h);
     let sub_len = cfg.subtrajectory_len.min(reg.max_subtrajectory_len).max(1);
     let env_seed = mix(reg.seed, reg.slot as u64 + 1);
@@ -232,12 +232,12 @@ fn rollouts(
             return Ok(());
         }
         if let Some(snap) = link.newest_snapshot()? {
-            policy.net = net_from_bytes(&reg.model, &snap.bytes, &device).map_err(|source| {
-                ActorError::BadSnapshot {
+            policy
+                .load_weights(&snap.bytes)
+                .map_err(|source| ActorError::BadSnapshot {
                     version: snap.version,
                     source,
-                }
-            })?;
+                })?;
             version = Some(snap.version);
             summary.snapshots += 1;
             summary.last_version = version;

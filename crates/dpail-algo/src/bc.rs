@@ -141,22 +141,32 @@ impl BcTrainer {
         let ad = self.device.clone().autodiff();
         let (s, a) = self.tensors(pairs, &ad);
         let loss = self.theta.log_prob(s, a).mean().neg();
-        let value = loss
-            .clone()
-            .inner()
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32")[0] as f64;
+        self.descend(loss, self.config.lr, self.config.grad_clip)
+    }
+
+    /// One Adam step of θ down `loss` (a scalar of θ on the autodiff device) at `lr`, the
+    /// gradient's global norm clipped to `clip` (0: none). Returns (loss, gradient norm before the
+    /// clip). ASAF's update descends its own loss on the same θ and Adam.
+    pub(crate) fn descend(&mut self, loss: Tensor<1>, lr: f64, clip: f64) -> (f64, f64) {
+        let value = crate::objective::scalar(loss.clone().inner());
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.theta);
         let norm = grad_norm(&self.theta, &grads);
-        let clip = self.config.grad_clip;
         if clip > 0.0 && norm > clip {
             scale_grads(&self.theta, &mut grads, clip / (norm + 1e-6));
         }
         let theta = self.theta.clone();
-        self.theta = self.optim.step(self.config.lr, theta, grads);
+        self.theta = self.optim.step(lr, theta, grads);
         self.steps_done += 1;
         (value, norm)
+    }
+
+    /// θ on the autodiff device, for a loss to descend.
+    pub(crate) fn theta(&self) -> &GaussianMlp {
+        &self.theta
+    }
+
+    pub(crate) fn device(&self) -> &Device {
+        &self.device
     }
 
     pub fn state(&self) -> BcState {

@@ -200,7 +200,7 @@ impl TermDiagnostics {
 }
 
 /// The 10, 50 and 90 % quantiles (linear between order statistics); zeros when empty.
-fn quantiles(values: &[f64]) -> [f64; 3] {
+pub(crate) fn quantiles(values: &[f64]) -> [f64; 3] {
     if values.is_empty() {
         return [0.0; 3];
     }
@@ -213,7 +213,7 @@ fn quantiles(values: &[f64]) -> [f64; 3] {
     })
 }
 
-fn saturated(args: &[f64]) -> f64 {
+pub(crate) fn saturated(args: &[f64]) -> f64 {
     if args.is_empty() {
         return 0.0;
     }
@@ -859,7 +859,7 @@ impl Trainer {
     }
 }
 
-fn scalar(t: Tensor<1>) -> f64 {
+pub(crate) fn scalar(t: Tensor<1>) -> f64 {
     t.into_data().try_to_vec::<f32>().expect("f32 tensor")[0] as f64
 }
 
@@ -922,7 +922,7 @@ fn term_ranges(be: usize, bg: usize, threads: usize) -> Vec<std::ops::Range<usiz
     ranges
 }
 
-fn values(t: Tensor<1>) -> Vec<f64> {
+pub(crate) fn values(t: Tensor<1>) -> Vec<f64> {
     t.into_data()
         .try_to_vec::<f32>()
         .expect("f32 tensor")

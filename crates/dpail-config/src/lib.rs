@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use dpail_algo::DpailConfig;
+pub use dpail_algo::asaf::AsafConfig;
 pub use dpail_algo::bc::BcConfig;
 use dpail_data::demos::MazeDemoConfig;
 pub use dpail_model::GaussianConfig;
@@ -43,6 +44,9 @@ pub enum Method {
     DiffusionBc,
     /// BC, a Gaussian MLP policy by maximum likelihood (`[gaussian]`, `[bc]`): `dpail bc`.
     Bc,
+    /// ASAF, the Gaussian MLP policy as its own structured discriminator on expert and
+    /// generated windows (`[gaussian]`, `[asaf]`): `dpail train`, through the actors.
+    Asaf,
 }
 
 impl Method {
@@ -51,7 +55,19 @@ impl Method {
             Method::Dpail => "dpail",
             Method::DiffusionBc => "diffusion-bc",
             Method::Bc => "bc",
+            Method::Asaf => "asaf",
         }
+    }
+
+    /// Whether the learner service trains it (through actors' rollouts); the others learn
+    /// from the demonstrations alone (`dpail bc`).
+    pub fn is_online(self) -> bool {
+        matches!(self, Method::Dpail | Method::Asaf)
+    }
+
+    /// Whether its policy is the Gaussian MLP (`[gaussian]`) rather than the diffusion model.
+    pub fn is_gaussian(self) -> bool {
+        matches!(self, Method::Bc | Method::Asaf)
     }
 }
 
@@ -59,7 +75,7 @@ impl Method {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
-    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc").
+    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc", "asaf").
     pub method: Method,
     /// Expert dataset; empty: generate one from `[demos]` into the run folder.
     pub dataset: String,
@@ -239,8 +255,10 @@ pub struct RunConfig {
     pub eval: EvalConfig,
     /// The Gaussian MLP policy of the BC baseline (its obs_dim and act_dim: 0, from [model]).
     pub gaussian: GaussianConfig,
-    /// BC's hyperparameters.
+    /// BC's hyperparameters (also those of ASAF's warm start).
     pub bc: BcConfig,
+    /// ASAF's hyperparameters.
+    pub asaf: AsafConfig,
 }
 
 impl RunConfig {
@@ -323,7 +341,15 @@ impl RunConfig {
             .validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.bc.validate().map_err(ConfigError::Invalid)?;
+        self.asaf.validate().map_err(ConfigError::Invalid)?;
         let l = &self.learner;
+        if l.method == Method::Asaf && self.actor.subtrajectory_len < self.asaf.window {
+            // An ASAF window lies inside one message's piece of an episode.
+            return bad(format!(
+                "[actor] subtrajectory_len {} is shorter than [asaf] window {}: no generated window would form",
+                self.actor.subtrajectory_len, self.asaf.window
+            ));
+        }
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
             return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());
         }

@@ -10,8 +10,6 @@ use dpail_algo::TrainerState;
 use dpail_algo::bc::{Batch, BcTrainer, Pairs};
 use dpail_config::{Method, RunConfig};
 use dpail_model::{GaussianPolicy, Normalizer, save_gaussian_policy};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 use crate::LearnerError;
 use crate::bc::{BcOptions, BcSummary, Stage};
@@ -55,24 +53,17 @@ fn as_trainer_state(t: &BcTrainer) -> TrainerState {
 
 pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerError> {
     let cfg = &opts.config;
-    cfg.validate()?;
-    std::fs::create_dir_all(&opts.run_dir).map_err(|source| LearnerError::RunFile {
-        path: opts.run_dir.clone(),
-        source,
-    })?;
-    let device = dpail_model::backend::device(&opts.backend)?;
-    let dataset = crate::expert_dataset(cfg, &opts.run_dir)?;
+    let (device, dataset) = crate::open_run(cfg, &opts.run_dir, &opts.backend)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let rows = dataset.transition_rows();
     if rows.is_empty() {
         return Err(LearnerError::EpisodesTooShort { horizon: 1 });
     }
-    let normalizer = Normalizer::fit(&rows, o + a, o, false);
+    let normalizer = crate::fitted_normalizer(cfg, &dataset);
     let expert = expert_pairs(&rows, o, a, &normalizer);
-    device.seed(cfg.learner.seed);
     let mut policy = GaussianPolicy::new(cfg.gaussian_shape(), normalizer, &device);
     let mut trainer = BcTrainer::new(&policy, cfg.bc.clone(), &device);
-    let mut batch_rng = ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    let mut batch_rng = crate::batch_rng_of(cfg);
     dpail_io::atomic_write(&opts.run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
     let dir = opts.run_dir.join("checkpoints");
     let (mut done, mut elapsed_before, mut run_id) = (0, 0.0, crate::new_run_id(cfg.learner.seed));

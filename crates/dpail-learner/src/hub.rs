@@ -20,6 +20,10 @@ pub struct RunFacts {
     pub act_dim: usize,
     pub seed: u64,
     pub model_json: String,
+    /// The kind of policy the actors sample with ("diffusion", "gaussian").
+    pub policy_kind: String,
+    /// The Gaussian policy's shape as JSON (empty for a diffusion policy).
+    pub gaussian_json: String,
     pub normalizer_json: String,
     pub max_subtrajectory_len: usize,
     pub shm_prefix: String,
@@ -704,6 +708,8 @@ mod tests {
             act_dim: 2,
             seed: 0,
             model_json: String::new(),
+            policy_kind: String::new(),
+            gaussian_json: String::new(),
             normalizer_json: String::new(),
             max_subtrajectory_len: 4096,
             shm_prefix: String::new(),

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod gaussian_bc;
 pub mod hub;
+pub mod method;
 pub mod metrics;
 pub mod service;
 pub mod train;
@@ -65,6 +66,8 @@ pub enum LearnerError {
     Resume(String),
     #[error("resume: {0}")]
     Restore(#[from] dpail_algo::RestoreError),
+    #[error("resume: {0}")]
+    AsafRestore(#[from] dpail_algo::asaf::AsafRestoreError),
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
     #[error(transparent)]
@@ -164,9 +167,13 @@ pub struct Setup {
     pub batch_rng: rand_chacha::ChaCha8Rng,
 }
 
-/// Validates the config, makes the run folder, reads (or generates) the expert data and
-/// initialises the model from the seeds.
-pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, LearnerError> {
+/// Validates the config, makes the run folder, reads (or generates) the expert data, and
+/// seeds the device that initialises the policy.
+pub(crate) fn open_run(
+    cfg: &RunConfig,
+    run_dir: &Path,
+    backend: &str,
+) -> Result<(burn::prelude::Device, Dataset), LearnerError> {
     cfg.validate()?;
     std::fs::create_dir_all(run_dir).map_err(|source| LearnerError::RunFile {
         path: run_dir.to_path_buf(),
@@ -174,12 +181,24 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     })?;
     let device = dpail_model::backend::device(backend)?;
     let dataset = expert_dataset(cfg, run_dir)?;
-    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     device.seed(cfg.learner.seed);
+    Ok((device, dataset))
+}
+
+/// The normaliser every policy kind reads and writes: fitted once to the expert's transitions
+/// [state, action].
+pub(crate) fn fitted_normalizer(cfg: &RunConfig, dataset: &Dataset) -> Normalizer {
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    Normalizer::fit(&dataset.transition_rows(), o + a, o, false)
+}
+
+/// Validates the config, makes the run folder, reads (or generates) the expert data and
+/// initialises the model from the seeds.
+pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, LearnerError> {
+    let (device, dataset) = open_run(cfg, run_dir, backend)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let policy = if cfg.learner.init_policy.is_empty() {
-        let rows = dataset.transition_rows();
-        let normalizer = Normalizer::fit(&rows, o + a, o, false);
-        DiffusionPolicy::new(cfg.model.clone(), normalizer, &device)
+        DiffusionPolicy::new(cfg.model.clone(), fitted_normalizer(cfg, &dataset), &device)
     } else {
         let path = Path::new(&cfg.learner.init_policy);
         let (policy, _) = dpail_model::load_policy(path, Some(&cfg.model), &device)?;
@@ -203,7 +222,7 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
             horizon: cfg.model.horizon,
         });
     }
-    let batch_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11);
+    let batch_rng = batch_rng_of(cfg);
     Ok(Setup {
         policy,
         normalizer,
@@ -213,8 +232,40 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     })
 }
 
-/// Puts a checkpoint's θ, θ_old, Adam and both random streams back, after checking it was
-/// written with the [model] given now (DPAIL and Diffusion-BC resume alike).
+/// Checks that a checkpoint was written for the policy the config given now trains: the
+/// same kind (diffusion or Gaussian) and the same shape ([model] or [gaussian]).
+pub(crate) fn check_resumable(
+    path: &Path,
+    ck: &Checkpoint,
+    cfg: &RunConfig,
+) -> Result<(), LearnerError> {
+    let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
+    let (was, is) = (saved.learner.method, cfg.learner.method);
+    let refuse = |why: String| Err(LearnerError::Resume(format!("{}: {why}", path.display())));
+    if was.is_gaussian() != is.is_gaussian() {
+        return refuse(format!(
+            "written by learner.method = \"{}\", not resumable as \"{}\"",
+            was.name(),
+            is.name()
+        ));
+    }
+    if is.is_gaussian() {
+        if saved.gaussian_shape() != cfg.gaussian_shape() {
+            return refuse("written with another [gaussian] than the config given now".into());
+        }
+    } else if saved.model != cfg.model {
+        return refuse("was written with another [model] than the config given now".into());
+    }
+    Ok(())
+}
+
+/// The learner's batch-sampling stream at the start of a run.
+pub(crate) fn batch_rng_of(cfg: &RunConfig) -> rand_chacha::ChaCha8Rng {
+    rand_chacha::ChaCha8Rng::seed_from_u64(cfg.learner.seed ^ 0x00ba_7c11)
+}
+
+/// Puts a checkpoint's θ, θ_old, Adam and both random streams back into a diffusion trainer,
+/// after checking it was written with the [model] given now (Diffusion-BC resumes this way).
 pub(crate) fn restore(
     path: &Path,
     ck: &Checkpoint,
@@ -222,42 +273,91 @@ pub(crate) fn restore(
     trainer: &mut Trainer,
     batch_rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Result<(), LearnerError> {
-    let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
-    if saved.model != cfg.model {
-        return Err(LearnerError::Resume(format!(
-            "{} was written with another [model] than the config given now",
-            path.display()
-        )));
-    }
+    check_resumable(path, ck, cfg)?;
     trainer.restore(&ck.trainer)?;
     *batch_rng = ck.batch_rng.rng();
     Ok(())
 }
 
-/// The learner trains DPAIL; the behaviour-cloning baselines learn from the demonstrations
-/// alone and are trained by `dpail bc` (their rollouts are evaluation's, not the actors').
+/// The learner trains the online methods (DPAIL, ASAF); the behaviour-cloning baselines
+/// learn from the demonstrations alone and are trained by `dpail bc` (their rollouts are
+/// evaluation's, not the actors').
 pub fn check_method(cfg: &RunConfig) -> Result<(), LearnerError> {
-    match cfg.learner.method {
-        dpail_config::Method::Dpail => Ok(()),
-        m => Err(LearnerError::Method(format!(
-            "learner.method = \"{}\" is trained offline by `dpail bc`; `dpail train` and the \
-             learner service train \"dpail\"",
-            m.name()
-        ))),
+    let m = cfg.learner.method;
+    if m.is_online() {
+        return Ok(());
     }
+    Err(LearnerError::Method(format!(
+        "learner.method = \"{}\" is trained offline by `dpail bc`; `dpail train` and the \
+         learner service train \"dpail\" and \"asaf\"",
+        m.name()
+    )))
+}
+
+/// ASAF's fresh start: the Gaussian policy (from `learner.init_policy` when set, else
+/// initialised from the seed), its trainer, and the expert windows of its window length.
+fn asaf_setup(
+    cfg: &RunConfig,
+    run_dir: &Path,
+    backend: &str,
+) -> Result<(method::AsafMethod, windows::WindowBank), LearnerError> {
+    let (device, dataset) = open_run(cfg, run_dir, backend)?;
+    let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
+    let policy = if cfg.learner.init_policy.is_empty() {
+        dpail_model::GaussianPolicy::new(
+            cfg.gaussian_shape(),
+            fitted_normalizer(cfg, &dataset),
+            &device,
+        )
+    } else {
+        let path = Path::new(&cfg.learner.init_policy);
+        let (policy, _) = dpail_model::load_gaussian_policy(path, &device)?;
+        if policy.config != cfg.gaussian_shape() {
+            return Err(LearnerError::Resume(format!(
+                "{}: its Gaussian policy is not of the config's [gaussian] shape",
+                path.display()
+            )));
+        }
+        tracing::info!(path = %path.display(), "θ and θ_old start from this policy");
+        policy
+    };
+    let window = cfg.asaf.window;
+    let mut expert = windows::WindowBank::new(window, o, a);
+    for e in &dataset.episodes {
+        expert.add_piece(&e.observations, &e.actions, &policy.normalizer);
+    }
+    if expert.num_windows() == 0 {
+        return Err(LearnerError::EpisodesTooShort { horizon: window });
+    }
+    Ok((method::AsafMethod::new(cfg, policy, &device), expert))
 }
 
 /// Builds the training state: a fresh run, or the newest checkpoint's.
 pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), LearnerError> {
     let cfg = &opts.config;
     check_method(cfg)?;
-    let Setup {
-        policy,
-        normalizer,
-        mut trainer,
-        expert,
-        mut batch_rng,
-    } = setup(cfg, &opts.run_dir, &opts.backend)?;
+    let (mut method, expert, mut batch_rng): (Box<dyn method::Method>, _, _) =
+        match cfg.learner.method {
+            dpail_config::Method::Asaf => {
+                let (m, expert) = asaf_setup(cfg, &opts.run_dir, &opts.backend)?;
+                (Box::new(m), expert, batch_rng_of(cfg))
+            }
+            _ => {
+                let Setup {
+                    policy,
+                    trainer,
+                    expert,
+                    batch_rng,
+                    ..
+                } = setup(cfg, &opts.run_dir, &opts.backend)?;
+                let m = method::DpailMethod {
+                    trainer,
+                    policy,
+                    learner: cfg.learner.clone(),
+                };
+                (Box::new(m), expert, batch_rng)
+            }
+        };
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let (mut iteration, mut version, mut elapsed, mut run_id) =
         (0, 0, 0.0, new_run_id(cfg.learner.seed));
@@ -270,7 +370,9 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     };
     let warm_start_steps = match newest {
         Some((path, ck)) => {
-            restore(&path, &ck, cfg, &mut trainer, &mut batch_rng)?;
+            check_resumable(&path, &ck, cfg)?;
+            method.restore(&ck.trainer)?;
+            batch_rng = ck.batch_rng.rng();
             (iteration, version, elapsed, run_id) =
                 (ck.iteration, ck.version, ck.elapsed_s, ck.run_id);
             transitions_total = ck.transitions_total;
@@ -290,6 +392,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             cfg.learner.warm_start_steps
         }
     };
+    let shape = method.policy_shape();
     let facts = RunFacts {
         shm_prefix: if cfg.learner.shm {
             prefix_for_run(&run_id)
@@ -302,7 +405,12 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         act_dim: a,
         seed: cfg.learner.seed,
         model_json: serde_json::to_string(&cfg.model).expect("serialises"),
-        normalizer_json: serde_json::to_string(&normalizer).expect("serialises"),
+        policy_kind: shape.kind().name().to_string(),
+        gaussian_json: match &shape {
+            dpail_model::PolicyShape::Gaussian(g) => serde_json::to_string(g).expect("serialises"),
+            dpail_model::PolicyShape::Diffusion(_) => String::new(),
+        },
+        normalizer_json: serde_json::to_string(method.normalizer()).expect("serialises"),
         max_subtrajectory_len: cfg.learner.max_subtrajectory_len,
         transitions_per_iteration: cfg.learner.transitions_per_iteration,
         updates_per_iteration: cfg.learner.updates_per_iteration,
@@ -323,8 +431,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     Ok((
         train::Training {
             hub,
-            trainer,
-            policy,
+            method,
             expert,
             config: cfg.clone(),
             run_dir: opts.run_dir.clone(),

@@ -86,6 +86,8 @@ impl Learner for LearnerService {
             seed: f.seed,
             model_json: f.model_json.clone(),
             normalizer_json: f.normalizer_json.clone(),
+            policy_kind: f.policy_kind.clone(),
+            gaussian_json: f.gaussian_json.clone(),
             max_subtrajectory_len: f.max_subtrajectory_len as u32,
             shm_prefix: f.shm_prefix.clone(),
             quota: f.quota(slot),

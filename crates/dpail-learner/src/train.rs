@@ -1,29 +1,30 @@
-//! Algorithm 1: collect m transitions with θ_old, take the configured DPAIL steps on expert
-//! and generated windows, republish θ_old, repeat for K iterations; checkpoint on the way.
+//! Algorithm 1: collect m transitions with θ_old, take the configured steps of the method
+//! ([`crate::method`]: DPAIL, ASAF) on expert and generated windows, republish θ_old, repeat
+//! for K iterations; checkpoint on the way.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
+use dpail_algo::StepStats;
 use dpail_algo::objective::Windows;
-use dpail_algo::{StepStats, Trainer};
 use dpail_config::RunConfig;
 use dpail_io::Metadata;
-use dpail_model::checkpoint::weights_to_bytes;
-use dpail_model::{DiffusionPolicy, save_policy};
+use dpail_model::Normalizer;
 use dpail_transport::{Phase, Snapshot, Subtrajectory};
 use rand_chacha::ChaCha8Rng;
 
 use crate::LearnerError;
 use crate::checkpoint::{self, Checkpoint, RngState};
 use crate::hub::{Hub, WarmStart};
+use crate::method::Method;
 use crate::windows::WindowBank;
 
 pub struct Training {
     pub hub: Arc<Hub>,
-    pub trainer: Trainer,
-    /// Config and normaliser of the policy (its net is replaced by θ_old when saved).
-    pub policy: DiffusionPolicy,
+    /// What is trained: θ, θ_old and its update ([`crate::method`]).
+    pub method: Box<dyn Method>,
+    /// Expert windows of the method's window length.
     pub expert: WindowBank,
     pub config: RunConfig,
     pub run_dir: PathBuf,
@@ -31,7 +32,8 @@ pub struct Training {
     pub version: u64,
     pub batch_rng: ChaCha8Rng,
     pub elapsed_before_s: f64,
-    /// Diffusion-BC steps to take before the first snapshot (0 when resuming).
+    /// Warm-start steps (the method's maximum likelihood on expert data) to take before the
+    /// first snapshot (0 when resuming).
     pub warm_start_steps: u64,
 }
 
@@ -54,7 +56,7 @@ impl Training {
     fn snapshot(&self) -> Snapshot {
         Snapshot {
             version: self.version,
-            bytes: weights_to_bytes(&self.trainer.snapshot),
+            bytes: self.method.snapshot_bytes(),
         }
     }
 
@@ -63,7 +65,7 @@ impl Training {
         let ck = Checkpoint {
             iteration: self.iteration,
             version: self.version,
-            trainer: self.trainer.state(),
+            trainer: self.method.state(),
             batch_rng: RngState::of(&self.batch_rng),
             transitions_total: self.hub.transitions_total(),
             run_id: self.hub.facts.run_id.clone(),
@@ -74,13 +76,13 @@ impl Training {
         ck.write(&checkpoint::path_for(&dir, self.iteration))?;
         checkpoint::prune(&dir, self.config.learner.keep_checkpoints)?;
         // θ_old as a stand-alone policy file, for evaluation while training goes on.
-        self.policy.net = self.trainer.snapshot.clone();
         let mut meta = Metadata::new();
         meta.insert("version".into(), self.version.into());
         meta.insert("iteration".into(), self.iteration.into());
         meta.insert("run_id".into(), self.hub.facts.run_id.clone().into());
         meta.insert("seed".into(), self.config.learner.seed.into());
-        save_policy(&self.run_dir.join("policy.safetensors"), &self.policy, meta)?;
+        self.method
+            .save_policy(&self.run_dir.join("policy.safetensors"), meta)?;
         tracing::info!(
             iteration = self.iteration,
             version = self.version,
@@ -95,7 +97,8 @@ impl Training {
         Ok(())
     }
 
-    /// Diffusion-BC on the expert windows, then θ = θ_old = its result. Runs while the
+    /// The method's warm start on the expert data (DPAIL: Diffusion-BC), then θ = θ_old = its
+    /// result. Runs while the
     /// learner already serves, so `dpail status` and the launcher see its progress and
     /// actors wait for the snapshot it ends with. `false` when asked to stop first.
     fn warm_start(&mut self, started: Instant) -> Result<bool, LearnerError> {
@@ -103,11 +106,6 @@ impl Training {
         // steps as over one.
         const CHUNK: u64 = 50;
         let steps = self.warm_start_steps;
-        let cfg = self.config.learner.clone();
-        let lr = self.trainer.config.lr;
-        if cfg.bc_lr > 0.0 {
-            self.trainer.config.lr = cfg.bc_lr;
-        }
         let t = Instant::now();
         let mut last_log = Instant::now();
         let mut progress = WarmStart {
@@ -120,14 +118,11 @@ impl Training {
         while progress.step < steps {
             let end = (progress.step + CHUNK).min(steps);
             let reached;
-            (progress.loss, reached) = crate::bc::steps(
-                &mut self.trainer,
+            (progress.loss, reached) = self.method.warm_start(
                 &self.expert,
                 &mut self.batch_rng,
-                &cfg,
                 progress.step..end,
-                |_, _| {},
-                || hub.stopping(),
+                &|| hub.stopping(),
             );
             // Not resumable mid-way (no checkpoint before iteration 0): a resume starts the
             // warm start over.
@@ -141,23 +136,18 @@ impl Training {
             if last_log.elapsed().as_secs_f64() > 10.0 || end == steps {
                 last_log = Instant::now();
                 tracing::info!(
-                    "Diffusion-BC warm start {end}/{steps}: loss {:.4} ({:.1} steps/s, eta {:.0} s)",
+                    "{} warm start {end}/{steps}: loss {:.4} ({:.1} steps/s, eta {:.0} s)",
+                    self.method.warm_start_name(),
                     progress.loss,
                     progress.steps_per_s,
                     (steps - end) as f64 / progress.steps_per_s
                 );
             }
         }
-        self.trainer.config.lr = lr;
         if stopped {
             return Ok(false);
         }
-        // θ_old starts from the warm-started weights: BC's average where it kept one.
-        if cfg.bc_ema > 0.0 {
-            self.trainer.theta_from_snapshot();
-        } else {
-            self.trainer.snapshot = self.trainer.theta_plain();
-        }
+        self.method.end_warm_start();
         self.warm_start_steps = 0;
         // A crash in the first iterations must not cost the warm start: iteration 0 is saved.
         self.save(started)?;
@@ -183,7 +173,7 @@ impl Training {
         let (obs, act, h) = (
             self.config.model.obs_dim,
             self.config.model.act_dim,
-            self.config.model.horizon,
+            self.method.window(),
         );
         let width = h * (obs + act);
         self.hub.publish(self.snapshot());
@@ -202,7 +192,7 @@ impl Training {
             let collect_s = t_collect.elapsed().as_secs_f64();
             generated.clear();
             for sub in &subs {
-                add_subtrajectory(&mut generated, sub, &self.policy);
+                add_subtrajectory(&mut generated, sub, self.method.normalizer());
             }
             let t_update = Instant::now();
             let mut stats = Vec::with_capacity(cfg.updates_per_iteration as usize);
@@ -214,7 +204,7 @@ impl Training {
                 self.expert
                     .sample(cfg.batch_size, &mut self.batch_rng, &mut xbuf);
                 generated.sample(cfg.batch_size, &mut self.batch_rng, &mut gbuf);
-                let s = self.trainer.dpail_step(
+                let s = self.method.step(
                     Windows {
                         data: &xbuf,
                         count: xbuf.len() / width,
@@ -243,7 +233,7 @@ impl Training {
                 break;
             }
             let update_s = t_update.elapsed().as_secs_f64();
-            self.trainer.update_snapshot();
+            self.method.update_snapshot();
             self.iteration += 1;
             self.version += 1;
             let t_publish = Instant::now();
@@ -324,13 +314,13 @@ impl Training {
 }
 
 /// Adds a subtrajectory's episode pieces to a window bank.
-pub fn add_subtrajectory(bank: &mut WindowBank, sub: &Subtrajectory, policy: &DiffusionPolicy) {
+pub fn add_subtrajectory(bank: &mut WindowBank, sub: &Subtrajectory, normalizer: &Normalizer) {
     let (o, a) = (sub.obs_dim, sub.act_dim);
     for (s, e) in sub.segments() {
         bank.add_piece(
             &sub.states[s * o..e * o],
             &sub.actions[s * a..e * a],
-            &policy.normalizer,
+            normalizer,
         );
     }
 }

@@ -58,6 +58,19 @@ impl WindowBank {
         self.transitions
     }
 
+    /// Every transition as normalised (states, actions), T × obs and T × act: the pairs a
+    /// per-state policy's maximum likelihood reads.
+    pub fn pairs(&self) -> (Vec<f32>, Vec<f32>) {
+        let obs = self.obs_dim;
+        let mut states = Vec::with_capacity(self.transitions * obs);
+        let mut actions = Vec::with_capacity(self.transitions * (self.width - obs));
+        for r in self.rows.chunks_exact(self.width) {
+            states.extend_from_slice(&r[..obs]);
+            actions.extend_from_slice(&r[obs..]);
+        }
+        (states, actions)
+    }
+
     pub fn clear(&mut self) {
         self.rows.clear();
         self.starts.clear();

@@ -7,8 +7,11 @@ use std::collections::VecDeque;
 
 use rand::Rng;
 
-use crate::gaussian::GaussianPolicy;
-use crate::{DiffusionPolicy, Normalizer, Sampler};
+use burn::prelude::Device;
+
+use crate::checkpoint::{WeightsError, gaussian_from_bytes, net_from_bytes};
+use crate::gaussian::{GaussianConfig, GaussianPolicy};
+use crate::{DiffusionPolicy, ModelConfig, Normalizer, Sampler};
 
 /// Which network a policy file holds (its `policy_kind` header entry).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,6 +37,40 @@ impl PolicyKind {
     }
 }
 
+/// What a policy is built from before its weights arrive: its kind and that kind's shape (an
+/// actor gets it from the learner at registration, then loads each snapshot's weights into it).
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicyShape {
+    Diffusion(ModelConfig),
+    Gaussian(GaussianConfig),
+}
+
+impl PolicyShape {
+    pub fn kind(&self) -> PolicyKind {
+        match self {
+            PolicyShape::Diffusion(_) => PolicyKind::Diffusion,
+            PolicyShape::Gaussian(_) => PolicyKind::Gaussian,
+        }
+    }
+
+    /// (obs_dim, act_dim).
+    pub fn dims(&self) -> (usize, usize) {
+        match self {
+            PolicyShape::Diffusion(m) => (m.obs_dim, m.act_dim),
+            PolicyShape::Gaussian(g) => (g.obs_dim, g.act_dim),
+        }
+    }
+
+    /// Whether a network can be built with this shape (one that cannot would panic inside the
+    /// model).
+    pub fn validate(&self) -> Result<(), String> {
+        match self {
+            PolicyShape::Diffusion(m) => m.validate().map_err(|e| e.to_string()),
+            PolicyShape::Gaussian(g) => g.validate().map_err(|e| e.to_string()),
+        }
+    }
+}
+
 // One policy per evaluation or actor, built once and borrowed: the size of the diffusion
 // variant costs nothing, and boxing it would only add an indirection to every use.
 #[allow(clippy::large_enum_variant)]
@@ -44,6 +81,29 @@ pub enum Policy {
 }
 
 impl Policy {
+    /// A policy of `shape` with freshly initialised weights (a valid shape: see
+    /// [`PolicyShape::validate`]).
+    pub fn new(shape: &PolicyShape, normalizer: Normalizer, device: &Device) -> Self {
+        match shape {
+            PolicyShape::Diffusion(m) => {
+                Policy::Diffusion(DiffusionPolicy::new(m.clone(), normalizer, device))
+            }
+            PolicyShape::Gaussian(g) => {
+                Policy::Gaussian(GaussianPolicy::new(g.clone(), normalizer, device))
+            }
+        }
+    }
+
+    /// Replaces the network's weights with `bytes` (a snapshot's), refused as
+    /// [`net_from_bytes`] refuses; on an error the policy is unchanged.
+    pub fn load_weights(&mut self, bytes: &[u8]) -> Result<(), WeightsError> {
+        match self {
+            Policy::Diffusion(p) => p.net = net_from_bytes(&p.config, bytes, &p.device())?,
+            Policy::Gaussian(p) => p.net = gaussian_from_bytes(&p.config, bytes, &p.device())?,
+        }
+        Ok(())
+    }
+
     pub fn kind(&self) -> PolicyKind {
         match self {
             Policy::Diffusion(_) => PolicyKind::Diffusion,

@@ -21,7 +21,7 @@ pub use checkpoint::{
 };
 pub use diffusion::{BetaSchedule, Prediction, Schedule};
 pub use gaussian::{GaussianConfig, GaussianPolicy};
-pub use kind::{Policy, PolicyKind};
+pub use kind::{Policy, PolicyKind, PolicyShape};
 pub use normalizer::Normalizer;
 pub use policy::{DiffusionPolicy, Sampler};
 pub use unet::TemporalUnet;

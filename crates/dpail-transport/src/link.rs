@@ -12,7 +12,7 @@ use tonic::transport::Channel;
 use super::shm::{ShmActorEnd, ShmError, ShmLimits};
 use super::{LearnerState, Snapshot, SnapshotAssembler, Subtrajectory};
 use crate::TransportKind;
-use dpail_model::{ModelConfig, Normalizer};
+use dpail_model::{Normalizer, PolicyKind, PolicyShape};
 use dpail_proto::{self as proto, watch_event::Event};
 
 #[derive(Debug, thiserror::Error)]
@@ -60,7 +60,8 @@ pub struct Registration {
     pub actor_id: u32,
     pub run_id: String,
     pub seed: u64,
-    pub model: ModelConfig,
+    /// The policy the actor samples with (its weights come as snapshots).
+    pub policy: PolicyShape,
     pub normalizer: Normalizer,
     pub max_subtrajectory_len: usize,
     pub shm_prefix: String,
@@ -195,16 +196,15 @@ impl GrpcLink {
                 _ => connect_err(&s.message()),
             })?
             .into_inner();
-        let model: ModelConfig = serde_json::from_str(&reply.model_json)
-            .map_err(|e| LinkError::Refused(format!("model config from the learner: {e}")))?;
+        let policy = policy_shape(&reply)?;
         let normalizer: Normalizer = serde_json::from_str(&reply.normalizer_json)
             .map_err(|e| LinkError::Refused(format!("normaliser from the learner: {e}")))?;
-        check_registration(&model, &normalizer, info)?;
+        check_registration(&policy, &normalizer, info)?;
         let reg = Registration {
             actor_id: reply.actor_id,
             run_id: reply.run_id,
             seed: reply.seed,
-            model,
+            policy,
             normalizer,
             max_subtrajectory_len: reply.max_subtrajectory_len as usize,
             shm_prefix: reply.shm_prefix,
@@ -411,25 +411,51 @@ impl ActorLink for ShmLink {
 /// The deadline of a one-shot call to the learner (registration).
 const CALL_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// A learner's model config and normaliser are checked before the actor builds a policy from
-/// them: a shape the U-Net cannot be built with would otherwise panic inside the model, and one
-/// for another environment would fail at the first window.
+/// The policy a registration reply describes: the diffusion model of `model_json`, or the
+/// Gaussian MLP of `gaussian_json` when `policy_kind` says "gaussian".
+fn policy_shape(reply: &proto::RegisterReply) -> Result<PolicyShape, LinkError> {
+    let refused = |what: &str, e: serde_json::Error| {
+        LinkError::Refused(format!("{what} from the learner: {e}"))
+    };
+    match PolicyKind::parse(&reply.policy_kind).or(reply
+        .policy_kind
+        .is_empty()
+        .then_some(PolicyKind::Diffusion))
+    {
+        Some(PolicyKind::Diffusion) => Ok(PolicyShape::Diffusion(
+            serde_json::from_str(&reply.model_json).map_err(|e| refused("model config", e))?,
+        )),
+        Some(PolicyKind::Gaussian) => Ok(PolicyShape::Gaussian(
+            serde_json::from_str(&reply.gaussian_json)
+                .map_err(|e| refused("Gaussian policy shape", e))?,
+        )),
+        None => Err(LinkError::Refused(format!(
+            "the learner's policy kind {:?} is not one this actor samples (diffusion, gaussian)",
+            reply.policy_kind
+        ))),
+    }
+}
+
+/// A learner's policy shape and normaliser are checked before the actor builds a policy from
+/// them: a shape the network cannot be built with would otherwise panic inside the model, and
+/// one for another environment would fail at the first window.
 fn check_registration(
-    model: &ModelConfig,
+    policy: &PolicyShape,
     normalizer: &Normalizer,
     info: &ActorInfo,
 ) -> Result<(), LinkError> {
-    model
+    policy
         .validate()
-        .map_err(|e| LinkError::Refused(format!("model config from the learner: {e}")))?;
-    if (model.obs_dim, model.act_dim) != (info.obs_dim, info.act_dim) {
+        .map_err(|e| LinkError::Refused(format!("policy shape from the learner: {e}")))?;
+    let (obs, act) = policy.dims();
+    if (obs, act) != (info.obs_dim, info.act_dim) {
         return Err(LinkError::Refused(format!(
-            "the learner's model is for obs {} / action {}, this actor's env {} has obs {} / action {}",
-            model.obs_dim, model.act_dim, info.env, info.obs_dim, info.act_dim
+            "the learner's policy is for obs {obs} / action {act}, this actor's env {} has obs {} / action {}",
+            info.env, info.obs_dim, info.act_dim
         )));
     }
     normalizer
-        .check(model.transition_dim())
+        .check(obs + act)
         .map_err(|e| LinkError::Refused(format!("from the learner: {e}")))
 }
 
@@ -442,6 +468,7 @@ pub fn hostname() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dpail_model::ModelConfig;
 
     #[test]
     fn a_registration_the_actor_cannot_build_a_policy_from_is_refused() {
@@ -457,9 +484,10 @@ mod tests {
             tls: None,
         };
         let model = ModelConfig::default();
+        let diffusion = |m: &ModelConfig| PolicyShape::Diffusion(m.clone());
         let norm = Normalizer::identity(6);
-        assert!(check_registration(&model, &norm, &info).is_ok());
-        let refused = |m: &ModelConfig, n: &Normalizer| match check_registration(m, n, &info) {
+        assert!(check_registration(&diffusion(&model), &norm, &info).is_ok());
+        let refused = |p: &PolicyShape, n: &Normalizer| match check_registration(p, n, &info) {
             Err(LinkError::Refused(why)) => why,
             other => panic!("not refused: {other:?}"),
         };
@@ -468,18 +496,80 @@ mod tests {
             horizon: 6,
             ..model.clone()
         };
-        assert!(refused(&odd, &norm).contains("horizon"));
+        assert!(refused(&diffusion(&odd), &norm).contains("horizon"));
         let other_env = ModelConfig {
             obs_dim: 29,
             act_dim: 8,
             ..model.clone()
         };
-        assert!(refused(&other_env, &Normalizer::identity(37)).contains("maze2d-medium-v1"));
+        assert!(
+            refused(&diffusion(&other_env), &Normalizer::identity(37)).contains("maze2d-medium-v1")
+        );
+        let model = diffusion(&model);
         assert!(refused(&model, &Normalizer::identity(5)).contains("normaliser"));
         let unusable = Normalizer {
             mins: vec![0.0; 6],
             maxs: vec![f32::NAN; 6],
         };
         assert!(refused(&model, &unusable).contains("range of dimension 0"));
+        // A Gaussian policy is checked alike: its shape, then its dimensions.
+        let gaussian = dpail_model::GaussianConfig {
+            obs_dim: 4,
+            act_dim: 2,
+            ..Default::default()
+        };
+        assert!(check_registration(&PolicyShape::Gaussian(gaussian.clone()), &norm, &info).is_ok());
+        let empty = dpail_model::GaussianConfig {
+            layers: 0,
+            ..gaussian.clone()
+        };
+        assert!(refused(&PolicyShape::Gaussian(empty), &norm).contains("layers"));
+        let wide = dpail_model::GaussianConfig {
+            act_dim: 3,
+            ..gaussian
+        };
+        assert!(
+            refused(&PolicyShape::Gaussian(wide), &Normalizer::identity(7)).contains("action 3")
+        );
+    }
+
+    #[test]
+    fn a_reply_names_its_policy_kind_or_is_a_diffusion_one() {
+        let model = ModelConfig {
+            obs_dim: 4,
+            act_dim: 2,
+            ..ModelConfig::default()
+        };
+        let gaussian = dpail_model::GaussianConfig {
+            obs_dim: 4,
+            act_dim: 2,
+            ..Default::default()
+        };
+        let reply = proto::RegisterReply {
+            model_json: serde_json::to_string(&model).unwrap(),
+            gaussian_json: serde_json::to_string(&gaussian).unwrap(),
+            ..Default::default()
+        };
+        // A learner that predates policy kinds sends none: its policy is the diffusion model.
+        assert_eq!(policy_shape(&reply).unwrap(), PolicyShape::Diffusion(model));
+        let g = proto::RegisterReply {
+            policy_kind: "gaussian".into(),
+            ..reply.clone()
+        };
+        assert_eq!(policy_shape(&g).unwrap(), PolicyShape::Gaussian(gaussian));
+        for (kind, gaussian_json, says) in [
+            ("flow", "{}", "policy kind"),
+            ("gaussian", "{\"hidden\": -1}", "Gaussian policy shape"),
+        ] {
+            let bad = proto::RegisterReply {
+                policy_kind: kind.into(),
+                gaussian_json: gaussian_json.into(),
+                ..reply.clone()
+            };
+            match policy_shape(&bad) {
+                Err(LinkError::Refused(why)) => assert!(why.contains(says), "{why}"),
+                other => panic!("not refused: {other:?}"),
+            }
+        }
     }
 }
