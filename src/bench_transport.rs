@@ -145,6 +145,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 act_dim: 2,
                 seed: 0,
                 model_json: serde_json::to_string(&cfg.model)?,
+                method: "dpail".into(),
                 policy_kind: "diffusion".into(),
                 gaussian_json: String::new(),
                 normalizer_json: serde_json::to_string(&dpail_model::Normalizer::identity(6))?,

@@ -124,6 +124,8 @@ pub fn status_json(s: &proto::StatusReply) -> serde_json::Value {
     serde_json::json!({
         "run_id": s.run_id,
         "env": s.env,
+        "method": s.method,
+        "policy_kind": s.policy_kind,
         "seed": s.seed,
         "phase": phase_name(st.phase),
         "iteration": st.iteration,

@@ -459,7 +459,12 @@ fn resumed_run_ends_where_an_uninterrupted_one_does() {
     let stopped = dir.path().join("stopped");
     let mut t = train(&stopped, &args);
     let addr = wait_for_learner(&stopped, &mut t);
-    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    let s = wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    assert_eq!(
+        (s["method"].as_str(), s["policy_kind"].as_str()),
+        (Some("dpail"), Some("diffusion")),
+        "{s}"
+    );
     let b = terminate(t);
     assert_eq!(
         b["completed"], false,
@@ -1678,7 +1683,13 @@ fn asaf_trains_through_the_actors_reproduces_and_resumes() {
     slow.extend(["--set".into(), "learner.updates_per_iteration=3000".into()]);
     let mut t = train(&stopped, &slow);
     let addr = wait_for_learner(&stopped, &mut t);
-    wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    let s = wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    // `dpail status` says what the learner trains.
+    assert_eq!(
+        (s["method"].as_str(), s["policy_kind"].as_str()),
+        (Some("asaf"), Some("gaussian")),
+        "{s}"
+    );
     let b = terminate(t);
     assert_eq!(b["completed"], false, "the stop came too late: {b}");
     let c = resume(&stopped);

@@ -20,6 +20,8 @@ pub struct RunFacts {
     pub act_dim: usize,
     pub seed: u64,
     pub model_json: String,
+    /// What is trained (`learner.method`).
+    pub method: String,
     /// The kind of policy the actors sample with ("diffusion", "gaussian").
     pub policy_kind: String,
     /// The Gaussian policy's shape as JSON (empty for a diffusion policy).
@@ -628,6 +630,8 @@ impl Hub {
         proto::StatusReply {
             run_id: f.run_id.clone(),
             env: f.env.clone(),
+            method: f.method.clone(),
+            policy_kind: f.policy_kind.clone(),
             state: Some(s.state.into()),
             snapshot_version: s.snapshot_version,
             transitions_this_iteration: s.transitions_this_iteration,
@@ -708,6 +712,7 @@ mod tests {
             act_dim: 2,
             seed: 0,
             model_json: String::new(),
+            method: "dpail".into(),
             policy_kind: String::new(),
             gaussian_json: String::new(),
             normalizer_json: String::new(),

@@ -405,6 +405,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         act_dim: a,
         seed: cfg.learner.seed,
         model_json: serde_json::to_string(&cfg.model).expect("serialises"),
+        method: cfg.learner.method.name().to_string(),
         policy_kind: shape.kind().name().to_string(),
         gaussian_json: match &shape {
             dpail_model::PolicyShape::Gaussian(g) => serde_json::to_string(g).expect("serialises"),
