@@ -34,6 +34,12 @@ pub struct BcArgs {
 pub fn run(args: BcArgs) -> anyhow::Result<()> {
     let config = RunConfig::load(&args.config, &args.overrides)?;
     let l = &config.learner;
+    if l.method == dpail_config::Method::Asaf {
+        // ASAF learns from its own rollouts: it has no offline form to train here.
+        anyhow::bail!(
+            "learner.method = \"asaf\" trains through actors: use `dpail train` (`dpail bc` trains Diffusion-BC and BC)"
+        );
+    }
     let steps = args
         .steps
         .unwrap_or(l.warm_start_steps + l.iterations * l.updates_per_iteration);

@@ -441,4 +441,24 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("trained offline by `dpail bc`"), "{err}");
+    // ASAF, the other way round: it learns from rollouts, so `dpail bc` refuses it.
+    let mut asaf = dpail();
+    asaf.args([
+        "bc",
+        "--config",
+        CONFIG,
+        "--steps",
+        "1",
+        "--set",
+        "learner.method=asaf",
+    ]);
+    asaf.arg("--run-dir").arg(dir.path().join("bc-asaf"));
+    let out = asaf.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("trains through actors"), "{err}");
+    assert!(
+        !dir.path().join("bc-asaf").exists(),
+        "a refused run makes no folder"
+    );
 }
