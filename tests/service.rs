@@ -1717,4 +1717,7 @@ fn asaf_trains_through_the_actors_reproduces_and_resumes() {
         let version = if checkpoint.is_some() { 3 } else { 4 };
         assert_eq!(full["version"], version, "{checkpoint:?}");
     }
+    // A fresh run into a used folder keeps none of the earlier run's metrics lines.
+    finished(train(&run, &tiny_asaf(4, 1000)));
+    assert_eq!(learning(&run), runs[0]);
 }

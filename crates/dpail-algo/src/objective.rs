@@ -799,23 +799,26 @@ impl Trainer {
         }
     }
 
-    /// Restores what [`Trainer::state`] saved (the model shape must match).
+    /// Restores what [`Trainer::state`] saved (the model shape must match); on an error
+    /// nothing changes (every part is read before any is replaced).
     pub fn restore(&mut self, state: &TrainerState) -> Result<(), RestoreError> {
         use dpail_model::checkpoint::net_from_bytes;
         let theta =
             net_from_bytes(&self.model, &state.theta, &self.device).map_err(RestoreError::Theta)?;
-        self.snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
+        let snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
             .map_err(RestoreError::Snapshot)?
             .valid();
-        self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
         let bytes = burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone());
         // burn 0.22's optimiser reader panics on some records it cannot take (a tensor without
         // a parameter id); a crafted checkpoint must be an error, not a crash of the learner.
-        self.optim =
+        let optim =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| optim.from_bytes(bytes)))
                 .map_err(|_| RestoreError::OptimizerUnreadable)?
                 .map_err(RestoreError::Optimizer)?;
+        self.snapshot = snapshot;
+        self.theta = theta.to_device(&self.device.clone().autodiff()).train();
+        self.optim = optim;
         let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
         rng.set_stream(state.rng_stream);
         rng.set_word_pos(state.rng_word_pos);

@@ -242,7 +242,9 @@ pub(crate) fn check_resumable(
     let saved = RunConfig::from_toml(&ck.config, &[], &path.display().to_string())?;
     let (was, is) = (saved.learner.method, cfg.learner.method);
     let refuse = |why: String| Err(LearnerError::Resume(format!("{}: {why}", path.display())));
-    if was.is_gaussian() != is.is_gaussian() {
+    // The two Gaussian methods keep different states (BC: no θ_old), so they must match; a
+    // diffusion checkpoint (DPAIL's, or a `dpail bc` Diffusion-BC start's) resumes as either.
+    if was.is_gaussian() != is.is_gaussian() || (is.is_gaussian() && was != is) {
         return refuse(format!(
             "written by learner.method = \"{}\", not resumable as \"{}\"",
             was.name(),
@@ -321,6 +323,14 @@ fn asaf_setup(
         tracing::info!(path = %path.display(), "θ and θ_old start from this policy");
         policy
     };
+    if cfg.actor.temperature != 1.0 {
+        // The structured discriminator compares the likelihoods of the policy that generated
+        // the windows; samples at another temperature come from another policy.
+        tracing::warn!(
+            temperature = cfg.actor.temperature,
+            "ASAF's actors sample at a temperature other than 1: θ_old's likelihood is not the generator's"
+        );
+    }
     let window = cfg.asaf.window;
     let mut expert = windows::WindowBank::new(window, o, a);
     for e in &dataset.episodes {
@@ -380,15 +390,18 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
             tracing::info!(path = %path.display(), iteration, version, "resuming");
             0
         }
-        None if opts.resume && cfg.learner.warm_start_steps == 0 => {
+        None if !opts.resume => {
+            // A fresh run: metrics lines left in the folder by an earlier one are not its own.
+            truncate_metrics(&opts.run_dir, 0)?;
+            cfg.learner.warm_start_steps
+        }
+        None if cfg.learner.warm_start_steps == 0 => {
             return Err(checkpoint::CheckpointError::None(dir.display().to_string()).into());
         }
         None => {
             // Stopped during the warm start, before iteration 0 was saved: nothing to
             // resume, so the warm start runs again (deterministic: the same steps and result).
-            if opts.resume {
-                tracing::info!("no checkpoint yet: the warm start starts over");
-            }
+            tracing::info!("no checkpoint yet: the warm start starts over");
             cfg.learner.warm_start_steps
         }
     };
