@@ -24,15 +24,8 @@ struct ExpertPairs {
 fn expert_pairs(rows: &[f32], o: usize, a: usize, normalizer: &Normalizer) -> ExpertPairs {
     let mut rows = rows.to_vec();
     normalizer.normalize(&mut rows, o + a);
-    let mut pairs = ExpertPairs {
-        states: Vec::with_capacity(rows.len() / (o + a) * o),
-        actions: Vec::with_capacity(rows.len() / (o + a) * a),
-    };
-    for r in rows.chunks_exact(o + a) {
-        pairs.states.extend_from_slice(&r[..o]);
-        pairs.actions.extend_from_slice(&r[o..]);
-    }
-    pairs
+    let (states, actions) = crate::windows::split_pairs(&rows, o, a);
+    ExpertPairs { states, actions }
 }
 
 /// A BC trainer's state in the learner's checkpoint: θ and Adam, no θ_old and no noise stream
@@ -59,7 +52,7 @@ pub fn run(opts: &BcOptions, stop: &AtomicBool) -> Result<BcSummary, LearnerErro
     if rows.is_empty() {
         return Err(LearnerError::EpisodesTooShort { horizon: 1 });
     }
-    let normalizer = crate::fitted_normalizer(cfg, &dataset);
+    let normalizer = crate::fitted_normalizer(cfg, &rows);
     let expert = expert_pairs(&rows, o, a, &normalizer);
     let mut policy = GaussianPolicy::new(cfg.gaussian_shape(), normalizer, &device);
     let mut trainer = BcTrainer::new(&policy, cfg.bc.clone(), &device);

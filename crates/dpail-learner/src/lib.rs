@@ -187,9 +187,10 @@ pub(crate) fn open_run(
 
 /// The normaliser every policy kind reads and writes: fitted once to the expert's transitions
 /// [state, action].
-pub(crate) fn fitted_normalizer(cfg: &RunConfig, dataset: &Dataset) -> Normalizer {
+/// `rows` are the dataset's transition rows.
+pub(crate) fn fitted_normalizer(cfg: &RunConfig, rows: &[f32]) -> Normalizer {
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
-    Normalizer::fit(&dataset.transition_rows(), o + a, o, false)
+    Normalizer::fit(rows, o + a, o, false)
 }
 
 /// Validates the config, makes the run folder, reads (or generates) the expert data and
@@ -198,7 +199,11 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     let (device, dataset) = open_run(cfg, run_dir, backend)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let policy = if cfg.learner.init_policy.is_empty() {
-        DiffusionPolicy::new(cfg.model.clone(), fitted_normalizer(cfg, &dataset), &device)
+        DiffusionPolicy::new(
+            cfg.model.clone(),
+            fitted_normalizer(cfg, &dataset.transition_rows()),
+            &device,
+        )
     } else {
         let path = Path::new(&cfg.learner.init_policy);
         let (policy, _) = dpail_model::load_policy(path, Some(&cfg.model), &device)?;
@@ -308,7 +313,7 @@ fn asaf_setup(
     let policy = if cfg.learner.init_policy.is_empty() {
         dpail_model::GaussianPolicy::new(
             cfg.gaussian_shape(),
-            fitted_normalizer(cfg, &dataset),
+            fitted_normalizer(cfg, &dataset.transition_rows()),
             &device,
         )
     } else {

@@ -3,6 +3,17 @@
 use dpail_model::Normalizer;
 use rand::Rng;
 
+/// Rows [state, action] split into their states (T × obs) and actions (T × act).
+pub fn split_pairs(rows: &[f32], obs: usize, act: usize) -> (Vec<f32>, Vec<f32>) {
+    let t = rows.len() / (obs + act);
+    let (mut states, mut actions) = (Vec::with_capacity(t * obs), Vec::with_capacity(t * act));
+    for r in rows.chunks_exact(obs + act) {
+        states.extend_from_slice(&r[..obs]);
+        actions.extend_from_slice(&r[obs..]);
+    }
+    (states, actions)
+}
+
 /// Transitions stored once; a window is a start row whose next H rows lie in the same piece.
 pub struct WindowBank {
     horizon: usize,
@@ -61,14 +72,7 @@ impl WindowBank {
     /// Every transition as normalised (states, actions), T × obs and T × act: the pairs a
     /// per-state policy's maximum likelihood reads.
     pub fn pairs(&self) -> (Vec<f32>, Vec<f32>) {
-        let obs = self.obs_dim;
-        let mut states = Vec::with_capacity(self.transitions * obs);
-        let mut actions = Vec::with_capacity(self.transitions * (self.width - obs));
-        for r in self.rows.chunks_exact(self.width) {
-            states.extend_from_slice(&r[..obs]);
-            actions.extend_from_slice(&r[obs..]);
-        }
-        (states, actions)
+        split_pairs(&self.rows, self.obs_dim, self.width - self.obs_dim)
     }
 
     pub fn clear(&mut self) {
