@@ -212,7 +212,9 @@ impl AsafTrainer {
     }
 }
 
-/// S(τ) = Σ_t log π(a_t | s_t) for each of the B windows, as a B-vector on `device`.
+/// S(τ) = Σ_t log π(a_t | s_t) for each of the B windows, as a B-vector on `device`: the
+/// likelihood of the clipped actions the actors execute and send
+/// ([`GaussianMlp::log_prob_clipped`]), so S_old is the generator's own.
 fn window_log_probs(
     net: &GaussianMlp,
     windows: &Windows<'_>,
@@ -230,7 +232,7 @@ fn window_log_probs(
     let x = Tensor::<2>::from_data(TensorData::new(windows.data.to_vec(), [rows, d]), device);
     let states = x.clone().slice([0..rows, 0..obs]);
     let actions = x.slice([0..rows, obs..d]);
-    net.log_prob(states, actions)
+    net.log_prob_clipped(states, actions)
         .reshape([b, len])
         .sum_dim(1)
         .reshape([b])

@@ -160,6 +160,42 @@ impl GaussianMlp {
         let per = z.square() * (-0.5) - log_std - HALF_LN_2PI;
         per.sum_dim(1).reshape([b])
     }
+
+    /// log π(a | s) per row, (B,), of the action the actors execute: the Gaussian's sample
+    /// clipped to the data's range, [−1, 1] normalised ([`GaussianPolicy::sample_actions`]).
+    /// That distribution has the density inside the range and the tails' mass at its ends, so an
+    /// entry at +1 scores log P(A ≥ 1) = log Q((1 − μ)/σ) and one at −1 log Q((1 + μ)/σ). ASAF
+    /// scores generated windows with it: under the plain density a clipped action looks far less
+    /// likely to θ_old than it was, and the discriminator's argument runs away once the policy
+    /// puts mass outside the range.
+    pub fn log_prob_clipped(&self, states: Tensor<2>, actions: Tensor<2>) -> Tensor<1> {
+        let (mean, log_std) = self.forward(states);
+        let [b, _] = mean.dims();
+        let std = log_std.clone().exp();
+        let z = (actions.clone() - mean.clone()) / std.clone();
+        let density = z.square() * (-0.5) - log_std - HALF_LN_2PI;
+        let upper = log_q((mean.clone().neg() + 1.0) / std.clone());
+        let lower = log_q((mean + 1.0) / std);
+        let per = density
+            .mask_where(actions.clone().greater_equal_elem(1.0 - AT_BOUND), upper)
+            .mask_where(actions.lower_equal_elem(-1.0 + AT_BOUND), lower);
+        per.sum_dim(1).reshape([b])
+    }
+}
+
+/// How close to ±1 a normalised action counts as clipped there: the actors' clipped actions
+/// come back through the normaliser's inverse and forward map, a few ulps off ±1.
+const AT_BOUND: f64 = 1e-5;
+
+/// ln Q(x), the standard normal's log upper tail, elementwise and differentiable: Börjesson and
+/// Sundberg's Q(x) ≈ φ(x) / (0.661·x + 0.339·√(x² + 5.51)) for x ≥ 0 (relative error under
+/// 0.3 %, finite where 1 − Φ(x) underflows), and ln(1 − Q(−x)) below 0.
+fn log_q<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let ax = x.clone().abs();
+    let denominator = ax.clone() * 0.661 + (ax.clone().square() + 5.51).sqrt() * 0.339;
+    let tail = ax.square() * (-0.5) - HALF_LN_2PI - denominator.log();
+    let body = tail.clone().exp().neg().log1p();
+    tail.mask_where(x.lower_elem(0.0), body)
 }
 
 /// A trained Gaussian policy: its network and the run's normaliser.
@@ -234,5 +270,93 @@ impl GaussianPolicy {
         rows.chunks_exact(o + a)
             .flat_map(|r| r[o..].to_vec())
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Q(x) by Simpson's rule over [x, x + 40] in f64: the reference the approximation meets.
+    fn q_reference(x: f64) -> f64 {
+        let n = 200_000;
+        let h = 40.0 / n as f64;
+        let phi = |t: f64| (-0.5 * t * t - HALF_LN_2PI).exp();
+        let inner: f64 = (1..n)
+            .map(|i| phi(x + i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 })
+            .sum();
+        (phi(x) + inner + phi(x + 40.0)) * h / 3.0
+    }
+
+    #[test]
+    fn log_q_meets_the_normal_tail_where_one_minus_phi_underflows() {
+        let xs = [-6.0, -2.0, -0.5, 0.0, 0.5, 1.5, 3.0, 6.0, 12.0, 30.0];
+        let device = Device::flex();
+        let got = log_q(Tensor::<1>::from_data(
+            TensorData::new(xs.iter().map(|&x| x as f32).collect(), [xs.len()]),
+            &device,
+        ))
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+        for (&x, &g) in xs.iter().zip(&got) {
+            let want = q_reference(x).ln();
+            assert!(g.is_finite(), "ln Q({x}) = {g}");
+            // 0.3 % relative error in Q is 0.003 in ln Q.
+            assert!(
+                (g as f64 - want).abs() < 3e-3,
+                "ln Q({x}): {g} against {want}"
+            );
+        }
+    }
+
+    /// The clipped policy is a distribution: its density over (−1, 1) and its masses at ±1 add
+    /// to one, and inside the range it is the Gaussian's density.
+    #[test]
+    fn the_clipped_likelihood_is_a_distribution_over_the_range() {
+        let device = Device::flex();
+        device.seed(7);
+        let cfg = GaussianConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            hidden: 8,
+            ..GaussianConfig::default()
+        };
+        let net = GaussianMlp::new(&cfg, &device);
+        // Mean and σ ≈ 0 and 1 from the small head: each tail holds about 0.16.
+        let n = 4000;
+        let actions: Vec<f32> = (0..=n).map(|i| -1.0 + 2.0 * i as f32 / n as f32).collect();
+        let states = Tensor::<2>::from_data(
+            TensorData::new(vec![0.3f32, -0.2].repeat(actions.len()), [actions.len(), 2]),
+            &device,
+        );
+        let a = Tensor::<2>::from_data(
+            TensorData::new(actions.clone(), [actions.len(), 1]),
+            &device,
+        );
+        let clipped = net
+            .log_prob_clipped(states.clone(), a.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let plain = net
+            .log_prob(states, a)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for i in 1..n {
+            assert!(
+                (clipped[i] - plain[i]).abs() < 1e-6,
+                "inside the range at {}",
+                actions[i]
+            );
+        }
+        let h = 2.0 / n as f64;
+        let inside: f64 = (1..n).map(|i| (plain[i] as f64).exp() * h).sum::<f64>()
+            + 0.5 * h * ((plain[0] as f64).exp() + (plain[n] as f64).exp());
+        let (lower, upper) = ((clipped[0] as f64).exp(), (clipped[n] as f64).exp());
+        assert!(lower > 0.05 && upper > 0.05, "tails {lower} {upper}");
+        let total = inside + lower + upper;
+        assert!((total - 1.0).abs() < 5e-3, "total mass {total}");
     }
 }
