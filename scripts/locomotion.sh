@@ -18,6 +18,10 @@
 #   BC_LABEL=48k BC_STEPS=48000 scripts/locomotion.sh   # a longer start, runs named halfcheetah-bc48k-s0
 #   DPAIL_LABEL=kg DPAIL_SET="dpail.generated_median_arg=2" scripts/locomotion.sh
 #                                                  # DPAIL with other settings, runs named …-dpail-kg-s0
+#   LABEL=e1 SET="actor.execute=1" scripts/locomotion.sh
+#                                                  # overrides for both the start and DPAIL (here the
+#                                                  # sampler: replan after every action), runs named
+#                                                  # halfcheetah-e1-bc-s0, …
 #   SELECT=1 scripts/locomotion.sh                 # keep every iteration's θ_old, choose the iteration
 #                                                  # on seeds 0–4 (SELECT_EPISODES per seed, the start
 #                                                  # included), evaluate it in full: RUN/chosen/
@@ -35,6 +39,7 @@ LABEL=${LABEL:-}       # a name part for runs on another dataset
 BC_LABEL=${BC_LABEL:-}         # a name part for the Diffusion-BC start (e.g. its length)
 DPAIL_LABEL=${DPAIL_LABEL:-}   # a name part for DPAIL runs with DPAIL_SET
 DPAIL_SET=${DPAIL_SET:-}       # space-separated SECTION.KEY=VALUE overrides for the DPAIL runs
+SET=${SET:-}                   # the same, for the start and the DPAIL runs (and so their evaluations)
 SELECT=${SELECT:-}             # 1: choose the DPAIL iteration on seeds 0–4
 SELECT_EPISODES=${SELECT_EPISODES:-10}
 mkdir -p "$ROOT"
@@ -129,6 +134,7 @@ for task in $TASKS; do
   name=$task${LABEL:+-$LABEL}
   data=()
   [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
+  for kv in $SET; do data+=(--set "$kv"); done
   for seed in $SEEDS; do
     bc="$ROOT/$name-bc$BC_LABEL-s$seed"
     if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
