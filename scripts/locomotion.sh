@@ -132,9 +132,10 @@ for task in $TASKS; do
   config=configs/$task-quick.toml
   [ -f "$config" ] || { echo "no $config" >&2; exit 1; }
   name=$task${LABEL:+-$LABEL}
-  data=()
-  [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
-  for kv in $SET; do data+=(--set "$kv"); done
+  # Overrides of both runs: the dataset and SET.
+  both=()
+  [ -n "$DATASET" ] && both=(--set "learner.dataset=$DATASET")
+  for kv in $SET; do both+=(--set "$kv"); done
   for seed in $SEEDS; do
     bc="$ROOT/$name-bc$BC_LABEL-s$seed"
     if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
@@ -143,7 +144,7 @@ for task in $TASKS; do
       [ -d "$bc/checkpoints" ] && resume=(--resume)
       "$DPAIL" bc --config "$config" --run-dir "$bc" --steps "$BC_STEPS" --save-every 1000 \
         --set "learner.seed=$seed" --set "demos.seed=$seed" --set "dpail.seed=$seed" \
-        "${data[@]}" "${resume[@]}" >/dev/null
+        "${both[@]}" "${resume[@]}" >/dev/null
     fi
     evaluate "$bc"
     run="$ROOT/$name-dpail${BC_LABEL:+-from$BC_LABEL}${DPAIL_LABEL:+-$DPAIL_LABEL}-s$seed"
@@ -160,7 +161,7 @@ for task in $TASKS; do
         "$DPAIL" train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
           --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
           --set "learner.iterations=$ITERATIONS" --set "learner.seed=$seed" \
-          --set "demos.seed=$seed" --set "dpail.seed=$seed" "${data[@]}" "${extra[@]}" >/dev/null
+          --set "demos.seed=$seed" --set "dpail.seed=$seed" "${both[@]}" "${extra[@]}" >/dev/null
       fi
     fi
     evaluate "$run"

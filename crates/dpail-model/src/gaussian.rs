@@ -156,9 +156,7 @@ impl GaussianMlp {
     pub fn log_prob(&self, states: Tensor<2>, actions: Tensor<2>) -> Tensor<1> {
         let (mean, log_std) = self.forward(states);
         let [b, _] = mean.dims();
-        let z = (actions - mean) / log_std.clone().exp();
-        let per = z.square() * (-0.5) - log_std - HALF_LN_2PI;
-        per.sum_dim(1).reshape([b])
+        log_density(mean, log_std, actions).sum_dim(1).reshape([b])
     }
 
     /// log π(a | s) per row, (B,), of the action the actors execute: the Gaussian's sample
@@ -172,8 +170,7 @@ impl GaussianMlp {
         let (mean, log_std) = self.forward(states);
         let [b, _] = mean.dims();
         let std = log_std.clone().exp();
-        let z = (actions.clone() - mean.clone()) / std.clone();
-        let density = z.square() * (-0.5) - log_std - HALF_LN_2PI;
+        let density = log_density(mean.clone(), log_std, actions.clone());
         let upper = log_q((mean.clone().neg() + 1.0) / std.clone());
         let lower = log_q((mean + 1.0) / std);
         let per = density
@@ -181,6 +178,12 @@ impl GaussianMlp {
             .mask_where(actions.lower_equal_elem(-1.0 + AT_BOUND), lower);
         per.sum_dim(1).reshape([b])
     }
+}
+
+/// The diagonal Gaussian's log density of each action entry, (B, act).
+fn log_density(mean: Tensor<2>, log_std: Tensor<2>, actions: Tensor<2>) -> Tensor<2> {
+    let z = (actions - mean) / log_std.clone().exp();
+    z.square() * (-0.5) - log_std - HALF_LN_2PI
 }
 
 /// How close to ±1 a normalised action counts as clipped there: the actors' clipped actions
