@@ -330,7 +330,7 @@ mod tests {
         let n = 4000;
         let actions: Vec<f32> = (0..=n).map(|i| -1.0 + 2.0 * i as f32 / n as f32).collect();
         let states = Tensor::<2>::from_data(
-            TensorData::new(vec![0.3f32, -0.2].repeat(actions.len()), [actions.len(), 2]),
+            TensorData::new([0.3f32, -0.2].repeat(actions.len()), [actions.len(), 2]),
             &device,
         );
         let a = Tensor::<2>::from_data(
