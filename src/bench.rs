@@ -43,6 +43,11 @@ pub enum BenchCommand {
         /// `default` (the project's default policy config).
         #[arg(long, value_delimiter = ',', default_value = "peer")]
         models: Vec<String>,
+        /// Precisions of the update lines' products (`dpail.precision`): fp32 and/or bf16
+        /// (bf16 lines carry `"precision": "bf16"`; where the CPU has no AVX-512 BF16 they
+        /// run fp32 and say so with `"bf16_available": false`).
+        #[arg(long, value_delimiter = ',', default_value = "fp32")]
+        precisions: Vec<String>,
     },
     /// One SAC update (twin Q + targets, tanh-Gaussian actor, learned temperature, 256-256
     /// MLPs, batch 256) on random replay rows of HalfCheetah, Walker2d and Ant sizes, as the
@@ -89,12 +94,13 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             sample_steps,
             train_batches,
             models,
+            precisions,
         } => bench_model(
             &backend,
             runs,
             &envs,
             (&sample_batches, &sample_steps),
-            &train_batches,
+            (&train_batches, &precisions),
             &models,
         ),
     }
@@ -286,10 +292,18 @@ fn bench_model(
     runs: usize,
     envs: &[String],
     (sample_batches, sample_steps): (&[usize], &[usize]),
-    train_batches: &[usize],
+    (train_batches, precisions): (&[usize], &[String]),
     models: &[String],
 ) -> anyhow::Result<()> {
     use dpail_algo::objective::Windows;
+    use dpail_model::ops::{Precision, bf16};
+    let precisions = precisions
+        .iter()
+        .map(|p| {
+            serde_json::from_value::<Precision>(serde_json::Value::String(p.clone()))
+                .map_err(|_| anyhow::anyhow!("--precisions: unknown '{p}' (fp32, bf16)"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     use dpail_algo::{DpailConfig, Trainer};
     use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, backend as be};
     anyhow::ensure!(
@@ -380,10 +394,14 @@ fn bench_model(
                     )?;
                 }
             }
-            for &b in train_batches {
+            for (&b, &precision) in train_batches
+                .iter()
+                .flat_map(|b| precisions.iter().map(move |p| (b, p)))
+            {
                 // As the peer: no gradient clipping, one noise for θ and θ_old.
                 let dcfg = DpailConfig {
                     grad_clip: 0.0,
+                    precision,
                     ..DpailConfig::default()
                 };
                 let mut trainer = Trainer::new(&policy, dcfg, &device);
@@ -404,6 +422,12 @@ fn bench_model(
                         },
                     );
                 });
+                let mut st = st;
+                // The fp32 line carries no extra field, as before.
+                if precision == Precision::Bf16 {
+                    st["precision"] = "bf16".into();
+                    st["bf16_available"] = bf16::available().into();
+                }
                 emit_rec("dpail_update", b, 1.0 / sec, "updates/s", st)?;
             }
         }

@@ -24,6 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use dpail_model::ops::Precision;
 use dpail_model::policy::normal_vec;
 use dpail_model::{DiffusionPolicy, ModelConfig, Prediction, Schedule, TemporalUnet};
 
@@ -115,6 +116,10 @@ pub struct DpailConfig {
     /// backend's own threading threshold). The sums equal the single graph's up to float
     /// rounding, so a run reproduces bit for bit only with the same value; 1: one graph.
     pub threads: usize,
+    /// The matrix products of an update: `fp32`, or `bf16` (operands rounded to bfloat16, sums
+    /// in fp32) where the CPU has AVX-512 BF16; elsewhere `bf16` runs fp32
+    /// (`dpail_model::ops::bf16`).
+    pub precision: Precision,
 }
 
 impl Default for DpailConfig {
@@ -135,6 +140,7 @@ impl Default for DpailConfig {
             lr: 2e-4,
             seed: 0,
             threads: 2,
+            precision: Precision::Fp32,
         }
     }
 }
@@ -315,6 +321,12 @@ fn window_error(eps: Tensor<3>, pred: Tensor<3>, mask: Option<Tensor<3>>) -> Ten
 impl Trainer {
     /// Starts from a policy's weights: θ = θ_old = the policy's net.
     pub fn new(policy: &DiffusionPolicy, config: DpailConfig, device: &Device) -> Self {
+        if config.precision == Precision::Bf16 && !dpail_model::ops::bf16::available() {
+            tracing::warn!(
+                "dpail.precision = \"bf16\", but this CPU has no AVX-512 BF16 (or DPAIL_BF16=off): \
+                 the update's products run in fp32"
+            );
+        }
         let plain = policy.net.clone().to_device(device).valid();
         let theta = plain.clone().to_device(&device.clone().autodiff()).train();
         Self {
@@ -590,8 +602,11 @@ impl Trainer {
             } else {
                 self.theta.clone()
             };
-            let (loss, stats) = share(&theta, r);
-            (GradientsParams::from_grads(loss.backward(), &theta), stats)
+            // The forward and the backward run on this thread, so its setting covers both.
+            dpail_model::ops::with_precision(self.config.precision, || {
+                let (loss, stats) = share(&theta, r);
+                (GradientsParams::from_grads(loss.backward(), &theta), stats)
+            })
         })
     }
 

@@ -1033,3 +1033,68 @@ fn prediction_error_space_is_the_noise_error_without_its_signal_to_noise_weight(
         errors(&eps, ErrorSpace::Prediction).0
     );
 }
+
+#[test]
+fn a_bf16_update_tracks_the_fp32_one() {
+    if !dpail_model::ops::bf16::available() {
+        eprintln!("skipped: no AVX-512 BF16 here (the test checks nothing)");
+        return;
+    }
+    // Products of 128 rows and 16–32 columns: large enough for the bf16 kernel.
+    let cfg = small(3, 2, 8);
+    let p = policy(&cfg, 23);
+    let w = 8 * 5;
+    let (expert, generated) = (random_windows(16, w, 1), random_windows(16, w, 2));
+    let run = |precision| {
+        let mut t = Trainer::new(
+            &p,
+            DpailConfig {
+                precision,
+                ..DpailConfig::default()
+            },
+            &Device::flex(),
+        );
+        let (bc, _) = t.bc_step(
+            Windows {
+                data: &expert,
+                count: 16,
+            },
+            1.0,
+        );
+        let mut losses = vec![bc];
+        for _ in 0..2 {
+            let s = t.dpail_step(
+                Windows {
+                    data: &expert,
+                    count: 16,
+                },
+                Windows {
+                    data: &generated,
+                    count: 16,
+                },
+            );
+            losses.push(s.loss);
+            t.update_snapshot();
+        }
+        (losses, flat_params(&t.theta_plain()))
+    };
+    use dpail_model::ops::Precision;
+    let (l32, p32) = run(Precision::Fp32);
+    let (l16, p16) = run(Precision::Bf16);
+    // Diffusion-BC's loss is a mean squared error: bf16's rounding moves it in the third digit.
+    assert!(
+        (l32[0] - l16[0]).abs() <= 2e-3 * l32[0],
+        "BC losses {l32:?} vs {l16:?}"
+    );
+    // DPAIL's terms are log σ(κ·gap) with κ = 100, which multiplies the rounding of the gaps:
+    // they agree only to about a tenth.
+    for (a, b) in l32.iter().zip(&l16).skip(1) {
+        assert!((a - b).abs() <= 0.15, "DPAIL losses {l32:?} vs {l16:?}");
+    }
+    let d = dpail_model::max_abs_diff(&p32, &p16);
+    // Three Adam steps of 2e-4 move each weight by at most ~6e-4; bf16 may change how far.
+    assert!(
+        d > 0.0 && d < 1e-3,
+        "weights after three steps differ by {d}"
+    );
+}

@@ -258,6 +258,11 @@ mod openblas {
     }
 }
 
+/// The fewest rows a product needs to go to the bf16 kernel (a batch-1 sampling step's products
+/// stay fp32); it also needs a tile's 32 columns: with 16 (the quick maze model's first level)
+/// half of every tile is padding and OpenBLAS is faster (37 against 60 GFLOP/s on one core).
+const MIN_BF16_ROWS: usize = 16;
+
 /// Whether flex's products run on OpenBLAS (where a thread owns a core): built with the
 /// `openblas` feature and the library found (loaded on the first call).
 pub fn openblas() -> bool {
@@ -276,6 +281,25 @@ impl MatmulOps for Flex {
             trans_a,
             trans_b,
         );
+        // bf16 operands where this thread asked for them (`dpail.precision`), on every product
+        // big enough to fill a tile's rows and columns.
+        if let [m, k, n] = mkn
+            && super::bf16::active()
+            && m >= MIN_BF16_ROWS
+            && n >= super::bf16::NR
+        {
+            let (a, b) = (a.to_contiguous(), b.to_contiguous());
+            let mut out = vec![0f32; m * n];
+            super::bf16::gemm(
+                super::f32_slice(&a),
+                trans_a,
+                super::f32_slice(&b),
+                trans_b,
+                &mut out,
+                [m, k, n],
+            );
+            return FlexTensor::from_data(TensorData::new(out, [m, n]));
+        }
         // OpenBLAS, single-threaded, where this thread has a core to itself, except on
         // few-row products, where `gemm` wins (a (4, 1280)·(1280, 256) took OpenBLAS twice as
         // long).
@@ -436,11 +460,11 @@ fn openblas_here() -> bool {
     (crate::backend::in_parallel_share() || rayon::current_num_threads() < 2) && openblas()
 }
 
-/// a·b for 2-D tensors: the custom op where this thread's products go to OpenBLAS, burn's
-/// matmul elsewhere (the custom op's dispatch costs a few microseconds per call, which a
-/// batch-1 forward notices).
+/// a·b for 2-D tensors: the custom op where this thread's products go to OpenBLAS or the bf16
+/// kernel, burn's matmul elsewhere (the custom op's dispatch costs a few microseconds per call,
+/// which a batch-1 forward notices).
 pub fn matmul(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
-    if openblas_here() && super::on_flex(&a) {
+    if (openblas_here() || super::bf16::active()) && super::on_flex(&a) {
         Tensor::from_dispatch(<burn::backend::Dispatch as MatmulOps>::matmul_t(
             a.into_dispatch(),
             b.into_dispatch(),
@@ -550,6 +574,63 @@ mod tests {
             assert!(diff(da, da0) < 1e-4, "dA, transposes {ta} {tb}");
             assert!(diff(db, db0) < 1e-4, "dB, transposes {ta} {tb}");
         }
+    }
+
+    /// With bf16 asked for on a thread, the op's forward and both backward products run on the
+    /// bf16 kernel: close to fp32 (bf16's 8-bit mantissa), yet not equal to it, which shows
+    /// the kernel ran. Tiny products stay fp32 (below the tile's size).
+    #[test]
+    fn bf16_products_and_gradients_stay_close_to_fp32() {
+        if !super::super::bf16::available() {
+            eprintln!("skipped: no AVX-512 BF16 here (the test checks nothing)");
+            return;
+        }
+        use super::super::bf16::{Precision, with_precision};
+        let device = Device::flex().autodiff();
+        let (m, k, n) = (64, 96, 40);
+        let weights = ramp([m, n], 3, &device);
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            let run = |p: Precision| {
+                with_precision(p, || {
+                    let a = ramp(if ta { [k, m] } else { [m, k] }, 1, &device).require_grad();
+                    let b = ramp(if tb { [n, k] } else { [k, n] }, 2, &device).require_grad();
+                    let c = matmul_t(a.clone(), b.clone(), ta, tb);
+                    let g = (c.clone() * weights.clone()).sum().backward();
+                    (c.inner(), a.grad(&g).unwrap(), b.grad(&g).unwrap())
+                })
+            };
+            let (c, da, db) = run(Precision::Bf16);
+            let (c0, da0, db0) = run(Precision::Fp32);
+            let rel = |x: Tensor<2>, y: Tensor<2>| {
+                let scale: f32 = y.clone().abs().max().into_scalar();
+                diff(x, y) / scale
+            };
+            for (what, r) in [
+                ("c", rel(c, c0)),
+                ("dA", rel(da, da0)),
+                ("dB", rel(db, db0)),
+            ] {
+                assert!(
+                    r < 2e-2 && r > 1e-6,
+                    "{what}, transposes {ta} {tb}: relative {r}"
+                );
+            }
+        }
+        let tiny = with_precision(Precision::Bf16, || {
+            matmul_t(
+                ramp([4, 8], 1, &Device::flex()),
+                ramp([8, 4], 2, &Device::flex()),
+                false,
+                false,
+            )
+        });
+        let tiny0 = matmul_t(
+            ramp([4, 8], 1, &Device::flex()),
+            ramp([8, 4], 2, &Device::flex()),
+            false,
+            false,
+        );
+        assert!(diff(tiny, tiny0) < 1e-6, "a 4 × 4 product stays fp32");
     }
 
     /// The test command installs the library (scripts/setup.sh), so there this build must use

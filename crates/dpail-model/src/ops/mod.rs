@@ -1,5 +1,5 @@
 //! The U-Net's custom operations on burn-flex, with hand-written backward passes: the matrix
-//! products ([`blas`]: OpenBLAS or the `gemm` crate), the temporal convolutions' im2col and
+//! products ([`blas`]: OpenBLAS or the `gemm` crate, or [`bf16`]'s kernel where a thread asks for it), the temporal convolutions' im2col and
 //! GroupNorm + Mish ([`fused`]). [`reference`] holds their composed forms from burn's ops, which
 //! other backends run and the kernels are tested against. The U-Net calls only this module's
 //! entry points, which pick the kernel or the composed form by the tensor's device.
@@ -9,10 +9,12 @@ use burn::backend::flex::FlexTensor;
 use burn::prelude::*;
 use burn::tensor::DType;
 
+pub mod bf16;
 pub mod blas;
 pub mod fused;
 pub mod reference;
 
+pub use bf16::{Precision, with_precision};
 pub use blas::{matmul, sgemm};
 pub use fused::{group_norm_mish, time_unfold, unfolded_len};
 
