@@ -288,17 +288,9 @@ impl MatmulOps for Flex {
             && m >= MIN_BF16_ROWS
             && n >= super::bf16::NR
         {
-            let (a, b) = (a.to_contiguous(), b.to_contiguous());
-            let mut out = vec![0f32; m * n];
-            super::bf16::gemm(
-                super::f32_slice(&a),
-                trans_a,
-                super::f32_slice(&b),
-                trans_b,
-                &mut out,
-                [m, k, n],
-            );
-            return FlexTensor::from_data(TensorData::new(out, [m, n]));
+            return product(a, b, [m, n], |a, b, out| {
+                super::bf16::gemm(a, trans_a, b, trans_b, out, [m, k, n])
+            });
         }
         // OpenBLAS, single-threaded, where this thread has a core to itself, except on
         // few-row products, where `gemm` wins (a (4, 1280)·(1280, 256) took OpenBLAS twice as
@@ -309,18 +301,9 @@ impl MatmulOps for Flex {
             && k >= openblas::MIN_DIM
             && openblas_here()
         {
-            let (a, b) = (a.to_contiguous(), b.to_contiguous());
-            let mut out = vec![0f32; m * n];
-            openblas::sgemm(
-                super::f32_slice(&a),
-                trans_a,
-                super::f32_slice(&b),
-                trans_b,
-                &mut out,
-                [m, k, n],
-                0.0,
-            );
-            return FlexTensor::from_data(TensorData::new(out, [m, n]));
+            return product(a, b, [m, n], |a, b, out| {
+                openblas::sgemm(a, trans_a, b, trans_b, out, [m, k, n], 0.0)
+            });
         }
         #[cfg(not(feature = "openblas"))]
         let _ = mkn;
@@ -329,6 +312,19 @@ impl MatmulOps for Flex {
         let b = if trans_b { Flex::float_transpose(b) } else { b };
         Flex::float_matmul(a, b)
     }
+}
+
+/// The m × n tensor `kernel(a, b, out)` writes, on contiguous copies of the operands.
+fn product(
+    a: FlexTensor,
+    b: FlexTensor,
+    [m, n]: [usize; 2],
+    kernel: impl FnOnce(&[f32], &[f32], &mut [f32]),
+) -> FlexTensor {
+    let (a, b) = (a.to_contiguous(), b.to_contiguous());
+    let mut out = vec![0f32; m * n];
+    kernel(super::f32_slice(&a), super::f32_slice(&b), &mut out);
+    FlexTensor::from_data(TensorData::new(out, [m, n]))
 }
 
 #[derive(Debug)]
