@@ -102,6 +102,18 @@ pub fn from_bf16(h: u32) -> f32 {
     f32::from_bits(h << 16)
 }
 
+/// Element (i, j) of op(x) for a row-major x whose op is rows × cols: the packing's edges and
+/// the tests' reference product read the operands through it.
+#[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn at(x: &[f32], trans: bool, rows: usize, cols: usize, i: usize, j: usize) -> f32 {
+    if trans {
+        x[j * rows + i]
+    } else {
+        x[i * cols + j]
+    }
+}
+
 /// The bf16 pair (lo, hi) in one u32, as `vdpbf16ps` reads it.
 fn pair(lo: f32, hi: f32) -> u32 {
     to_bf16(lo) | (to_bf16(hi) << 16)
@@ -135,18 +147,8 @@ pub fn gemm(a: &[f32], trans_a: bool, b: &[f32], trans_b: bool, c: &mut [f32], m
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{KC, MR, NR, pair};
+    use super::{KC, MR, NR, at, pair};
     use std::arch::x86_64::*;
-
-    /// Element (i, j) of op(x) for a row-major x whose op is rows × cols.
-    #[inline(always)]
-    fn at(x: &[f32], trans: bool, rows: usize, cols: usize, i: usize, j: usize) -> f32 {
-        if trans {
-            x[j * rows + i]
-        } else {
-            x[i * cols + j]
-        }
-    }
 
     /// Sixteen u32 pairs (lo[i], hi[i]) of 16 floats each, rounded to bf16.
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
@@ -521,15 +523,6 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// op(x)'s element (i, j) for a row-major x whose op is rows × cols.
-    fn at(x: &[f32], trans: bool, rows: usize, cols: usize, i: usize, j: usize) -> f32 {
-        if trans {
-            x[j * rows + i]
-        } else {
-            x[i * cols + j]
-        }
-    }
 
     fn ramp(len: usize, seed: usize) -> Vec<f32> {
         (0..len)
