@@ -4,7 +4,8 @@
 #   by maximum likelihood (`dpail bc --set learner.method=bc`), saved after each of STAGES steps;
 # - METHOD=asaf: ASAF through the learner and 2 actors (`dpail train --set learner.method=asaf`)
 #   with the paper's settings where they fit (ASAF_SET), a checkpoint every ASAF_EVERY
-#   iterations, each one a stage.
+#   iterations, each one a stage;
+# - METHOD=gail: GAIL with PPO the same way (`--set learner.method=gail`, GAIL_SET, GAIL_EVERY).
 # Every stage × temperature is evaluated as the paper does (5 seeds × 50 episodes) on
 # evaluation seeds 0–4, the best one is chosen there and evaluated on fresh seeds 5–9.
 #
@@ -32,11 +33,20 @@ METHOD=${METHOD:-bc}
 # iteration (the paper gives none). subtrajectory_len 256 lets 193 windows start in each piece.
 ASAF_SET=${ASAF_SET:-learner.warm_start_steps=0 actor.temperature=1 actor.subtrajectory_len=256 learner.transitions_per_iteration=10000 learner.updates_per_iteration=100 learner.batch_size=64 learner.iterations=100 gaussian.hidden=64 eval.every=0}
 ASAF_EVERY=${ASAF_EVERY:-10}
+# GAIL as the paper runs it on the mazes (Tables 2 and 3: m = 10 000 transitions and K = 100
+# iterations, policy and discriminator lr 3e-4, PPO's 40 epochs, clip 0.2, γ 0.995, λ 0.97, the
+# penalty reward log D; its Gaussian policy [64, 64]) from a random policy at temperature 1:
+# 400 steps of 16 windows of 64 transitions per iteration, about PPO's 40 epochs of 1000-pair
+# minibatches over the iteration's data.
+GAIL_SET=${GAIL_SET:-learner.warm_start_steps=0 actor.temperature=1 actor.subtrajectory_len=256 learner.transitions_per_iteration=10000 learner.updates_per_iteration=400 learner.batch_size=16 learner.iterations=100 gaussian.hidden=64 eval.every=0}
+GAIL_EVERY=${GAIL_EVERY:-10}
 case $METHOD in
   bc)   STAGES=${STAGES:-10000 20000 40000 80000}; KEY=step ;;
-  asaf) STAGES=${STAGES:-10 20 30 40 50 60 70 80 90 100}; KEY=iteration ;;
-  *) echo "METHOD is bc or asaf" >&2; exit 1 ;;
+  asaf|gail) STAGES=${STAGES:-10 20 30 40 50 60 70 80 90 100}; KEY=iteration ;;
+  *) echo "METHOD is bc, asaf or gail" >&2; exit 1 ;;
 esac
+ONLINE_SET=ASAF_SET; EVERY=$ASAF_EVERY
+[ "$METHOD" = gail ] && ONLINE_SET=GAIL_SET && EVERY=$GAIL_EVERY
 TEMPERATURES=${TEMPERATURES:-0 0.5 1}
 EPISODES=${EPISODES:-50}
 DATASET=${DATASET:-}   # empty: the config's learner.dataset
@@ -77,16 +87,16 @@ for task in $TASKS; do
     data=()
     [ -n "$DATASET" ] && data=(--set "learner.dataset=$DATASET")
     mkdir -p "$run/stages" "$run/select" "$run/chosen"
-    if [ "$METHOD" = asaf ]; then
+    if [ "$METHOD" != bc ]; then
       last=${STAGES##* }
       if [ ! -f "$run/stages/policy-$last.ckpt" ]; then
-        log "$task seed $seed: ASAF to iteration $last"
+        log "$task seed $seed: $METHOD to iteration $last"
         resume=()
         [ -d "$run/checkpoints" ] && resume=(--resume)
         sets=()
-        for kv in $ASAF_SET; do sets+=(--set "$kv"); done
-        "$DPAIL" train --config "$config" --run-dir "$run" --set learner.method=asaf "${sets[@]}" \
-          --set "learner.checkpoint_every=$ASAF_EVERY" --set learner.keep_checkpoints=1000 \
+        for kv in ${!ONLINE_SET}; do sets+=(--set "$kv"); done
+        "$DPAIL" train --config "$config" --run-dir "$run" --set "learner.method=$METHOD" "${sets[@]}" \
+          --set "learner.checkpoint_every=$EVERY" --set learner.keep_checkpoints=1000 \
           --set "learner.seed=$seed" --set "demos.seed=$seed" "${data[@]}" "${resume[@]}" >/dev/null
         for it in $STAGES; do
           ck=$(printf '%s/checkpoints/iter-%06d.ckpt' "$run" "$it")
@@ -96,7 +106,7 @@ for task in $TASKS; do
     fi
     for steps in $STAGES; do
       stage="$run/stages/policy-$steps.safetensors"
-      [ "$METHOD" = asaf ] && stage="$run/stages/policy-$steps.ckpt"
+      [ "$METHOD" != bc ] && stage="$run/stages/policy-$steps.ckpt"
       if [ "$METHOD" = bc ] && [ ! -f "$stage" ]; then
         log "$task seed $seed: BC to $steps steps"
         resume=()
@@ -143,7 +153,7 @@ PY
       log "$task seed $seed: the chosen policy ($steps steps, temperature $t) on seeds 5–9"
       mkdir -p "$run/fresh"
       stage="$run/stages/policy-$steps.safetensors"
-      [ "$METHOD" = asaf ] && stage="$run/stages/policy-$steps.ckpt"
+      [ "$METHOD" != bc ] && stage="$run/stages/policy-$steps.ckpt"
       "$DPAIL" eval --run "$run" --checkpoint "$stage" \
         --set "actor.temperature=$t" --episodes "$EPISODES" --seeds 5 --seed 5 \
         --out "$fresh" >/dev/null

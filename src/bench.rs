@@ -43,9 +43,10 @@ pub enum BenchCommand {
         /// `default` (the project's default policy config).
         #[arg(long, value_delimiter = ',', default_value = "peer")]
         models: Vec<String>,
-        /// Precisions of the update lines' products (`dpail.precision`): fp32 and/or bf16
-        /// (bf16 lines carry `"precision": "bf16"`; where the CPU has no AVX-512 BF16 they
-        /// run fp32 and say so with `"bf16_available": false`).
+        /// Precisions of the products (`dpail.precision` for the update lines,
+        /// `actor.precision` for the forward and sampling lines): fp32 and/or bf16 (bf16 lines
+        /// carry `"precision": "bf16"`; where the CPU has no AVX-512 BF16 they run fp32 and
+        /// say so with `"bf16_available": false`).
         #[arg(long, value_delimiter = ',', default_value = "fp32")]
         precisions: Vec<String>,
     },
@@ -357,24 +358,44 @@ fn bench_model(
                     }
                     outln!("{rec}")
                 };
+            // The fp32 lines carry no extra field, as before.
+            let mark = |st: &mut serde_json::Value, precision| {
+                if precision == Precision::Bf16 {
+                    st["precision"] = "bf16".into();
+                    st["bf16_available"] = bf16::available().into();
+                }
+            };
             let net = burn::module::Module::valid(&policy.net);
-            for b in [1usize, 64, 256] {
+            for (b, &precision) in [1usize, 64, 256]
+                .into_iter()
+                .flat_map(|b| precisions.iter().map(move |p| (b, p)))
+            {
                 use burn::prelude::*;
                 let x = Tensor::<3>::zeros([b, horizon, d], &device);
                 let t = Tensor::<1>::full([b], 7.0, &device);
-                let (sec, st) = timed(runs, 0.25, || {
-                    let _ = net.forward(x.clone(), t.clone()).into_data();
+                let (sec, mut st) = bf16::with_precision(precision, || {
+                    timed(runs, 0.25, || {
+                        let _ = net.forward(x.clone(), t.clone()).into_data();
+                    })
                 });
+                mark(&mut st, precision);
                 emit_rec("forward", b, sec * 1e3, "ms/forward", st)?;
             }
             let mut rng = ChaCha8Rng::seed_from_u64(0);
-            for &k in sample_steps {
+            for (&k, &precision) in sample_steps
+                .iter()
+                .flat_map(|k| precisions.iter().map(move |p| (k, p)))
+            {
                 anyhow::ensure!(
                     k <= cfg.steps,
                     "--sample-steps {k}: the model has {} steps",
                     cfg.steps
                 );
-                policy.sampler = dpail_model::Sampler { steps: k, eta: 1.0 };
+                policy.sampler = dpail_model::Sampler {
+                    steps: k,
+                    eta: 1.0,
+                    precision,
+                };
                 for &b in sample_batches {
                     let states = vec![0.1f32; b * obs];
                     let (sec, mut st) = timed(runs, 0.4, || {
@@ -384,6 +405,7 @@ fn bench_model(
                     if k > 0 {
                         st["sample_steps"] = k.into();
                     }
+                    mark(&mut st, precision);
                     emit_rec("sample_loop", b, sec, "s/loop", st.clone())?;
                     emit_rec(
                         "sample_actions",
@@ -410,7 +432,7 @@ fn bench_model(
                     .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
                     .collect();
                 let (ex, gen_) = data.split_at(half * horizon * d);
-                let (sec, st) = timed(runs, 0.4, || {
+                let mut update = || {
                     trainer.dpail_step(
                         Windows {
                             data: ex,
@@ -421,12 +443,15 @@ fn bench_model(
                             count: b - half,
                         },
                     );
-                });
-                let mut st = st;
-                // The fp32 line carries no extra field, as before.
-                if precision == Precision::Bf16 {
-                    st["precision"] = "bf16".into();
-                    st["bf16_available"] = bf16::available().into();
+                };
+                let (sec, mut st) = timed(runs, 0.4, &mut update);
+                mark(&mut st, precision);
+                // The products' operations of one more update (forward and backward, θ and
+                // θ_old), for the achieved GFLOP/s; none counted: burn ran them (no OpenBLAS).
+                let ((), flops) = dpail_model::ops::blas::count_flops(update);
+                if flops > 0 {
+                    st["flops_per_update"] = flops.into();
+                    st["gflops"] = (flops as f64 / sec / 1e9).into();
                 }
                 emit_rec("dpail_update", b, 1.0 / sec, "updates/s", st)?;
             }

@@ -34,10 +34,11 @@ pub struct BcArgs {
 pub fn run(args: BcArgs) -> anyhow::Result<()> {
     let config = RunConfig::load(&args.config, &args.overrides)?;
     let l = &config.learner;
-    if l.method == dpail_config::Method::Asaf {
-        // ASAF learns from its own rollouts: it has no offline form to train here.
+    if l.method.is_online() && l.method != dpail_config::Method::Dpail {
+        // ASAF and GAIL learn from their own rollouts: they have no offline form to train here.
         anyhow::bail!(
-            "learner.method = \"asaf\" trains through actors: use `dpail train` (`dpail bc` trains Diffusion-BC and BC)"
+            "learner.method = \"{}\" trains through actors: use `dpail train` (`dpail bc` trains Diffusion-BC and BC)",
+            l.method.name()
         );
     }
     let steps = args

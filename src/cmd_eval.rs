@@ -367,13 +367,22 @@ fn expert_action_error(
 /// DDIM-style subsequence), or a Gaussian policy's one action per state.
 fn sampler_json(policy: &Policy, rollout: &RolloutSpec, steps: usize) -> serde_json::Value {
     let (execute, temperature) = (rollout.execute.min(policy.horizon()), rollout.temperature);
-    match policy.sampler() {
+    let mut out = match policy.sampler() {
         Some(s) if s.steps == 0 => serde_json::json!({"execute": execute,
             "temperature": temperature, "kind": "ddpm", "steps": steps, "eta": s.eta}),
         Some(s) => serde_json::json!({"execute": execute, "temperature": temperature,
             "kind": "ddim", "steps": s.steps, "eta": s.eta}),
         None => serde_json::json!({"execute": 1, "temperature": temperature, "kind": "gaussian"}),
+    };
+    // Only where asked for, so fp32 outputs read as before; `bf16_available` says whether this
+    // CPU ran it in bf16.
+    if let Some(s) = policy.sampler()
+        && s.precision == dpail_model::ops::Precision::Bf16
+    {
+        out["precision"] = "bf16".into();
+        out["bf16_available"] = dpail_model::ops::bf16::available().into();
     }
+    out
 }
 
 /// Per-mode Σ progress of the expert data, the paper's score normaliser: the dataset's

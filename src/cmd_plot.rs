@@ -183,25 +183,30 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         root.present().map_err(err)?;
         return Ok(());
     }
-    // The same statistics under each online method's names: DPAIL's bound, or ASAF's exact
-    // log-likelihood ratio S_θ − S_old.
-    let asaf = method_of(run) == "asaf";
-    let names = if asaf {
-        [
+    // The same statistics under each online method's names: DPAIL's bound, ASAF's exact
+    // log-likelihood ratio S_θ − S_old, or GAIL's PPO surrogate and discriminator.
+    let names = match method_of(run).as_str() {
+        "asaf" => [
             "ASAF loss (minimised)",
             "cross-entropy terms (maximised)",
             "expert, log D",
             "generated, log(1 - D)",
             "expert log-ratio S_theta - S_old",
-        ]
-    } else {
-        [
+        ],
+        "gail" => [
+            "PPO clipped surrogate loss (minimised)",
+            "discriminator's terms",
+            "expert, log D",
+            "generated, log(1 - D)",
+            "expert logit of D",
+        ],
+        _ => [
             "DPAIL loss (minimised)",
             "surrogate terms (maximised)",
             "expert, Eq. 9",
             "generated, Eq. 10",
             "expert error gap e_old - e_theta",
-        ]
+        ],
     };
     panel(
         &panels[0],

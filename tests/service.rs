@@ -1721,3 +1721,66 @@ fn asaf_trains_through_the_actors_reproduces_and_resumes() {
     finished(train(&run, &tiny_asaf(4, 1000)));
     assert_eq!(learning(&run), runs[0]);
 }
+
+/// GAIL through the same service: its own config keys on top of `tiny`'s.
+fn tiny_gail(iterations: u64, per_iteration: u64) -> Vec<String> {
+    let mut args = tiny("shm", iterations, per_iteration);
+    for kv in [
+        "learner.method=gail",
+        "learner.warm_start_steps=0",
+        "gail.window=8",
+        "gail.discriminator_every=1",
+        "gaussian.hidden=16",
+        "actor.temperature=1",
+    ] {
+        args.extend(["--set".to_string(), kv.to_string()]);
+    }
+    args
+}
+
+/// GAIL (PPO on a discriminator's reward) trains through the learner, actors, lockstep and
+/// checkpoints: the discriminator's terms are log-likelihoods and move apart, two runs from one
+/// seed learn the same thing, and a stopped run resumes from its checkpoint (the critic and the
+/// discriminator included) to the end.
+#[test]
+fn gail_trains_through_the_actors_reproduces_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = two_runs(dir.path(), &tiny_gail(4, 1000));
+    assert_eq!(runs[0].len(), 4);
+    for it in &runs[0] {
+        assert_eq!(it[1], 1024, "{it}");
+        let (l_expert, l_generated) = (it[5].as_f64().unwrap(), it[6].as_f64().unwrap());
+        // The discriminator's mean log D on expert pairs and log(1 − D) on generated ones.
+        assert!(l_expert < 0.0 && l_generated < 0.0, "{it}");
+        assert!(it[9].as_f64().unwrap() > 0.0, "a policy gradient: {it}");
+    }
+    // The discriminator learns to tell them apart: the logits' gap widens.
+    let gap = |it: &Value| it[7].as_f64().unwrap() - it[8].as_f64().unwrap();
+    assert!(
+        gap(&runs[0][3]) > gap(&runs[0][0]),
+        "expert − generated logit: {} → {}",
+        gap(&runs[0][0]),
+        gap(&runs[0][3])
+    );
+    assert_eq!(runs[0], runs[1], "lockstep GAIL runs reproduce");
+
+    let stopped = dir.path().join("stopped");
+    let mut slow = tiny_gail(6, 1000);
+    slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
+    let mut t = train(&stopped, &slow);
+    let addr = wait_for_learner(&stopped, &mut t);
+    let s = wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
+    assert_eq!(
+        (s["method"].as_str(), s["policy_kind"].as_str()),
+        (Some("gail"), Some("gaussian")),
+        "{s}"
+    );
+    let b = terminate(t);
+    assert_eq!(b["completed"], false, "the stop came too late: {b}");
+    let c = resume(&stopped);
+    assert_eq!(
+        (c["completed"].clone(), c["version"].clone()),
+        (true.into(), 6.into())
+    );
+    assert_eq!(c["run_id"], b["run_id"]);
+}

@@ -52,19 +52,11 @@ impl Default for AsafConfig {
 
 impl AsafConfig {
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err(format!("[asaf] lr {} must be positive", self.lr));
-        }
+        crate::check_positive("asaf", "lr", self.lr)?;
         if self.window == 0 {
             return Err("[asaf] window must be positive".into());
         }
-        if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
-            return Err(format!(
-                "[asaf] grad_clip {} must be 0 (none) or positive",
-                self.grad_clip
-            ));
-        }
-        Ok(())
+        crate::check_grad_clip("asaf", self.grad_clip)
     }
 }
 
@@ -194,6 +186,7 @@ impl AsafTrainer {
             rng_word_pos: 0,
             steps_done,
             kappa_generated: None,
+            extra: Vec::new(),
         }
     }
 

@@ -39,19 +39,11 @@ impl Default for BcConfig {
 
 impl BcConfig {
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err(format!("[bc] lr {} must be positive", self.lr));
-        }
+        crate::check_positive("bc", "lr", self.lr)?;
         if self.batch_size == 0 {
             return Err("[bc] batch_size must be positive".into());
         }
-        if !(self.grad_clip.is_finite() && self.grad_clip >= 0.0) {
-            return Err(format!(
-                "[bc] grad_clip {} must be 0 (none) or positive",
-                self.grad_clip
-            ));
-        }
-        Ok(())
+        crate::check_grad_clip("bc", self.grad_clip)
     }
 }
 

@@ -281,6 +281,9 @@ pub struct TrainerState {
     /// κ_G as adapted so far (`generated_median_arg`); None: the config's (checkpoints
     /// written before κ_G could adapt).
     pub kappa_generated: Option<f64>,
+    /// A method's own networks and optimisers beside θ, θ_old and θ's Adam, by name (GAIL's
+    /// critic and discriminator); empty for DPAIL and ASAF.
+    pub extra: Vec<(String, Vec<u8>)>,
 }
 
 /// θ under training, θ_old (the snapshot), Adam, and the noise stream.
@@ -811,6 +814,7 @@ impl Trainer {
             rng_word_pos: self.rng.get_word_pos(),
             steps_done: self.steps_done,
             kappa_generated: Some(self.kappa_generated),
+            extra: Vec::new(),
         }
     }
 

@@ -431,6 +431,7 @@ fn few_step_sampler_is_ddpm_at_every_step_and_inpaints_at_every_k() {
         p.sampler = Sampler {
             steps: 20,
             eta: 1.0,
+            ..Sampler::default()
         };
         let full = sample(&p, 4);
         let worst = ddpm
@@ -444,7 +445,11 @@ fn few_step_sampler_is_ddpm_at_every_step_and_inpaints_at_every_k() {
         );
         for k in [1, 2, 5, 10] {
             for eta in [0.0, 1.0] {
-                p.sampler = Sampler { steps: k, eta };
+                p.sampler = Sampler {
+                    steps: k,
+                    eta,
+                    ..Sampler::default()
+                };
                 let w = sample(&p, 4);
                 assert!(w.iter().all(|v| v.is_finite()));
                 for b in 0..2 {
@@ -1097,4 +1102,58 @@ fn a_bf16_update_tracks_the_fp32_one() {
         d > 0.0 && d < 1e-3,
         "weights after three steps differ by {d}"
     );
+}
+
+/// `actor.precision = "bf16"`: the sampler's forward passes run their products in bf16 on
+/// every sampling thread, so the windows move by bf16's rounding (neither equal to fp32's nor
+/// far from them), the first state is still the given one, and the thread's own setting is
+/// back to fp32 afterwards.
+#[test]
+fn a_bf16_sampler_tracks_the_fp32_one_and_inpaints() {
+    use dpail_model::ops::{Precision, bf16};
+    if !bf16::available() {
+        eprintln!("skipped: no AVX-512 BF16 here (the test checks nothing)");
+        return;
+    }
+    let cfg = ModelConfig {
+        steps: 10,
+        ..small(4, 2, 16)
+    };
+    let mut p = policy(&cfg, 31);
+    p.sample_threads = 2;
+    // 64 windows: the denoiser's products have 16 × 32 rows per share, above the kernel's
+    // smallest.
+    let states: Vec<f32> = (0..64 * 4).map(|i| ((i % 13) as f32 - 6.0) / 6.0).collect();
+    let sample =
+        |p: &DiffusionPolicy| p.sample_windows(&states, 0.5, &mut ChaCha8Rng::seed_from_u64(3));
+    let w32 = sample(&p);
+    p.sampler = Sampler {
+        precision: Precision::Bf16,
+        ..Sampler::default()
+    };
+    let w16 = sample(&p);
+    assert!(!bf16::active(), "the caller's thread is left in fp32");
+    let d = w32
+        .iter()
+        .zip(&w16)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(d > 0.0, "bf16 sampling gave fp32's windows bit for bit");
+    let mean = w32
+        .iter()
+        .zip(&w16)
+        .map(|(a, b)| (a - b).abs() as f64)
+        .sum::<f64>()
+        / w32.len() as f64;
+    // The same noise through 10 steps of a denoiser whose products carry bf16's 8-bit
+    // mantissa: the windows agree to about a hundredth on average.
+    assert!(mean < 0.02, "mean |fp32 − bf16| = {mean} (max {d})");
+    let dims = 16 * 6;
+    for b in 0..64 {
+        assert_eq!(
+            &w16[b * dims..b * dims + 4],
+            &states[b * 4..b * 4 + 4],
+            "window {b}'s first state"
+        );
+    }
 }

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use dpail_algo::DpailConfig;
 pub use dpail_algo::asaf::AsafConfig;
 pub use dpail_algo::bc::BcConfig;
+pub use dpail_algo::gail::{GailConfig, GailReward};
 use dpail_data::demos::MazeDemoConfig;
 pub use dpail_model::GaussianConfig;
 use dpail_model::ModelConfig;
@@ -47,6 +48,9 @@ pub enum Method {
     /// ASAF, the Gaussian MLP policy as its own structured discriminator on expert and
     /// generated windows (`[gaussian]`, `[asaf]`): `dpail train`, through the actors.
     Asaf,
+    /// GAIL with PPO: the Gaussian MLP policy trained on a discriminator's reward (`[gaussian]`,
+    /// `[gail]`): `dpail train`, through the actors.
+    Gail,
 }
 
 impl Method {
@@ -56,18 +60,19 @@ impl Method {
             Method::DiffusionBc => "diffusion-bc",
             Method::Bc => "bc",
             Method::Asaf => "asaf",
+            Method::Gail => "gail",
         }
     }
 
     /// Whether the learner service trains it (through actors' rollouts); the others learn
     /// from the demonstrations alone (`dpail bc`).
     pub fn is_online(self) -> bool {
-        matches!(self, Method::Dpail | Method::Asaf)
+        matches!(self, Method::Dpail | Method::Asaf | Method::Gail)
     }
 
     /// Whether its policy is the Gaussian MLP (`[gaussian]`) rather than the diffusion model.
     pub fn is_gaussian(self) -> bool {
-        matches!(self, Method::Bc | Method::Asaf)
+        matches!(self, Method::Bc | Method::Asaf | Method::Gail)
     }
 }
 
@@ -75,7 +80,7 @@ impl Method {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
-    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc", "asaf").
+    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc", "asaf", "gail").
     pub method: Method,
     /// Expert dataset; empty: generate one from `[demos]` into the run folder.
     pub dataset: String,
@@ -188,6 +193,10 @@ pub struct ActorConfig {
     /// DDIM's η when `sample_steps` > 0: 1 stochastic at the DDPM posterior's noise scale, 0
     /// deterministic after the start noise.
     pub sample_eta: f64,
+    /// The precision of the denoiser's products while sampling (`dpail.precision`'s values:
+    /// "fp32", or "bf16" on CPUs with AVX-512 BF16, fp32 with a warning elsewhere). Read by the
+    /// actors and `dpail eval`.
+    pub precision: dpail_model::ops::Precision,
     /// Transitions per environment in one subtrajectory message.
     pub subtrajectory_len: usize,
     /// Reconnect backoff, first and longest wait (seconds).
@@ -201,6 +210,7 @@ impl ActorConfig {
         dpail_model::Sampler {
             steps: self.sample_steps,
             eta: self.sample_eta,
+            precision: self.precision,
         }
     }
 }
@@ -214,6 +224,7 @@ impl Default for ActorConfig {
             temperature: 1.0,
             sample_steps: 0,
             sample_eta: 1.0,
+            precision: dpail_model::ops::Precision::Fp32,
             subtrajectory_len: 64,
             backoff_initial_s: 0.2,
             backoff_max_s: 5.0,
@@ -259,6 +270,8 @@ pub struct RunConfig {
     pub bc: BcConfig,
     /// ASAF's hyperparameters.
     pub asaf: AsafConfig,
+    /// GAIL's hyperparameters.
+    pub gail: GailConfig,
 }
 
 impl RunConfig {
@@ -342,12 +355,19 @@ impl RunConfig {
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.bc.validate().map_err(ConfigError::Invalid)?;
         self.asaf.validate().map_err(ConfigError::Invalid)?;
+        self.gail.validate().map_err(ConfigError::Invalid)?;
         let l = &self.learner;
         if l.method == Method::Asaf && self.actor.subtrajectory_len < self.asaf.window {
             // An ASAF window lies inside one message's piece of an episode.
             return bad(format!(
                 "[actor] subtrajectory_len {} is shorter than [asaf] window {}: no generated window would form",
                 self.actor.subtrajectory_len, self.asaf.window
+            ));
+        }
+        if l.method == Method::Gail && self.actor.subtrajectory_len < self.gail.window {
+            return bad(format!(
+                "[actor] subtrajectory_len {} is shorter than [gail] window {}: no generated window would form",
+                self.actor.subtrajectory_len, self.gail.window
             ));
         }
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {

@@ -71,23 +71,35 @@ impl Checkpoint {
             meta.insert("kappa_generated".into(), k.into());
         }
         let t = &self.trainer;
-        write_tensor_file(
-            path,
-            meta,
-            &[
-                ("theta", vec![t.theta.len()], TensorData::U8(&t.theta)),
-                (
-                    "snapshot",
-                    vec![t.snapshot.len()],
-                    TensorData::U8(&t.snapshot),
-                ),
-                (
-                    "optimizer",
-                    vec![t.optimizer.len()],
-                    TensorData::U8(&t.optimizer),
-                ),
-            ],
-        )?;
+        // A method's own networks as tensors "extra.NAME", their names listed in the metadata.
+        let names: Vec<String> = t.extra.iter().map(|(n, _)| format!("extra.{n}")).collect();
+        if !t.extra.is_empty() {
+            meta.insert(
+                "extra".into(),
+                t.extra
+                    .iter()
+                    .map(|(n, _)| n.clone())
+                    .collect::<Vec<_>>()
+                    .into(),
+            );
+        }
+        let mut tensors = vec![
+            ("theta", vec![t.theta.len()], TensorData::U8(&t.theta)),
+            (
+                "snapshot",
+                vec![t.snapshot.len()],
+                TensorData::U8(&t.snapshot),
+            ),
+            (
+                "optimizer",
+                vec![t.optimizer.len()],
+                TensorData::U8(&t.optimizer),
+            ),
+        ];
+        for (name, (_, bytes)) in names.iter().zip(&t.extra) {
+            tensors.push((name.as_str(), vec![bytes.len()], TensorData::U8(bytes)));
+        }
+        write_tensor_file(path, meta, &tensors)?;
         Ok(())
     }
 
@@ -122,6 +134,19 @@ impl Checkpoint {
                 kappa_generated: match f.metadata.get("kappa_generated") {
                     Some(v) => Some(v.as_f64().ok_or_else(|| bad("kappa_generated"))?),
                     None => None,
+                },
+                // Absent where the method has no networks of its own.
+                extra: match f.metadata.get("extra") {
+                    Some(v) => {
+                        let names = v.as_array().ok_or_else(|| bad("extra"))?;
+                        let mut extra = Vec::with_capacity(names.len());
+                        for n in names {
+                            let n = n.as_str().ok_or_else(|| bad("extra"))?;
+                            extra.push((n.to_string(), f.u8(&format!("extra.{n}"))?.1));
+                        }
+                        extra
+                    }
+                    None => Vec::new(),
                 },
             },
             batch_rng,
@@ -197,6 +222,10 @@ mod tests {
                 rng_word_pos: 9,
                 steps_done: 300,
                 kappa_generated,
+                extra: vec![
+                    ("critic".into(), vec![10, 11]),
+                    ("discriminator".into(), vec![12]),
+                ],
             },
             batch_rng: RngState {
                 seed: [1; 32],
@@ -211,12 +240,17 @@ mod tests {
     }
 
     #[test]
-    fn a_checkpoint_reads_back_as_written_with_and_without_an_adapted_kappa() {
+    fn a_checkpoint_reads_back_as_written_with_and_without_an_adapted_kappa_and_extras() {
         // κ_G is written when the trainer has one and read back; a checkpoint without it (as
         // written before κ_G could adapt) reads as None, so the config's κ_G stands.
         let dir = tempfile::tempdir().unwrap();
-        for k in [Some(37.5), None] {
-            let c = checkpoint(k);
+        // A method's own networks (GAIL's) come back by name; a checkpoint without any reads
+        // back with none.
+        for (k, keep_extra) in [(Some(37.5), true), (None, false)] {
+            let mut c = checkpoint(k);
+            if !keep_extra {
+                c.trainer.extra.clear();
+            }
             let path = path_for(dir.path(), c.iteration);
             c.write(&path).unwrap();
             assert_eq!(Checkpoint::read(&path).unwrap(), c);

@@ -41,6 +41,7 @@ fn as_trainer_state(t: &BcTrainer) -> TrainerState {
         rng_word_pos: 0,
         steps_done: s.steps_done,
         kappa_generated: None,
+        extra: Vec::new(),
     }
 }
 

@@ -20,11 +20,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
+use burn::prelude::Device;
 use dpail_algo::Trainer;
 use dpail_config::RunConfig;
 use dpail_data::Dataset;
 use dpail_data::demos::generate_maze_demos;
-use dpail_model::{DiffusionPolicy, Normalizer};
+use dpail_model::{DiffusionPolicy, GaussianPolicy, Normalizer};
 use dpail_proto::{self as proto, learner_server::LearnerServer};
 use dpail_transport::auth::RequireToken;
 use dpail_transport::shm::{ShmLearnerEnd, ShmLimits, prefix_for_run};
@@ -68,6 +69,8 @@ pub enum LearnerError {
     Restore(#[from] dpail_algo::RestoreError),
     #[error("resume: {0}")]
     AsafRestore(#[from] dpail_algo::asaf::AsafRestoreError),
+    #[error("resume: {0}")]
+    GailRestore(#[from] dpail_algo::gail::GailRestoreError),
     #[error(transparent)]
     Backend(#[from] dpail_model::backend::BackendError),
     #[error(transparent)]
@@ -296,22 +299,24 @@ pub fn check_method(cfg: &RunConfig) -> Result<(), LearnerError> {
     }
     Err(LearnerError::Method(format!(
         "learner.method = \"{}\" is trained offline by `dpail bc`; `dpail train` and the \
-         learner service train \"dpail\" and \"asaf\"",
+         learner service train \"dpail\", \"asaf\" and \"gail\"",
         m.name()
     )))
 }
 
-/// ASAF's fresh start: the Gaussian policy (from `learner.init_policy` when set, else
-/// initialised from the seed), its trainer, and the expert windows of its window length.
-fn asaf_setup(
+/// A Gaussian-policy method's fresh start (ASAF's, GAIL's): the policy (from
+/// `learner.init_policy` when set, else initialised from the seed) and the expert windows of
+/// the method's window length.
+fn gaussian_setup(
     cfg: &RunConfig,
     run_dir: &Path,
     backend: &str,
-) -> Result<(method::AsafMethod, windows::WindowBank), LearnerError> {
+    window: usize,
+) -> Result<(GaussianPolicy, windows::WindowBank, Device), LearnerError> {
     let (device, dataset) = open_run(cfg, run_dir, backend)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let policy = if cfg.learner.init_policy.is_empty() {
-        dpail_model::GaussianPolicy::new(
+        GaussianPolicy::new(
             cfg.gaussian_shape(),
             fitted_normalizer(cfg, &dataset.transition_rows()),
             &device,
@@ -329,14 +334,15 @@ fn asaf_setup(
         policy
     };
     if cfg.actor.temperature != 1.0 {
-        // The structured discriminator compares the likelihoods of the policy that generated
-        // the windows; samples at another temperature come from another policy.
+        // ASAF's structured discriminator and PPO's ratio compare the likelihoods of the
+        // policy that generated the windows; samples at another temperature come from another
+        // policy.
         tracing::warn!(
             temperature = cfg.actor.temperature,
-            "ASAF's actors sample at a temperature other than 1: θ_old's likelihood is not the generator's"
+            method = cfg.learner.method.name(),
+            "the actors sample at a temperature other than 1: θ_old's likelihood is not the generator's"
         );
     }
-    let window = cfg.asaf.window;
     let mut expert = windows::WindowBank::new(window, o, a);
     for e in &dataset.episodes {
         expert.add_piece(&e.observations, &e.actions, &policy.normalizer);
@@ -344,7 +350,7 @@ fn asaf_setup(
     if expert.num_windows() == 0 {
         return Err(LearnerError::EpisodesTooShort { horizon: window });
     }
-    Ok((method::AsafMethod::new(cfg, policy, &device), expert))
+    Ok((policy, expert, device))
 }
 
 /// Builds the training state: a fresh run, or the newest checkpoint's.
@@ -354,7 +360,27 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
     let (mut method, expert, mut batch_rng): (Box<dyn method::Method>, _, _) =
         match cfg.learner.method {
             dpail_config::Method::Asaf => {
-                let (m, expert) = asaf_setup(cfg, &opts.run_dir, &opts.backend)?;
+                let (policy, expert, device) =
+                    gaussian_setup(cfg, &opts.run_dir, &opts.backend, cfg.asaf.window)?;
+                let trainer = dpail_algo::asaf::AsafTrainer::new(
+                    &policy,
+                    cfg.asaf.clone(),
+                    cfg.bc.clone(),
+                    &device,
+                );
+                let m = method::AsafMethod::new(trainer, policy, cfg.bc.batch_size);
+                (Box::new(m), expert, batch_rng_of(cfg))
+            }
+            dpail_config::Method::Gail => {
+                let (policy, expert, device) =
+                    gaussian_setup(cfg, &opts.run_dir, &opts.backend, cfg.gail.window)?;
+                let trainer = dpail_algo::gail::GailTrainer::new(
+                    &policy,
+                    cfg.gail.clone(),
+                    cfg.bc.clone(),
+                    &device,
+                );
+                let m = method::GailMethod::new(trainer, policy, cfg.bc.batch_size);
                 (Box::new(m), expert, batch_rng_of(cfg))
             }
             _ => {

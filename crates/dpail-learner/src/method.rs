@@ -5,6 +5,7 @@
 //!
 //! - [`DpailMethod`]: DPAIL (`learner.method = "dpail"`), the diffusion policy and the bound.
 //! - [`AsafMethod`]: ASAF (`"asaf"`), the Gaussian policy as its structured discriminator.
+//! - [`GailMethod`]: GAIL (`"gail"`), PPO on the Gaussian policy with a discriminator's reward.
 
 use std::ops::Range;
 use std::path::Path;
@@ -12,11 +13,13 @@ use std::time::Instant;
 
 use dpail_algo::asaf::AsafTrainer;
 use dpail_algo::bc::{Batch, Pairs};
+use dpail_algo::gail::GailTrainer;
 use dpail_algo::objective::Windows;
 use dpail_algo::{StepStats, Trainer, TrainerState};
-use dpail_config::{LearnerConfig, RunConfig};
+use dpail_config::LearnerConfig;
 use dpail_io::Metadata;
 use dpail_model::checkpoint::{module_to_bytes, weights_to_bytes};
+use dpail_model::gaussian::GaussianMlp;
 use dpail_model::{
     DiffusionPolicy, GaussianPolicy, Normalizer, PolicyShape, save_gaussian_policy, save_policy,
 };
@@ -152,10 +155,79 @@ impl Method for DpailMethod {
     }
 }
 
-/// ASAF: the Gaussian MLP policy fitted as its own structured discriminator against θ_old
-/// ([`dpail_algo::asaf`]); a warm start takes BC's maximum-likelihood steps (`[bc]`).
-pub struct AsafMethod {
-    pub trainer: AsafTrainer,
+/// What the learner needs of a Gaussian-policy method's trainer (ASAF's, GAIL's): its steps,
+/// its warm start's maximum-likelihood step, θ_old, and its state.
+pub trait GaussianTrainer: Send {
+    /// Its `learner.method` name.
+    const NAME: &'static str;
+    /// Transitions per window of its steps.
+    fn window(&self) -> usize;
+    /// One maximum-likelihood step on expert pairs: (loss, gradient norm).
+    fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64);
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats;
+    /// θ_old ← θ.
+    fn update_snapshot(&mut self);
+    fn snapshot(&self) -> &GaussianMlp;
+    fn state(&self) -> TrainerState;
+    fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError>;
+}
+
+impl GaussianTrainer for AsafTrainer {
+    const NAME: &'static str = "asaf";
+    fn window(&self) -> usize {
+        self.config.window
+    }
+    fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
+        AsafTrainer::bc_step(self, pairs)
+    }
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        AsafTrainer::step(self, expert, generated)
+    }
+    fn update_snapshot(&mut self) {
+        AsafTrainer::update_snapshot(self)
+    }
+    fn snapshot(&self) -> &GaussianMlp {
+        AsafTrainer::snapshot(self)
+    }
+    fn state(&self) -> TrainerState {
+        AsafTrainer::state(self)
+    }
+    fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError> {
+        Ok(AsafTrainer::restore(self, state)?)
+    }
+}
+
+impl GaussianTrainer for GailTrainer {
+    const NAME: &'static str = "gail";
+    fn window(&self) -> usize {
+        self.config.window
+    }
+    fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
+        GailTrainer::bc_step(self, pairs)
+    }
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        GailTrainer::step(self, expert, generated)
+    }
+    fn update_snapshot(&mut self) {
+        GailTrainer::update_snapshot(self)
+    }
+    fn snapshot(&self) -> &GaussianMlp {
+        GailTrainer::snapshot(self)
+    }
+    fn state(&self) -> TrainerState {
+        GailTrainer::state(self)
+    }
+    fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError> {
+        Ok(GailTrainer::restore(self, state)?)
+    }
+}
+
+/// A Gaussian MLP policy's method through the actors: ASAF (the policy fitted as its own
+/// structured discriminator against θ_old, [`dpail_algo::asaf`]) or GAIL (PPO on a
+/// discriminator's reward, [`dpail_algo::gail`]); a warm start takes BC's maximum-likelihood
+/// steps (`[bc]`).
+pub struct GaussianMethod<T> {
+    pub trainer: T,
     /// The policy's shape and normaliser (its net is replaced by θ_old when saved).
     pub policy: GaussianPolicy,
     /// Pairs per warm-start step.
@@ -165,13 +237,17 @@ pub struct AsafMethod {
     actions: Vec<f32>,
 }
 
-impl AsafMethod {
-    pub fn new(cfg: &RunConfig, policy: GaussianPolicy, device: &burn::prelude::Device) -> Self {
-        let trainer = AsafTrainer::new(&policy, cfg.asaf.clone(), cfg.bc.clone(), device);
+/// ASAF through the actors.
+pub type AsafMethod = GaussianMethod<AsafTrainer>;
+/// GAIL through the actors.
+pub type GailMethod = GaussianMethod<GailTrainer>;
+
+impl<T> GaussianMethod<T> {
+    pub fn new(trainer: T, policy: GaussianPolicy, bc_batch: usize) -> Self {
         Self {
             trainer,
             policy,
-            bc_batch: cfg.bc.batch_size,
+            bc_batch,
             batch: Batch::default(),
             states: Vec::new(),
             actions: Vec::new(),
@@ -179,9 +255,9 @@ impl AsafMethod {
     }
 }
 
-impl Method for AsafMethod {
+impl<T: GaussianTrainer> Method for GaussianMethod<T> {
     fn name(&self) -> &'static str {
-        "asaf"
+        T::NAME
     }
 
     fn warm_start_name(&self) -> &'static str {
@@ -189,7 +265,7 @@ impl Method for AsafMethod {
     }
 
     fn window(&self) -> usize {
-        self.trainer.config.window
+        self.trainer.window()
     }
 
     fn policy_shape(&self) -> PolicyShape {
@@ -255,7 +331,7 @@ impl Method for AsafMethod {
     }
 
     fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError> {
-        Ok(self.trainer.restore(state)?)
+        self.trainer.restore(state)
     }
 
     fn save_policy(&mut self, path: &Path, meta: Metadata) -> Result<(), LearnerError> {

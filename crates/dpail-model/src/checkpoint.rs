@@ -75,7 +75,9 @@ pub fn gaussian_from_bytes(
     module_from_bytes(GaussianMlp::new(config, device), bytes)
 }
 
-fn module_from_bytes<M: Module>(empty: M, bytes: &[u8]) -> Result<M, WeightsError> {
+/// Loads weights bytes into `empty` (a module of the expected shape), refused as
+/// [`net_from_bytes`] refuses.
+pub fn module_from_bytes<M: Module>(empty: M, bytes: &[u8]) -> Result<M, WeightsError> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))?;
     let net = empty.try_load_record(record)?;
     let mut check = FiniteCheck::default();

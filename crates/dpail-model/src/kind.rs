@@ -150,6 +150,12 @@ impl Policy {
     /// The diffusion policy's reverse process; a Gaussian policy has none and ignores it.
     pub fn set_sampler(&mut self, sampler: Sampler) {
         if let Policy::Diffusion(p) = self {
+            if sampler.precision == crate::ops::Precision::Bf16 && !crate::ops::bf16::available() {
+                tracing::warn!(
+                    "actor.precision = \"bf16\", but this CPU has no AVX-512 BF16 (or \
+                     DPAIL_BF16=off): sampling in fp32"
+                );
+            }
             p.sampler = sampler;
         }
     }

@@ -6,6 +6,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use super::{ModelConfig, Normalizer, Schedule, TemporalUnet};
+use crate::ops::bf16::{self, Precision};
 
 /// Draws `n` standard normal f32 values scaled by `scale` (host-side, so a seed fixes the noise
 /// whatever the backend).
@@ -26,11 +27,19 @@ pub struct Sampler {
     /// DDIM's η for K > 0: 1 draws noise of the DDPM posterior's scale at each step (at K = N
     /// this is the DDPM sampler), 0 is deterministic after the start noise.
     pub eta: f64,
+    /// The precision of the denoiser's matrix products while sampling (bf16 only where the
+    /// CPU has AVX-512 BF16; fp32 elsewhere). Set on each sampling thread, so the forward
+    /// passes of every share of a batch use it.
+    pub precision: Precision,
 }
 
 impl Default for Sampler {
     fn default() -> Self {
-        Self { steps: 0, eta: 1.0 }
+        Self {
+            steps: 0,
+            eta: 1.0,
+            precision: Precision::Fp32,
+        }
     }
 }
 
@@ -184,8 +193,10 @@ impl DiffusionPolicy {
         let w = h * d;
         let mut out: Vec<f32> = crate::backend::run_shares(b, self.sample_threads, |r| {
             let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
-            self.denoise(&cond[r.start * o..r.end * o], part(&start), &plan, |k| {
-                steps.get(k).map(|z| part(z))
+            bf16::with_precision(self.sampler.precision, || {
+                self.denoise(&cond[r.start * o..r.end * o], part(&start), &plan, |k| {
+                    steps.get(k).map(|z| part(z))
+                })
             })
         })
         .concat();

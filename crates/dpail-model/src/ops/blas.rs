@@ -15,6 +15,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn::prelude::*;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
 #[backend_extension(Flex, Autodiff)]
 pub trait MatmulOps: Backend {
@@ -272,6 +273,34 @@ pub fn openblas() -> bool {
     false
 }
 
+/// Whether [`count_flops`] is running somewhere (products then add their operations).
+static COUNTING: AtomicUsize = AtomicUsize::new(0);
+/// Operations of the products seen while counting.
+static FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// Runs `f` and returns, beside its result, the floating-point operations (2·m·k·n each) of
+/// the products that went through this module's op on any thread meanwhile: the convolutions'
+/// and up-sampling's products, forward and both of every backward (not the time embedding's
+/// linear layers, norms or activations, under 1 % of an update on the benchmark's shapes).
+/// Products flex runs itself (no OpenBLAS and fp32: [`matmul`] then takes burn's path) are not
+/// counted, so a zero count means "not measured". For benchmarks' GFLOP/s; nested or
+/// concurrent counts share one total.
+pub fn count_flops<T>(f: impl FnOnce() -> T) -> (T, u64) {
+    struct Stop;
+    impl Drop for Stop {
+        fn drop(&mut self) {
+            COUNTING.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+    let before = FLOPS.load(Ordering::SeqCst);
+    COUNTING.fetch_add(1, Ordering::SeqCst);
+    let out = {
+        let _stop = Stop;
+        f()
+    };
+    (out, FLOPS.load(Ordering::SeqCst) - before)
+}
+
 impl MatmulOps for Flex {
     fn matmul_t(a: FlexTensor, b: FlexTensor, trans_a: bool, trans_b: bool) -> FlexTensor {
         // Checks the shapes on every path, so a bad product fails the same way in every build.
@@ -281,6 +310,10 @@ impl MatmulOps for Flex {
             trans_a,
             trans_b,
         );
+        if COUNTING.load(Ordering::Relaxed) > 0 {
+            let [m, k, n] = mkn;
+            FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+        }
         // bf16 operands where this thread asked for them (`dpail.precision`), on every product
         // big enough to fill a tile's rows and columns.
         if let [m, k, n] = mkn

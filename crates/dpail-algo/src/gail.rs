@@ -1,0 +1,653 @@
+//! GAIL, Generative Adversarial Imitation Learning (Ho and Ermon 2016; the paper's section 3,
+//! Eq. 5), with PPO (Schulman et al. 2017) as its RL step, as the paper runs it (appendix D,
+//! Table 3): a discriminator D(s, a) = σ(f_ψ(s, a)) fitted by binary cross-entropy (expert
+//! pairs 1, generated 0), its output turned into a reward, and the Gaussian MLP policy improved
+//! on that reward by PPO's clipped surrogate with GAE(λ) advantages from a learned critic V_φ.
+//!
+//! On the learner's loop (the same actors, lockstep, checkpoints and status as DPAIL and ASAF):
+//! each iteration the actors roll out θ_old, and every step of the iteration takes a batch of
+//! expert and generated windows of `window` consecutive transitions;
+//! - every `discriminator_every`-th step, one Adam step of the discriminator on their pairs;
+//! - the rewards of the generated pairs under the discriminator: r = log D ("penalty", the
+//!   paper's choice on the mazes) or r = −log(1 − D) ("survival", its choice on MuJoCo);
+//! - GAE(γ, λ) along each window with V_φ, bootstrapped with V_φ at the window's last state
+//!   (so the window's last transition only bootstraps); advantages normalised over the batch;
+//! - one Adam step of PPO's clipped surrogate for θ against θ_old (the policy that generated
+//!   the windows, π_old = the published snapshot) and one of V_φ's squared error to the
+//!   GAE returns.
+//!
+//! The steps of an iteration are PPO's epochs × minibatches (`learner.updates_per_iteration`,
+//! `learner.batch_size` windows per step). What this leaves out: windows carry no episode-end
+//! flag, so a window that ends at a terminal state is bootstrapped like one cut by the window
+//! (harmless on the mazes' and time limits' ends, a bias where an episode ends by falling), and
+//! the advantages are computed per window, not over whole rollouts (λγ over a 64-step window
+//! is 0.1 of the first step's weight, so little is cut).
+//!
+//! The hyperparameters are in [`GailConfig`] (the `[gail]` section), the policy's shape in
+//! `dpail_model::GaussianConfig` (`[gaussian]`; the paper: 64, 64).
+
+use burn::nn::{Linear, LinearConfig};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::activation::{log_sigmoid, tanh};
+use serde::{Deserialize, Serialize};
+
+use dpail_model::GaussianPolicy;
+use dpail_model::checkpoint::{module_from_bytes, module_to_bytes};
+use dpail_model::gaussian::GaussianMlp;
+
+use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
+use crate::objective::{GradNorm, ScaleGrads, Windows, scalar, values};
+use crate::{StepStats, TrainerState};
+
+/// What the discriminator's output pays the policy.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GailReward {
+    /// r = log D(s, a) ≤ 0: a cost per step, so reaching the goal (the episode's end) sooner
+    /// pays (the paper's appendix D, for the mazes).
+    #[default]
+    Penalty,
+    /// r = −log(1 − D(s, a)) ≥ 0: a bonus per step survived (the paper's, for MuJoCo).
+    Survival,
+}
+
+/// GAIL's hyperparameters (the paper's Tables 2 and 3 where they say).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GailConfig {
+    /// Adam's learning rate for the policy (Table 2: 3e-4).
+    pub policy_lr: f64,
+    /// For the critic V_φ (the authors' code: 3e-4).
+    pub critic_lr: f64,
+    /// For the discriminator (Table 2: 3e-4).
+    pub discriminator_lr: f64,
+    /// Hidden width of the critic's two tanh layers (the authors' code: 64).
+    pub critic_hidden: usize,
+    /// Hidden width of the discriminator's two tanh layers (appendix D: 100).
+    pub discriminator_hidden: usize,
+    /// Discount γ (Table 3: 0.995 on the mazes, 0.99 on MuJoCo).
+    pub gamma: f64,
+    /// GAE's λ (Table 3: 0.97).
+    pub lambda: f64,
+    /// PPO's clipping range ε (Table 3: 0.2).
+    pub clip: f64,
+    /// What the discriminator pays ([`GailReward`]).
+    pub reward: GailReward,
+    /// Transitions per window: the span of each GAE (`actor.subtrajectory_len` must be at
+    /// least this).
+    pub window: usize,
+    /// A discriminator step every this many policy steps (the authors' code: 10 discriminator
+    /// epochs against 50 of PPO, so 5).
+    pub discriminator_every: usize,
+    /// Global gradient-norm clip of each network's step (0: none; the authors' PPO: 0.5).
+    pub grad_clip: f64,
+}
+
+impl Default for GailConfig {
+    fn default() -> Self {
+        Self {
+            policy_lr: 3e-4,
+            critic_lr: 3e-4,
+            discriminator_lr: 3e-4,
+            critic_hidden: 64,
+            discriminator_hidden: 100,
+            gamma: 0.995,
+            lambda: 0.97,
+            clip: 0.2,
+            reward: GailReward::Penalty,
+            window: 64,
+            discriminator_every: 5,
+            grad_clip: 0.5,
+        }
+    }
+}
+
+impl GailConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, lr) in [
+            ("policy_lr", self.policy_lr),
+            ("critic_lr", self.critic_lr),
+            ("discriminator_lr", self.discriminator_lr),
+        ] {
+            crate::check_positive("gail", name, lr)?;
+        }
+        if self.critic_hidden == 0 || self.discriminator_hidden == 0 {
+            return Err("[gail] critic_hidden and discriminator_hidden must be positive".into());
+        }
+        if self.critic_hidden > dpail_model::MAX_WIDTH
+            || self.discriminator_hidden > dpail_model::MAX_WIDTH
+        {
+            return Err(format!(
+                "[gail] critic_hidden and discriminator_hidden must be at most {}",
+                dpail_model::MAX_WIDTH
+            ));
+        }
+        for (name, v) in [("gamma", self.gamma), ("lambda", self.lambda)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("[gail] {name} {v} must be within [0, 1]"));
+            }
+        }
+        if !(self.clip.is_finite() && self.clip > 0.0 && self.clip < 1.0) {
+            return Err(format!("[gail] clip {} must be within (0, 1)", self.clip));
+        }
+        if self.window < 2 {
+            return Err(format!(
+                "[gail] window {} must be at least 2 (its last transition only bootstraps)",
+                self.window
+            ));
+        }
+        if self.discriminator_every == 0 {
+            return Err("[gail] discriminator_every must be positive".into());
+        }
+        crate::check_grad_clip("gail", self.grad_clip)
+    }
+}
+
+/// A scalar function of its input: two tanh layers and a linear head (the discriminator's
+/// logit of (s, a), or the critic's V(s)).
+#[derive(Module, Debug)]
+pub struct Mlp {
+    hidden: Vec<Linear>,
+    head: Linear,
+}
+
+impl Mlp {
+    pub fn new(input: usize, width: usize, device: &Device) -> Self {
+        Self {
+            hidden: vec![
+                LinearConfig::new(input, width).init(device),
+                LinearConfig::new(width, width).init(device),
+            ],
+            head: LinearConfig::new(width, 1).init(device),
+        }
+    }
+
+    /// (B, input) → (B,).
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<1> {
+        let mut x = x;
+        for layer in &self.hidden {
+            x = tanh(layer.forward(x));
+        }
+        let [b, _] = x.dims();
+        self.head.forward(x).reshape([b])
+    }
+}
+
+/// A network under training with its own Adam.
+struct Fitted {
+    net: Mlp,
+    optim: burn::optim::ModuleOptimizer,
+    input: usize,
+    width: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum GailRestoreError {
+    /// θ or its Adam's moments.
+    #[error(transparent)]
+    Policy(#[from] BcRestoreError),
+    #[error("GAIL state, θ_old: {0}")]
+    Snapshot(#[source] dpail_model::WeightsError),
+    #[error("GAIL state: no '{0}' in the checkpoint")]
+    Missing(&'static str),
+    #[error("GAIL state, {what}: {source}")]
+    Network {
+        what: &'static str,
+        #[source]
+        source: dpail_model::WeightsError,
+    },
+    #[error("GAIL state, {what}'s optimiser: {source}")]
+    Optimizer {
+        what: &'static str,
+        #[source]
+        source: burn::store::RecordError,
+    },
+    #[error("GAIL state, {0}'s optimiser: a record burn's reader could not take (it panicked)")]
+    OptimizerUnreadable(&'static str),
+}
+
+impl Fitted {
+    fn new(input: usize, width: usize, device: &Device) -> Self {
+        Self {
+            net: Mlp::new(input, width, &device.clone().autodiff()).train(),
+            optim: AdamConfig::new().init(),
+            input,
+            width,
+        }
+    }
+
+    /// One Adam step down `loss`; the gradient norm before the clip.
+    fn descend(&mut self, loss: Tensor<1>, lr: f64, clip: f64) -> f64 {
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
+        let mut norm = GradNorm {
+            grads: &grads,
+            sum: 0.0,
+        };
+        self.net.visit(&mut norm);
+        let norm = norm.sum.sqrt();
+        if clip > 0.0 && norm > clip {
+            let mut scale = ScaleGrads {
+                grads: &mut grads,
+                factor: clip / (norm + 1e-6),
+            };
+            self.net.visit(&mut scale);
+        }
+        let net = self.net.clone();
+        self.net = self.optim.step(lr, net, grads);
+        norm
+    }
+
+    fn bytes(&self) -> (Vec<u8>, Vec<u8>) {
+        (
+            module_to_bytes(&self.net.valid()),
+            self.optim
+                .into_bytes()
+                .expect("optimiser state serialises")
+                .to_vec(),
+        )
+    }
+
+    /// The network and optimiser from [`Fitted::bytes`]; nothing changes on an error.
+    fn restore(
+        &mut self,
+        what: &'static str,
+        (net, optim): (&[u8], &[u8]),
+        device: &Device,
+    ) -> Result<(), GailRestoreError> {
+        let net = module_from_bytes(Mlp::new(self.input, self.width, device), net)
+            .map_err(|source| GailRestoreError::Network { what, source })?;
+        let fresh: burn::optim::ModuleOptimizer = AdamConfig::new().init();
+        let bytes = burn::tensor::Bytes::from_bytes_vec(optim.to_vec());
+        let optim =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fresh.from_bytes(bytes)))
+                .map_err(|_| GailRestoreError::OptimizerUnreadable(what))?
+                .map_err(|source| GailRestoreError::Optimizer { what, source })?;
+        self.net = net.to_device(&device.clone().autodiff()).train();
+        self.optim = optim;
+        Ok(())
+    }
+}
+
+/// Names of GAIL's own networks in a checkpoint's extra entries.
+const EXTRA: [&str; 4] = [
+    "critic",
+    "critic_optimizer",
+    "discriminator",
+    "discriminator_optimizer",
+];
+
+/// θ (with Adam), θ_old (the generator of this iteration's windows), the critic and the
+/// discriminator.
+pub struct GailTrainer {
+    pub config: GailConfig,
+    theta: BcTrainer,
+    snapshot: GaussianMlp,
+    critic: Fitted,
+    discriminator: Fitted,
+    steps: u64,
+}
+
+/// GAE(γ, λ) along one window: `rewards` and `values` per transition (T of each); the last
+/// transition's value only bootstraps. Returns (advantages, returns), T − 1 of each.
+pub fn gae(rewards: &[f64], values: &[f64], gamma: f64, lambda: f64) -> (Vec<f64>, Vec<f64>) {
+    let t = rewards.len();
+    assert_eq!(t, values.len());
+    let n = t.saturating_sub(1);
+    let (mut adv, mut ret) = (vec![0.0; n], vec![0.0; n]);
+    let mut running = 0.0;
+    for i in (0..n).rev() {
+        let delta = rewards[i] + gamma * values[i + 1] - values[i];
+        running = delta + gamma * lambda * running;
+        adv[i] = running;
+        ret[i] = running + values[i];
+    }
+    (adv, ret)
+}
+
+impl GailTrainer {
+    /// θ = θ_old = the policy's weights, fresh critic and discriminator; `bc` configures the
+    /// warm start's maximum-likelihood steps.
+    pub fn new(policy: &GaussianPolicy, config: GailConfig, bc: BcConfig, device: &Device) -> Self {
+        let (o, a) = (policy.config.obs_dim, policy.config.act_dim);
+        Self {
+            critic: Fitted::new(o, config.critic_hidden, device),
+            discriminator: Fitted::new(o + a, config.discriminator_hidden, device),
+            theta: BcTrainer::new(policy, bc, device),
+            snapshot: policy.net.clone(),
+            config,
+            steps: 0,
+        }
+    }
+
+    /// θ_old, the generator of the windows the next step calls generated.
+    pub fn snapshot(&self) -> &GaussianMlp {
+        &self.snapshot
+    }
+
+    /// θ without autodiff.
+    pub fn policy_net(&self) -> GaussianMlp {
+        self.theta.policy_net()
+    }
+
+    /// One maximum-likelihood step on expert pairs (a warm start; the paper's GAIL starts from
+    /// a random policy). Returns (loss before the step, gradient norm).
+    pub fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
+        self.theta.step(pairs)
+    }
+
+    /// Ends an iteration: θ_old ← θ.
+    pub fn update_snapshot(&mut self) {
+        self.snapshot = self.theta.policy_net();
+    }
+
+    /// D's logit f_ψ(s, a) of every row of `windows` (normalised [state, action] rows).
+    fn logits(&self, rows: &Tensor<2>) -> Vec<f64> {
+        values(self.discriminator.net.valid().forward(rows.clone()))
+    }
+
+    /// One step as the module's documentation describes. Statistics: `loss` PPO's clipped
+    /// surrogate (minimised), `l_expert` / `l_generated` the discriminator's mean log D on
+    /// expert pairs and log(1 − D) on generated ones, `gap_expert` / `gap_generated` their mean
+    /// logits, `grad_norm` the policy's.
+    pub fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        let (o, a) = (self.theta.shape.obs_dim, self.theta.shape.act_dim);
+        let d = o + a;
+        let inner = self.theta.device().clone();
+        let ad = inner.clone().autodiff();
+        let rows = |w: &Windows<'_>, device: &Device| {
+            let n = w.data.len() / d;
+            Tensor::<2>::from_data(TensorData::new(w.data.to_vec(), [n, d]), device)
+        };
+        let mut stats = StepStats::default();
+        if generated.count == 0 {
+            return stats;
+        }
+        // The discriminator: −(mean log D(expert) + mean log(1 − D(generated))).
+        if expert.count > 0
+            && self
+                .steps
+                .is_multiple_of(self.config.discriminator_every as u64)
+        {
+            let fe = self.discriminator.net.forward(rows(&expert, &ad));
+            let fg = self.discriminator.net.forward(rows(&generated, &ad));
+            let loss = -(log_sigmoid(fe).mean() + log_sigmoid(fg.neg()).mean());
+            self.discriminator
+                .descend(loss, self.config.discriminator_lr, self.config.grad_clip);
+        }
+        let gen_rows = rows(&generated, &inner);
+        let n = gen_rows.dims()[0];
+        let w = n / generated.count;
+        assert_eq!(
+            w * generated.count,
+            n,
+            "windows must be B × w × (obs + act)"
+        );
+        let fg = self.logits(&gen_rows);
+        if expert.count > 0 {
+            let fe = self.logits(&rows(&expert, &inner));
+            stats.gap_expert = fe.iter().sum::<f64>() / fe.len() as f64;
+            stats.l_expert = fe.iter().map(|&f| log_sigmoid_f64(f)).sum::<f64>() / fe.len() as f64;
+        }
+        stats.gap_generated = fg.iter().sum::<f64>() / n as f64;
+        stats.l_generated = fg.iter().map(|&f| log_sigmoid_f64(-f)).sum::<f64>() / n as f64;
+        let rewards: Vec<f64> = fg
+            .iter()
+            .map(|&f| match self.config.reward {
+                GailReward::Penalty => log_sigmoid_f64(f),
+                GailReward::Survival => -log_sigmoid_f64(-f),
+            })
+            .collect();
+        // Values of every state, GAE along each window.
+        let states = gen_rows.clone().slice([0..n, 0..o]);
+        let v = values(self.critic.net.valid().forward(states));
+        let (mut adv, mut ret) = (Vec::new(), Vec::new());
+        let mut keep = Vec::with_capacity(n);
+        for b in 0..generated.count {
+            let r = b * w..(b + 1) * w;
+            let (ab, rb) = gae(
+                &rewards[r.clone()],
+                &v[r.clone()],
+                self.config.gamma,
+                self.config.lambda,
+            );
+            adv.extend(ab);
+            ret.extend(rb);
+            keep.extend((r.start..r.end - 1).map(|i| i as i64));
+        }
+        let m = adv.len();
+        let mean = adv.iter().sum::<f64>() / m as f64;
+        let sd = (adv.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / m as f64).sqrt();
+        let adv: Vec<f32> = adv
+            .iter()
+            .map(|x| ((x - mean) / (sd + 1e-8)) as f32)
+            .collect();
+        let ret: Vec<f32> = ret.iter().map(|&x| x as f32).collect();
+        // The transitions that carry an advantage (every window's but its last).
+        let index = Tensor::<1, Int>::from_data(TensorData::new(keep, [m]), &inner);
+        let used = gen_rows.select(0, index);
+        let (s_in, a_in) = (
+            used.clone().slice([0..m, 0..o]),
+            used.clone().slice([0..m, o..d]),
+        );
+        let old = self
+            .snapshot
+            .log_prob_clipped(s_in.clone(), a_in.clone())
+            .into_data();
+        let used = Tensor::<2>::from_data(used.into_data(), &ad);
+        let (s, act) = (used.clone().slice([0..m, 0..o]), used.slice([0..m, o..d]));
+        let old = Tensor::<1>::from_data(old, &ad);
+        let advantage = Tensor::<1>::from_data(TensorData::new(adv, [m]), &ad);
+        let ratio = (self.theta.theta().log_prob_clipped(s.clone(), act) - old).exp();
+        let eps = self.config.clip;
+        let surrogate = (ratio.clone() * advantage.clone())
+            .min_pair(ratio.clamp(1.0 - eps, 1.0 + eps) * advantage);
+        let loss = surrogate.mean().neg();
+        stats.loss = scalar(loss.clone().inner());
+        let (_, norm) = self
+            .theta
+            .descend(loss, self.config.policy_lr, self.config.grad_clip);
+        stats.grad_norm = norm;
+        // The critic: mean (V(s) − GAE return)².
+        let target = Tensor::<1>::from_data(TensorData::new(ret, [m]), &ad);
+        let loss = (self.critic.net.forward(s) - target).square().mean();
+        self.critic
+            .descend(loss, self.config.critic_lr, self.config.grad_clip);
+        self.steps += 1;
+        stats
+    }
+
+    /// θ, θ_old and θ's Adam in the checkpoint's fields; the critic, the discriminator, their
+    /// Adams and the step count (which picks the discriminator's steps) beside them.
+    pub fn state(&self) -> TrainerState {
+        let BcState {
+            theta,
+            optimizer,
+            steps_done,
+        } = self.theta.state();
+        let (critic, critic_optimizer) = self.critic.bytes();
+        let (discriminator, discriminator_optimizer) = self.discriminator.bytes();
+        TrainerState {
+            theta,
+            snapshot: module_to_bytes(&self.snapshot),
+            optimizer,
+            rng_seed: [0; 32],
+            rng_stream: 0,
+            rng_word_pos: self.steps as u128,
+            steps_done,
+            kappa_generated: None,
+            extra: EXTRA
+                .iter()
+                .map(|s| s.to_string())
+                .zip([
+                    critic,
+                    critic_optimizer,
+                    discriminator,
+                    discriminator_optimizer,
+                ])
+                .collect(),
+        }
+    }
+
+    /// Restores what [`GailTrainer::state`] saved (the shapes must match); on an error nothing
+    /// changes.
+    pub fn restore(&mut self, state: &TrainerState) -> Result<(), GailRestoreError> {
+        let get = |name: &'static str| {
+            state
+                .extra
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, b)| b.as_slice())
+                .ok_or(GailRestoreError::Missing(name))
+        };
+        let device = self.theta.device().clone();
+        let snapshot = module_from_bytes(
+            GaussianMlp::new(&self.theta.shape, &device),
+            &state.snapshot,
+        )
+        .map_err(GailRestoreError::Snapshot)?;
+        // Every part is read into copies first, so a bad one changes nothing.
+        let mut critic = Fitted::new(self.critic.input, self.critic.width, &device);
+        critic.restore("critic", (get(EXTRA[0])?, get(EXTRA[1])?), &device)?;
+        let mut disc = Fitted::new(self.discriminator.input, self.discriminator.width, &device);
+        disc.restore("discriminator", (get(EXTRA[2])?, get(EXTRA[3])?), &device)?;
+        self.theta.restore(&BcState {
+            theta: state.theta.clone(),
+            optimizer: state.optimizer.clone(),
+            steps_done: state.steps_done,
+        })?;
+        self.snapshot = snapshot;
+        self.critic = critic;
+        self.discriminator = disc;
+        self.steps = state.rng_word_pos as u64;
+        Ok(())
+    }
+}
+
+/// log σ(x) in f64, stable for large |x|.
+fn log_sigmoid_f64(x: f64) -> f64 {
+    if x >= 0.0 {
+        -(-x).exp().ln_1p()
+    } else {
+        x - x.exp().ln_1p()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dpail_model::gaussian::GaussianConfig;
+    use dpail_model::{GaussianPolicy, Normalizer};
+
+    #[test]
+    fn gae_at_a_known_point() {
+        // γ = 1, λ = 1: the advantage is the sum of the rewards to the window's end plus the
+        // bootstrap, less the value.
+        let (adv, ret) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], 1.0, 1.0);
+        assert_eq!(ret, vec![1.0 + 2.0 + 4.0, 2.0 + 4.0]);
+        assert_eq!(adv, vec![7.0 - 0.5, 6.0 - 1.0]);
+        // λ = 0: one-step TD errors.
+        let (adv, _) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], 0.9, 0.0);
+        let want = [1.0 + 0.9 * 1.0 - 0.5, 2.0 + 0.9 * 4.0 - 1.0];
+        assert!(adv.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12));
+    }
+
+    fn setup() -> (GailTrainer, Vec<f32>, Vec<f32>) {
+        let cfg = GaussianConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            hidden: 16,
+            layers: 2,
+            ..GaussianConfig::default()
+        };
+        let device = Device::flex();
+        device.seed(5);
+        let policy = GaussianPolicy::new(cfg, Normalizer::identity(3), &device);
+        let t = GailTrainer::new(
+            &policy,
+            GailConfig {
+                window: 8,
+                discriminator_every: 1,
+                ..GailConfig::default()
+            },
+            BcConfig::default(),
+            &device,
+        );
+        // Expert windows act +0.5 everywhere; half of the generated windows do too, the other
+        // half act −0.5.
+        let windows = |act: &dyn Fn(usize) -> f32| -> Vec<f32> {
+            (0..16 * 8)
+                .flat_map(|i| {
+                    [
+                        (i % 7) as f32 / 7.0 - 0.5,
+                        (i % 5) as f32 / 5.0 - 0.5,
+                        act(i / 8),
+                    ]
+                })
+                .collect()
+        };
+        let mixed = |b: usize| if b.is_multiple_of(2) { 0.5 } else { -0.5 };
+        (t, windows(&|_| 0.5), windows(&mixed))
+    }
+
+    fn w(data: &[f32]) -> Windows<'_> {
+        Windows {
+            data,
+            count: data.len() / (8 * 3),
+        }
+    }
+
+    #[test]
+    fn steps_separate_the_data_and_move_the_policy_towards_the_expert() {
+        let (mut t, expert, generated) = setup();
+        let first = t.step(w(&expert), w(&generated));
+        let mut last = first.clone();
+        for _ in 0..150 {
+            last = t.step(w(&expert), w(&generated));
+        }
+        // The discriminator tells them apart: expert logits rise above generated ones.
+        assert!(
+            last.gap_expert - last.gap_generated > first.gap_expert - first.gap_generated + 0.5,
+            "{first:?} → {last:?}"
+        );
+        // The generated windows that act as the expert does earn more (log D is higher), so
+        // their actions get positive advantages and the policy's mean action rises from θ_old's
+        // towards the expert's +0.5.
+        let states: Vec<f32> = expert.chunks(3).flat_map(|r| [r[0], r[1]]).collect();
+        let s = Tensor::<2>::from_data(
+            TensorData::new(states.clone(), [states.len() / 2, 2]),
+            &Device::flex(),
+        );
+        let (mean0, _) = t.snapshot().forward(s.clone());
+        let (mean1, _) = t.policy_net().forward(s);
+        let avg = |m: Tensor<2>| scalar(m.mean().reshape([1]));
+        let (m0, m1) = (avg(mean0), avg(mean1));
+        assert!(m1 > m0 + 0.1, "the policy's mean action {m0} → {m1}");
+    }
+
+    #[test]
+    fn a_restored_trainer_takes_the_same_next_step() {
+        let (mut t, expert, generated) = setup();
+        for _ in 0..3 {
+            t.step(w(&expert), w(&generated));
+        }
+        let state = t.state();
+        let (mut u, _, _) = setup();
+        u.restore(&state).unwrap();
+        let a = t.step(w(&expert), w(&generated));
+        let b = u.step(w(&expert), w(&generated));
+        assert_eq!(a, b);
+        // A damaged part is refused and changes nothing.
+        let mut bad = state.clone();
+        bad.extra[2].1.truncate(10);
+        let before = u.state();
+        assert!(u.restore(&bad).is_err());
+        assert_eq!(u.state(), before);
+        let mut missing = state;
+        missing.extra.clear();
+        assert!(matches!(
+            u.restore(&missing),
+            Err(GailRestoreError::Missing("critic"))
+        ));
+    }
+}
