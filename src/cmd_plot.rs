@@ -185,7 +185,8 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
     }
     // The same statistics under each online method's names: DPAIL's bound, ASAF's exact
     // log-likelihood ratio S_θ − S_old, or GAIL's PPO surrogate and discriminator.
-    let names = match method_of(run).as_str() {
+    let method = method_of(run);
+    let names = match method.as_str() {
         "asaf" => [
             "ASAF loss (minimised)",
             "cross-entropy terms (maximised)",
@@ -225,7 +226,26 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         ],
     )
     .map_err(err)?;
-    if evals.is_empty() {
+    if evals.is_empty() && method == "gail" {
+        panel(
+            &panels[2],
+            "the discriminator's mean logit",
+            "iteration",
+            &[
+                (
+                    "expert pairs",
+                    series(&m, "iteration", "gap_expert"),
+                    orange,
+                ),
+                (
+                    "generated pairs",
+                    series(&m, "iteration", "gap_generated"),
+                    green,
+                ),
+            ],
+        )
+        .map_err(err)?;
+    } else if evals.is_empty() {
         panel(
             &panels[2],
             names[4],
@@ -253,7 +273,16 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         )
         .map_err(err)?;
     }
-    if m.iter().any(|r| r.get("arg_generated").is_some()) {
+    if method == "gail" {
+        // PPO has no sigmoid terms: the policy's step size instead.
+        panel(
+            &panels[3],
+            "policy gradient norm (before the clip)",
+            "iteration",
+            &[("norm", series(&m, "iteration", "grad_norm"), blue)],
+        )
+        .map_err(err)?;
+    } else if m.iter().any(|r| r.get("arg_generated").is_some()) {
         // Where the terms sit on their sigmoids: above 10 a window gives no gradient.
         let quantile = |key: &str, k: usize| -> Vec<(f64, f64)> {
             m.iter()

@@ -1678,26 +1678,9 @@ fn asaf_trains_through_the_actors_reproduces_and_resumes() {
     assert_eq!(runs[0], runs[1], "lockstep ASAF runs reproduce");
 
     // Updates slow enough (about a second an iteration) for the stop to land mid-run.
-    let stopped = dir.path().join("stopped");
     let mut slow = tiny_asaf(6, 1000);
     slow.extend(["--set".into(), "learner.updates_per_iteration=3000".into()]);
-    let mut t = train(&stopped, &slow);
-    let addr = wait_for_learner(&stopped, &mut t);
-    let s = wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
-    // `dpail status` says what the learner trains.
-    assert_eq!(
-        (s["method"].as_str(), s["policy_kind"].as_str()),
-        (Some("asaf"), Some("gaussian")),
-        "{s}"
-    );
-    let b = terminate(t);
-    assert_eq!(b["completed"], false, "the stop came too late: {b}");
-    let c = resume(&stopped);
-    assert_eq!(
-        (c["completed"].clone(), c["version"].clone()),
-        (true.into(), 6.into())
-    );
-    assert_eq!(c["run_id"], b["run_id"]);
+    stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "asaf", 6);
 
     let run = dir.path().join("a");
     for checkpoint in [None, Some(run.join("checkpoints/iter-000003.ckpt"))] {
@@ -1764,23 +1747,28 @@ fn gail_trains_through_the_actors_reproduces_and_resumes() {
     );
     assert_eq!(runs[0], runs[1], "lockstep GAIL runs reproduce");
 
-    let stopped = dir.path().join("stopped");
     let mut slow = tiny_gail(6, 1000);
     slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
-    let mut t = train(&stopped, &slow);
-    let addr = wait_for_learner(&stopped, &mut t);
+    stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "gail", 6);
+}
+
+/// A Gaussian-policy method's run stopped by SIGTERM after its second iteration, while
+/// `dpail status` says what it trains, then resumed to the end (`iterations`) as the same run.
+fn stop_mid_run_and_resume(stopped: &Path, args: &[String], method: &str, iterations: u64) {
+    let mut t = train(stopped, args);
+    let addr = wait_for_learner(stopped, &mut t);
     let s = wait_until(&addr, "iteration 2", |s| s["iteration"].as_u64() >= Some(2));
     assert_eq!(
         (s["method"].as_str(), s["policy_kind"].as_str()),
-        (Some("gail"), Some("gaussian")),
+        (Some(method), Some("gaussian")),
         "{s}"
     );
     let b = terminate(t);
     assert_eq!(b["completed"], false, "the stop came too late: {b}");
-    let c = resume(&stopped);
+    let c = resume(stopped);
     assert_eq!(
         (c["completed"].clone(), c["version"].clone()),
-        (true.into(), 6.into())
+        (true.into(), iterations.into())
     );
     assert_eq!(c["run_id"], b["run_id"]);
 }
