@@ -617,4 +617,40 @@ mod tests {
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }
+
+    /// Every task config in `configs/` loads and validates, as it is and with each online
+    /// Gaussian method selected (their sections hold the paper's settings: GAIL's reward is
+    /// the penalty on the mazes and the survival bonus on MuJoCo).
+    #[test]
+    fn every_task_config_loads_with_each_method() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            let name = path.display().to_string();
+            let cfg =
+                RunConfig::from_toml(&text, &[], &name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let maze = cfg.env().starts_with("maze2d");
+            let want = if maze {
+                GailReward::Penalty
+            } else {
+                GailReward::Survival
+            };
+            assert_eq!(cfg.gail.reward, want, "{name}");
+            for method in ["asaf", "gail"] {
+                let set = [
+                    format!("learner.method=\"{method}\""),
+                    "actor.subtrajectory_len=256".to_string(),
+                ];
+                RunConfig::from_toml(&text, &set, &name)
+                    .unwrap_or_else(|e| panic!("{name} with {method}: {e}"));
+            }
+            seen += 1;
+        }
+        assert!(seen >= 8, "{seen} configs in {}", dir.display());
+    }
 }
