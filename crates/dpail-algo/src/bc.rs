@@ -177,13 +177,10 @@ impl BcTrainer {
     pub fn restore(&mut self, state: &BcState) -> Result<(), BcRestoreError> {
         let theta = gaussian_from_bytes(&self.shape, &state.theta, &self.device)
             .map_err(BcRestoreError::Theta)?;
-        let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
-        let bytes = burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone());
-        // As for the DPAIL trainer: burn's reader panics on some malformed records.
-        self.optim =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| optim.from_bytes(bytes)))
-                .map_err(|_| BcRestoreError::OptimizerUnreadable)?
-                .map_err(BcRestoreError::Optimizer)?;
+        self.optim = adam_from_bytes(&state.optimizer).map_err(|e| match e {
+            AdamBytesError::Record(e) => BcRestoreError::Optimizer(e),
+            AdamBytesError::Unreadable => BcRestoreError::OptimizerUnreadable,
+        })?;
         self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         self.steps_done = state.steps_done;
         Ok(())
@@ -228,13 +225,38 @@ impl Batch {
     }
 }
 
-fn grad_norm(theta: &GaussianMlp, grads: &GradientsParams) -> f64 {
+/// The global norm of `net`'s gradients in `grads`.
+pub(crate) fn grad_norm<M: burn::module::Module>(net: &M, grads: &GradientsParams) -> f64 {
     let mut norm = crate::objective::GradNorm { grads, sum: 0.0 };
-    burn::module::Module::visit(theta, &mut norm);
+    net.visit(&mut norm);
     norm.sum.sqrt()
 }
 
-fn scale_grads(theta: &GaussianMlp, grads: &mut GradientsParams, factor: f64) {
+/// Multiplies `net`'s gradients in `grads` by `factor` (a norm clip).
+pub(crate) fn scale_grads<M: burn::module::Module>(
+    net: &M,
+    grads: &mut GradientsParams,
+    factor: f64,
+) {
     let mut scale = crate::objective::ScaleGrads { grads, factor };
-    burn::module::Module::visit(theta, &mut scale);
+    net.visit(&mut scale);
+}
+
+/// Why Adam's moments were not read back from a checkpoint's bytes.
+pub(crate) enum AdamBytesError {
+    Record(burn::store::RecordError),
+    /// burn 0.22's reader panics on some records it cannot take (a tensor without a parameter
+    /// id); a crafted checkpoint must be an error, not a crash.
+    Unreadable,
+}
+
+/// A fresh Adam with the moments `bytes` hold.
+pub(crate) fn adam_from_bytes(
+    bytes: &[u8],
+) -> Result<burn::optim::ModuleOptimizer, AdamBytesError> {
+    let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
+    let bytes = burn::tensor::Bytes::from_bytes_vec(bytes.to_vec());
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| optim.from_bytes(bytes)))
+        .map_err(|_| AdamBytesError::Unreadable)?
+        .map_err(AdamBytesError::Record)
 }

@@ -36,8 +36,11 @@ use dpail_model::GaussianPolicy;
 use dpail_model::checkpoint::{module_from_bytes, module_to_bytes};
 use dpail_model::gaussian::GaussianMlp;
 
-use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
-use crate::objective::{GradNorm, ScaleGrads, Windows, scalar, values};
+use crate::bc::{
+    AdamBytesError, BcConfig, BcRestoreError, BcState, BcTrainer, Pairs, adam_from_bytes,
+    grad_norm, scale_grads,
+};
+use crate::objective::{Windows, scalar, values};
 use crate::{StepStats, TrainerState};
 
 /// What the discriminator's output pays the policy.
@@ -220,18 +223,9 @@ impl Fitted {
     /// One Adam step down `loss`; the gradient norm before the clip.
     fn descend(&mut self, loss: Tensor<1>, lr: f64, clip: f64) -> f64 {
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
-        let mut norm = GradNorm {
-            grads: &grads,
-            sum: 0.0,
-        };
-        self.net.visit(&mut norm);
-        let norm = norm.sum.sqrt();
+        let norm = grad_norm(&self.net, &grads);
         if clip > 0.0 && norm > clip {
-            let mut scale = ScaleGrads {
-                grads: &mut grads,
-                factor: clip / (norm + 1e-6),
-            };
-            self.net.visit(&mut scale);
+            scale_grads(&self.net, &mut grads, clip / (norm + 1e-6));
         }
         let net = self.net.clone();
         self.net = self.optim.step(lr, net, grads);
@@ -257,12 +251,10 @@ impl Fitted {
     ) -> Result<(), GailRestoreError> {
         let net = module_from_bytes(Mlp::new(self.input, self.width, device), net)
             .map_err(|source| GailRestoreError::Network { what, source })?;
-        let fresh: burn::optim::ModuleOptimizer = AdamConfig::new().init();
-        let bytes = burn::tensor::Bytes::from_bytes_vec(optim.to_vec());
-        let optim =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fresh.from_bytes(bytes)))
-                .map_err(|_| GailRestoreError::OptimizerUnreadable(what))?
-                .map_err(|source| GailRestoreError::Optimizer { what, source })?;
+        let optim = adam_from_bytes(optim).map_err(|e| match e {
+            AdamBytesError::Record(source) => GailRestoreError::Optimizer { what, source },
+            AdamBytesError::Unreadable => GailRestoreError::OptimizerUnreadable(what),
+        })?;
         self.net = net.to_device(&device.clone().autodiff()).train();
         self.optim = optim;
         Ok(())

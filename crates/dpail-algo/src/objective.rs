@@ -827,14 +827,10 @@ impl Trainer {
         let snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
             .map_err(RestoreError::Snapshot)?
             .valid();
-        let optim: burn::optim::ModuleOptimizer = AdamConfig::new().init();
-        let bytes = burn::tensor::Bytes::from_bytes_vec(state.optimizer.clone());
-        // burn 0.22's optimiser reader panics on some records it cannot take (a tensor without
-        // a parameter id); a crafted checkpoint must be an error, not a crash of the learner.
-        let optim =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| optim.from_bytes(bytes)))
-                .map_err(|_| RestoreError::OptimizerUnreadable)?
-                .map_err(RestoreError::Optimizer)?;
+        let optim = crate::bc::adam_from_bytes(&state.optimizer).map_err(|e| match e {
+            crate::bc::AdamBytesError::Record(e) => RestoreError::Optimizer(e),
+            crate::bc::AdamBytesError::Unreadable => RestoreError::OptimizerUnreadable,
+        })?;
         self.snapshot = snapshot;
         self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         self.optim = optim;
