@@ -101,7 +101,8 @@ fn train_expert(a: TrainArgs) -> anyhow::Result<()> {
     }
     tracing::info!(
         env = %e.env, mode = e.mode, seed = e.seed, steps = e.steps, from = run.step,
-        run_dir = %a.run_dir.display(), "training a SAC expert"
+        demo_transitions = run.demo_transitions(), run_dir = %a.run_dir.display(),
+        "training a SAC expert"
     );
     let bar = indicatif::ProgressBar::new(e.steps);
     bar.set_style(
@@ -131,13 +132,16 @@ fn train_expert(a: TrainArgs) -> anyhow::Result<()> {
         );
         if logged && p.step >= last_log + 10_000 {
             last_log = p.step;
-            let eta = (p.total - p.step) as f64 / p.steps_per_s.max(1e-9);
-            tracing::info!(
-                "step {}/{}  {msg}  ETA {:.0} min",
-                p.step,
-                p.total,
-                eta / 60.0
-            );
+            // No rate yet (the random steps run in a blink before the first measured stretch).
+            let eta = if p.steps_per_s > 0.0 {
+                format!(
+                    "{:.0} min",
+                    (p.total - p.step) as f64 / p.steps_per_s / 60.0
+                )
+            } else {
+                "-".into()
+            };
+            tracing::info!("step {}/{}  {msg}  ETA {eta}", p.step, p.total);
         }
         bar.set_message(msg);
         if p.step >= last_plot + 20_000 {

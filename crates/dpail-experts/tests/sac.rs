@@ -224,3 +224,158 @@ fn corrupt_checkpoint_is_refused() {
     );
     assert_eq!(std::fs::read(&path).unwrap(), bytes);
 }
+
+fn demos_path(name: &str) -> String {
+    format!("{}/../../data/demos/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn walker_demo_config(steps: u64, demos: &str) -> ExpertRunConfig {
+    ExpertRunConfig::from_toml(
+        &format!(
+            "[expert]\nenv = \"walker2d-v3\"\nmode = 1\nsteps = {steps}\nrandom_steps = 200\n\
+             save_every = 200\neval_every = 100000\nreplay_capacity = 10000\n\
+             demos = {demos:?}\ndemo_fraction = 0.5\n\
+             [sac]\nhidden = [32, 32]\nbatch_size = 32\nlayer_norm = true\n"
+        ),
+        &[],
+    )
+    .unwrap()
+}
+
+fn walker_run(
+    cfg: ExpertRunConfig,
+    dir: &std::path::Path,
+) -> Result<ExpertRun, train::ExpertError> {
+    let make = || dpail_env::make("walker2d-v3", Some(1)).unwrap();
+    ExpertRun::with_envs(cfg, dir, make(), make())
+}
+
+/// With `expert.demos`, the recorded episodes of the run's mode fill a second memory that half
+/// of every batch comes from: the run learns differently from one without them, and a resumed
+/// run (which reads the demonstrations again) takes the same steps as one never stopped, its
+/// LayerNorm critics included.
+#[test]
+fn demonstrations_feed_half_of_every_batch_and_resume_exactly() {
+    let path = demos_path("walker2d-v3.safetensors");
+    let data = dpail_data::Dataset::read(std::path::Path::new(&path)).unwrap();
+    let mode1: usize = data
+        .episodes
+        .iter()
+        .filter(|e| e.mode == 1)
+        .map(|e| e.len())
+        .sum();
+    assert!(mode1 > 0);
+    let stop = AtomicBool::new(false);
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let mut straight = walker_run(walker_demo_config(600, &path), a.path()).unwrap();
+    assert_eq!(straight.demo_transitions(), mode1);
+    straight.train(&stop, &mut |_| {}).unwrap();
+
+    let mut without = walker_run(walker_demo_config(600, ""), c.path()).unwrap();
+    assert_eq!(without.demo_transitions(), 0);
+    without.train(&stop, &mut |_| {}).unwrap();
+    assert_ne!(without.sac.actor.params, straight.sac.actor.params);
+
+    // Stopped as Ctrl-C stops it: at the first episode end after step 400.
+    let mut first = walker_run(walker_demo_config(600, &path), b.path()).unwrap();
+    let interrupt = AtomicBool::new(false);
+    first
+        .train(&interrupt, &mut |p| {
+            if p.step >= 400 {
+                interrupt.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .unwrap();
+    assert!((400..600).contains(&first.step), "{}", first.step);
+    drop(first);
+    let make = || dpail_env::make("walker2d-v3", Some(1)).unwrap();
+    let mut resumed =
+        ExpertRun::resume_with_envs(walker_demo_config(600, &path), b.path(), make(), make())
+            .unwrap();
+    assert_eq!(resumed.demo_transitions(), mode1);
+    resumed.train(&stop, &mut |_| {}).unwrap();
+    assert_eq!(resumed.step, 600);
+    assert!(resumed.sac.actor.params == straight.sac.actor.params);
+    assert_eq!(resumed.sac.log_alpha, straight.sac.log_alpha);
+}
+
+/// Demonstrations of another environment, or a fraction that leaves no room for the run's own
+/// transitions, are refused before the run folder is made.
+#[test]
+fn unfit_demonstrations_are_refused_and_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let other = demos_path("halfcheetah-v3.safetensors");
+    let err = walker_run(walker_demo_config(600, &other), &run_dir)
+        .err()
+        .expect("refused");
+    assert!(matches!(err, train::ExpertError::Demos(_)), "{err}");
+    assert!(err.to_string().contains("halfcheetah"), "{err}");
+    assert!(!run_dir.exists());
+    let missing = dir.path().join("none.safetensors");
+    let err = walker_run(walker_demo_config(600, missing.to_str().unwrap()), &run_dir)
+        .err()
+        .expect("refused");
+    assert!(err.to_string().contains("none.safetensors"), "{err}");
+    assert!(!run_dir.exists());
+    let text = walker_demo_config(600, "").to_toml();
+    let err = ExpertRunConfig::from_toml(&text, &["expert.demo_fraction=1.0".into()])
+        .expect_err("refused");
+    assert!(err.to_string().contains("demo_fraction"), "{err}");
+}
+
+/// `expert.fall_penalty` is taken off the learned reward of exactly the steps that end an
+/// episode by falling; the episodes themselves (and their logged returns) are unchanged.
+#[test]
+fn a_fall_penalty_changes_only_the_falling_steps_learned_reward() {
+    let cfg = |penalty: f64| {
+        ExpertRunConfig::from_toml(
+            &format!(
+                "[expert]\nenv = \"walker2d-v3\"\nsteps = 400\nrandom_steps = 400\n\
+                 save_every = 400\neval_every = 100000\nreplay_capacity = 1000\n\
+                 fall_penalty = {penalty:?}\n[sac]\nhidden = [16, 16]\nbatch_size = 16\n"
+            ),
+            &[],
+        )
+        .unwrap()
+    };
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let make = || dpail_env::make("walker2d-v3", Some(0)).unwrap();
+    let stop = AtomicBool::new(false);
+    let mut plain = ExpertRun::with_envs(cfg(0.0), a.path(), make(), make()).unwrap();
+    plain.train(&stop, &mut |_| {}).unwrap();
+    let mut penalised = ExpertRun::with_envs(cfg(101.0), b.path(), make(), make()).unwrap();
+    penalised.train(&stop, &mut |_| {}).unwrap();
+    let (p, q) = (plain.replay(), penalised.replay());
+    assert_eq!(p.obs, q.obs);
+    assert_eq!(p.done, q.done);
+    let falls = p.done.iter().filter(|&&d| d == 1.0).count();
+    assert!(
+        falls >= 3,
+        "random actions should fall a few times in 400 steps: {falls}"
+    );
+    for ((&r, &s), &d) in p.rew.iter().zip(&q.rew).zip(&p.done) {
+        let want = if d == 1.0 { r - 101.0 } else { r };
+        assert!((s - want).abs() < 1e-3, "{r} {s} {d}");
+    }
+    let metrics = |dir: &std::path::Path| {
+        std::fs::read_to_string(dir.join(train::METRICS_FILE))
+            .unwrap()
+            .lines()
+            .filter(|l| l.contains("\"kind\":\"episode\""))
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v["return"].as_f64().unwrap()
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(metrics(a.path()), metrics(b.path()));
+    assert!(
+        ExpertRunConfig::from_toml(&cfg(0.0).to_toml(), &["expert.fall_penalty=-1.0".into()])
+            .is_err()
+    );
+}

@@ -32,6 +32,9 @@ pub struct SacConfig {
     /// Threads of one update: 2 runs the twin critics side by side; 1 (the default) leaves the
     /// other core to a second expert trained beside this one.
     pub threads: usize,
+    /// LayerNorm in the critics' hidden layers (RLPD's critics; with `expert.demos` it keeps
+    /// the values of actions the demonstrations never show from running away).
+    pub layer_norm: bool,
 }
 
 impl Default for SacConfig {
@@ -47,6 +50,7 @@ impl Default for SacConfig {
             log_std_min: -5.0,
             log_std_max: 2.0,
             threads: 1,
+            layer_norm: false,
         }
     }
 }
@@ -280,8 +284,8 @@ pub struct Sac {
 impl Sac {
     pub fn new(config: SacConfig, obs_dim: usize, act_dim: usize, rng: &mut impl Rng) -> Self {
         let actor = Mlp::new(&config.sizes(obs_dim, 2 * act_dim), rng);
-        let q1 = Mlp::new(&config.sizes(obs_dim + act_dim, 1), rng);
-        let q2 = Mlp::new(&config.sizes(obs_dim + act_dim, 1), rng);
+        let q1 = Mlp::with_norm(&config.sizes(obs_dim + act_dim, 1), config.layer_norm, rng);
+        let q2 = Mlp::with_norm(&config.sizes(obs_dim + act_dim, 1), config.layer_norm, rng);
         let lr = config.lr;
         Self {
             actor_opt: Adam::new(actor.params.len(), lr),

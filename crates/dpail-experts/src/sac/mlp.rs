@@ -8,11 +8,22 @@ use dpail_model::ops::blas::sgemm;
 use rand::Rng;
 
 /// Layer sizes `[in, h1, …, out]` and every layer's weight (in × out, row-major) then bias,
-/// layer after layer, in `params`.
+/// layer after layer, in `params`. With `norm`, every hidden layer normalises its
+/// pre-activations over its units (LayerNorm, ε = 1e-5) and applies a per-unit gain and shift,
+/// stored after that layer's bias, before the ReLU: what RLPD (Ball et al. 2023) puts in its
+/// critics to keep their values bounded on actions the data never shows.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mlp {
     sizes: Vec<usize>,
+    norm: bool,
     pub params: Vec<f32>,
+}
+
+const NORM_EPS: f32 = 1e-5;
+
+/// Whether layer `l` of `layers` carries a norm: every hidden layer of a normed network.
+fn normed_layer(norm: bool, layers: usize, l: usize) -> bool {
+    norm && l + 1 < layers
 }
 
 /// What a forward pass keeps for the backward: the input and every layer's output (after the
@@ -21,6 +32,10 @@ pub struct Mlp {
 pub struct Tape {
     batch: usize,
     acts: Vec<Vec<f32>>,
+    // Normed hidden layers: the normalised pre-activations x̂ (batch × out) and each row's
+    // 1/σ, per layer (empty for layers without a norm).
+    normed: Vec<Vec<f32>>,
+    inv_std: Vec<Vec<f32>>,
     // Scratch for the backward pass: the gradient at each layer's input, kept between calls
     // so that no buffer is reallocated or zeroed per pass.
     grad: Vec<Vec<f32>>,
@@ -44,28 +59,67 @@ impl Mlp {
     /// PyTorch's `nn.Linear` initialisation (weights and biases uniform in ±1/√fan_in), the
     /// one the authors' SAC and the peer benchmark start from.
     pub fn new(sizes: &[usize], rng: &mut impl Rng) -> Self {
+        Self::with_norm(sizes, false, rng)
+    }
+
+    /// [`Self::new`], with LayerNorm in the hidden layers when `norm` (gains 1, shifts 0).
+    pub fn with_norm(sizes: &[usize], norm: bool, rng: &mut impl Rng) -> Self {
         assert!(
             sizes.len() >= 2 && sizes.iter().all(|&s| s > 0),
             "bad MLP sizes {sizes:?}"
         );
-        let mut params = Vec::with_capacity(Self::count(sizes));
-        for w in sizes.windows(2) {
+        let layers = sizes.len() - 1;
+        let mut params = Vec::with_capacity(Self::count_with(sizes, norm));
+        for (l, w) in sizes.windows(2).enumerate() {
             let bound = 1.0 / (w[0] as f32).sqrt();
             params.extend((0..w[0] * w[1] + w[1]).map(|_| rng.random_range(-bound..bound)));
+            if normed_layer(norm, layers, l) {
+                params.extend(std::iter::repeat_n(1.0, w[1]));
+                params.extend(std::iter::repeat_n(0.0, w[1]));
+            }
         }
         Self {
             sizes: sizes.to_vec(),
+            norm,
             params,
         }
     }
 
     /// Number of parameters of an MLP with these layer sizes.
     pub fn count(sizes: &[usize]) -> usize {
-        sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+        Self::count_with(sizes, false)
+    }
+
+    /// [`Self::count`] with or without LayerNorm's gains and shifts.
+    pub fn count_with(sizes: &[usize], norm: bool) -> usize {
+        Self::layer_counts(sizes, norm, usize::MAX).sum()
+    }
+
+    fn layer_counts(sizes: &[usize], norm: bool, upto: usize) -> impl Iterator<Item = usize> + '_ {
+        let layers = sizes.len().saturating_sub(1);
+        sizes.windows(2).take(upto).enumerate().map(move |(l, w)| {
+            w[0] * w[1]
+                + w[1]
+                + if normed_layer(norm, layers, l) {
+                    2 * w[1]
+                } else {
+                    0
+                }
+        })
     }
 
     pub fn sizes(&self) -> &[usize] {
         &self.sizes
+    }
+
+    /// Whether the hidden layers carry LayerNorm.
+    pub fn norm(&self) -> bool {
+        self.norm
+    }
+
+    /// The same network shape with other parameters (a checkpoint's), checking the count.
+    pub fn reloaded(&self, params: Vec<f32>) -> Result<Self, String> {
+        Self::from_params_with(&self.sizes, self.norm, params)
     }
 
     pub fn input_dim(&self) -> usize {
@@ -78,7 +132,12 @@ impl Mlp {
 
     /// Rebuilds a network from stored parameters, checking the count.
     pub fn from_params(sizes: &[usize], params: Vec<f32>) -> Result<Self, String> {
-        let want = Self::count(sizes);
+        Self::from_params_with(sizes, false, params)
+    }
+
+    /// [`Self::from_params`] for a network with or without LayerNorm.
+    pub fn from_params_with(sizes: &[usize], norm: bool, params: Vec<f32>) -> Result<Self, String> {
+        let want = Self::count_with(sizes, norm);
         if params.len() != want {
             return Err(format!(
                 "MLP {sizes:?} has {want} parameters, the file holds {}",
@@ -90,17 +149,19 @@ impl Mlp {
         }
         Ok(Self {
             sizes: sizes.to_vec(),
+            norm,
             params,
         })
     }
 
-    /// (weight offset, bias offset) of layer `l`.
+    /// (weight offset, bias offset) of layer `l`; its norm's gains follow the bias.
     fn offsets(&self, l: usize) -> (usize, usize) {
-        let start: usize = self.sizes[..=l]
-            .windows(2)
-            .map(|w| w[0] * w[1] + w[1])
-            .sum();
+        let start: usize = Self::layer_counts(&self.sizes, self.norm, l).sum();
         (start, start + self.sizes[l] * self.sizes[l + 1])
+    }
+
+    fn normed(&self, l: usize) -> bool {
+        normed_layer(self.norm, self.sizes.len() - 1, l)
     }
 
     /// Runs the network on `tape`'s input (batch × in, set through [`Tape::input_mut`]),
@@ -115,6 +176,8 @@ impl Mlp {
         );
         tape.batch = batch;
         tape.acts.resize_with(layers + 1, Vec::new);
+        tape.normed.resize_with(layers, Vec::new);
+        tape.inv_std.resize_with(layers, Vec::new);
         for l in 0..layers {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let (w, b) = self.offsets(l);
@@ -133,6 +196,31 @@ impl Mlp {
             // Bias and ReLU in one pass over the product.
             let bias = &self.params[b..b + n_out];
             let hidden = l + 1 < layers;
+            if self.normed(l) {
+                let (gain, shift) = (
+                    &self.params[b + n_out..b + 2 * n_out],
+                    &self.params[b + 2 * n_out..b + 3 * n_out],
+                );
+                let (xh, inv) = (&mut tape.normed[l], &mut tape.inv_std[l]);
+                xh.resize(batch * n_out, 0.0);
+                inv.resize(batch, 0.0);
+                for ((row, xr), is) in y
+                    .chunks_exact_mut(n_out)
+                    .zip(xh.chunks_exact_mut(n_out))
+                    .zip(inv.iter_mut())
+                {
+                    row.iter_mut().zip(bias).for_each(|(v, &c)| *v += c);
+                    let mean = row.iter().sum::<f32>() / n_out as f32;
+                    let var =
+                        row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n_out as f32;
+                    *is = 1.0 / (var + NORM_EPS).sqrt();
+                    for (((v, xv), &g), &s) in row.iter_mut().zip(xr).zip(gain).zip(shift) {
+                        *xv = (*v - mean) * *is;
+                        *v = (g * *xv + s).max(0.0);
+                    }
+                }
+                continue;
+            }
             for row in y.chunks_exact_mut(n_out) {
                 for (v, &c) in row.iter_mut().zip(bias) {
                     let z = *v + c;
@@ -188,6 +276,34 @@ impl Mlp {
             let (w, b) = self.offsets(l);
             let x = &tape.acts[l];
             let (below, above) = g.split_at_mut(l + 1);
+            if self.normed(l) {
+                // above[0] is ∂L/∂(γ·x̂ + β); the gains' and shifts' gradients, then ∂L/∂z
+                // through the normalisation, in place.
+                let (xh, inv) = (&tape.normed[l], &tape.inv_std[l]);
+                let gain = &self.params[b + n_out..b + 2 * n_out];
+                if let Some(gp) = grads.as_deref_mut() {
+                    let (gg, gs) = gp[b + n_out..b + 3 * n_out].split_at_mut(n_out);
+                    for (row, xr) in above[0].chunks_exact(n_out).zip(xh.chunks_exact(n_out)) {
+                        for (((a, c), &d), &xv) in gg.iter_mut().zip(gs.iter_mut()).zip(row).zip(xr)
+                        {
+                            *a += d * xv;
+                            *c += d;
+                        }
+                    }
+                }
+                for ((row, xr), &is) in above[0]
+                    .chunks_exact_mut(n_out)
+                    .zip(xh.chunks_exact(n_out))
+                    .zip(inv)
+                {
+                    row.iter_mut().zip(gain).for_each(|(d, &gv)| *d *= gv);
+                    let m1 = row.iter().sum::<f32>() / n_out as f32;
+                    let m2 = row.iter().zip(xr).map(|(d, x)| d * x).sum::<f32>() / n_out as f32;
+                    for (d, &xv) in row.iter_mut().zip(xr) {
+                        *d = is * (*d - m1 - xv * m2);
+                    }
+                }
+            }
             let cur = &above[0];
             // ∂W = xᵀ·g, ∂b = Σ_rows g.
             let weight_grad = |gp: &mut [f32]| {
@@ -265,8 +381,90 @@ mod tests {
     /// The hand-written backward against central finite differences, for parameters and input.
     #[test]
     fn backward_matches_finite_differences() {
+        check_backward(false);
+    }
+
+    /// The same with LayerNorm in the hidden layers (gains and shifts moved off 1 and 0 so
+    /// that their gradients are tested at a general point).
+    #[test]
+    fn normed_backward_matches_finite_differences() {
+        check_backward(true);
+    }
+
+    /// A normed hidden layer's pre-activations have mean 0 and variance 1 over the units of
+    /// each row whatever the input's scale, so scaling the input barely moves the output.
+    #[test]
+    fn layer_norm_normalises_each_row() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let net = Mlp::with_norm(&[4, 16, 1], true, &mut rng);
+        assert_eq!(net.params.len(), Mlp::count(&[4, 16, 1]) + 32);
+        let x: Vec<f32> = (0..12).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut tape = Tape::default();
+        *tape.input_mut() = x.clone();
+        net.forward(&mut tape, 3);
+        for row in tape.normed[0].chunks_exact(16) {
+            let mean = row.iter().sum::<f32>() / 16.0;
+            let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 16.0;
+            assert!(
+                mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-3,
+                "{mean} {var}"
+            );
+        }
+        let out = tape.output().to_vec();
+        // Without biases the layer is scale-free; with them, a 100× input is dominated by the
+        // product, so compare against a plain MLP's change instead.
+        *tape.input_mut() = x.iter().map(|v| v * 100.0).collect();
+        net.forward(&mut tape, 3);
+        let plain = Mlp::from_params(&[4, 16, 1], {
+            let mut p = Vec::new();
+            let (w, b) = net.offsets(0);
+            p.extend_from_slice(&net.params[w..b + 16]);
+            let (w1, _) = net.offsets(1);
+            p.extend_from_slice(&net.params[w1..]);
+            p
+        })
+        .unwrap();
+        let mut t2 = Tape::default();
+        *t2.input_mut() = x.clone();
+        plain.forward(&mut t2, 3);
+        let small = t2.output().to_vec();
+        *t2.input_mut() = x.iter().map(|v| v * 100.0).collect();
+        plain.forward(&mut t2, 3);
+        let normed_change: f32 = out
+            .iter()
+            .zip(tape.output())
+            .map(|(a, b)| (a - b).abs())
+            .sum();
+        let plain_change: f32 = small
+            .iter()
+            .zip(t2.output())
+            .map(|(a, b)| (a - b).abs())
+            .sum();
+        assert!(
+            normed_change * 10.0 < plain_change,
+            "{normed_change} vs {plain_change}"
+        );
+        // A checkpoint's parameters come back into the same normed shape.
+        let again = net.reloaded(net.params.clone()).unwrap();
+        assert!(again.norm() && again == net);
+        assert!(net.reloaded(vec![0.0; 3]).is_err());
+    }
+
+    fn check_backward(norm: bool) {
+        // Central differences at h = 1e-2 in f32: round-off near 1e-3, and a second-order
+        // error that grows with the gradient through the normalisation's curvature.
+        let tol = |g: f32| 2e-3 * (1.0 + g.abs() as f64);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let net = Mlp::new(&[5, 7, 6, 3], &mut rng);
+        let mut net = Mlp::with_norm(&[5, 7, 6, 3], norm, &mut rng);
+        if norm {
+            for l in 0..2 {
+                let (_, b) = net.offsets(l);
+                let n = net.sizes[l + 1];
+                for v in &mut net.params[b + n..b + 3 * n] {
+                    *v += rng.random_range(-0.5..0.5);
+                }
+            }
+        }
         let batch = 4;
         let x: Vec<f32> = (0..batch * 5)
             .map(|_| rng.random_range(-1.0..1.0))
@@ -287,7 +485,7 @@ mod tests {
             m.params[i] -= h;
             let fd = (loss(&p, &x, batch, &w) - loss(&m, &x, batch, &w)) / (2.0 * h as f64);
             assert!(
-                (fd - grads[i] as f64).abs() < 2e-3,
+                (fd - grads[i] as f64).abs() < tol(grads[i]),
                 "param {i}: fd {fd} vs {}",
                 grads[i]
             );
@@ -298,7 +496,7 @@ mod tests {
             xm[i] -= h;
             let fd = (loss(&net, &xp, batch, &w) - loss(&net, &xm, batch, &w)) / (2.0 * h as f64);
             assert!(
-                (fd - g_in[i] as f64).abs() < 2e-3,
+                (fd - g_in[i] as f64).abs() < tol(g_in[i]),
                 "input {i}: fd {fd} vs {}",
                 g_in[i]
             );

@@ -40,6 +40,11 @@ impl InputMap {
     pub fn apply(&self, obs: &[f64]) -> Vec<f32> {
         obs[self.skip..].iter().map(|&v| v as f32).collect()
     }
+
+    /// [`Self::apply`] on an observation stored in float32 (a dataset's).
+    pub fn apply_f32<'a>(&self, obs: &'a [f32]) -> &'a [f32] {
+        &obs[self.skip..]
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -81,9 +81,7 @@ impl Replay {
 
     /// `n` rows drawn uniformly with replacement into `out`.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Sampled) {
-        assert!(self.len > 0, "sampling an empty replay");
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        out.n = n;
+        out.n = 0;
         for v in [
             &mut out.obs,
             &mut out.act,
@@ -93,6 +91,15 @@ impl Replay {
         ] {
             v.clear();
         }
+        self.sample_more(n, rng, out);
+    }
+
+    /// `n` more rows drawn uniformly with replacement, appended to those already in `out`
+    /// (a batch drawn from two memories).
+    pub fn sample_more(&self, n: usize, rng: &mut impl Rng, out: &mut Sampled) {
+        assert!(self.len > 0, "sampling an empty replay");
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        out.n += n;
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
             out.obs.extend_from_slice(&self.obs[i * od..(i + 1) * od]);
@@ -108,6 +115,7 @@ impl Replay {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     #[test]
     fn ring_overwrites_oldest() {
@@ -119,5 +127,25 @@ mod tests {
         assert_eq!((r.len, r.pos), (3, 2));
         assert_eq!(r.rew, vec![3.0, 4.0, 2.0]);
         assert_eq!(r.done, vec![0.0, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn a_batch_from_two_memories_holds_rows_of_each_in_order() {
+        let (mut a, mut b) = (Replay::new(4, 1, 1), Replay::new(4, 1, 1));
+        a.push(&[1.0], &[1.0], 1.0, &[1.0], false);
+        b.push(&[2.0], &[2.0], 2.0, &[2.0], true);
+        let (mut rng, mut out) = (
+            rand_chacha::ChaCha8Rng::seed_from_u64(0),
+            Sampled::default(),
+        );
+        a.sample(3, &mut rng, &mut out);
+        b.sample_more(2, &mut rng, &mut out);
+        assert_eq!(out.n, 5);
+        assert_eq!(out.rew, vec![1.0, 1.0, 1.0, 2.0, 2.0]);
+        assert_eq!(out.done, vec![0.0, 0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(out.obs.len(), 5);
+        // A second batch starts afresh.
+        a.sample(2, &mut rng, &mut out);
+        assert_eq!((out.n, out.rew.len()), (2, 2));
     }
 }

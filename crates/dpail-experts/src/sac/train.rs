@@ -54,6 +54,30 @@ pub struct ExpertConfig {
     /// Evaluate the deterministic actor (tanh μ) every this many steps.
     pub eval_every: u64,
     pub eval_episodes: usize,
+    /// A demonstration dataset (the `dpail demos` format) whose episodes of this mode fill a
+    /// second, fixed replay memory; every batch then draws `demo_fraction` of its rows from it
+    /// and the rest from the run's own (the symmetric sampling of RLPD, Ball et al. 2023). A
+    /// planner's demonstrations show the critics high-return transitions long before the
+    /// actor finds them, while the expert trained stays a policy of the state. Empty: none.
+    pub demos: String,
+    pub demo_fraction: f64,
+    /// Taken off the reward of a step that ends the episode by falling (termination without
+    /// AntGoal's success), in what the agent learns from only: the recorded and evaluated
+    /// returns stay the environment's. The DPAIL authors' Walker2d pays −100 instead of the
+    /// healthy +1 on that step (101 here), which teaches their experts not to fall.
+    pub fall_penalty: f64,
+}
+
+impl ExpertConfig {
+    /// The reward the agent learns from for a step the environment paid `reward`:
+    /// `fall_penalty` less where the step fell.
+    pub fn learned_reward(&self, reward: f64, fell: bool) -> f64 {
+        if fell {
+            reward - self.fall_penalty
+        } else {
+            reward
+        }
+    }
 }
 
 impl Default for ExpertConfig {
@@ -68,6 +92,9 @@ impl Default for ExpertConfig {
             save_every: 20_000,
             eval_every: 10_000,
             eval_episodes: 5,
+            demos: String::new(),
+            demo_fraction: 0.5,
+            fall_penalty: 0.0,
         }
     }
 }
@@ -114,6 +141,18 @@ impl ExpertRunConfig {
                 "[expert] replay_capacity, save_every and eval_every must be positive".into(),
             ));
         }
+        if !(e.fall_penalty.is_finite() && e.fall_penalty >= 0.0) {
+            return Err(ExpertError::Config(format!(
+                "[expert] fall_penalty {} must be finite and ≥ 0",
+                e.fall_penalty
+            )));
+        }
+        if !(0.0..1.0).contains(&e.demo_fraction) {
+            return Err(ExpertError::Config(format!(
+                "[expert] demo_fraction {} must be in [0, 1)",
+                e.demo_fraction
+            )));
+        }
         Ok(())
     }
 
@@ -141,6 +180,8 @@ pub enum ExpertError {
     Env(#[from] EnvError),
     #[error(transparent)]
     File(#[from] TensorFileError),
+    #[error(transparent)]
+    Demos(#[from] dpail_data::DatasetError),
     #[error("{path}: {source}")]
     Io {
         path: String,
@@ -237,6 +278,8 @@ pub struct ExpertRun {
     input: InputMap,
     pub sac: Sac,
     replay: Replay,
+    /// The demonstrations of `expert.demos` (never written to: rebuilt from the file on resume).
+    demos: Option<Replay>,
     rng: ChaCha8Rng,
     /// Steps and episodes completed.
     pub step: u64,
@@ -273,14 +316,16 @@ impl ExpertRun {
         if dir.join(CHECKPOINT_FILE).exists() {
             return Err(ExpertError::Exists(dir.display().to_string()));
         }
+        // Everything that can refuse the run comes before the folder is touched.
+        let mut run = Self::fresh(config, dir, env, eval_env);
+        run.load_demos()?;
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let cfg_path = dir.join(CONFIG_FILE);
-        atomic_write(&cfg_path, config.to_toml().as_bytes()).map_err(io_err(&cfg_path))?;
+        atomic_write(&cfg_path, run.config.to_toml().as_bytes()).map_err(io_err(&cfg_path))?;
         let metrics = dir.join(METRICS_FILE);
         if metrics.exists() {
             std::fs::remove_file(&metrics).map_err(io_err(&metrics))?;
         }
-        let mut run = Self::fresh(config, dir, env, eval_env);
         run.obs = run.env.reset(Some(episode_seed(run.config.expert.seed, 0)));
         Ok(run)
     }
@@ -303,6 +348,7 @@ impl ExpertRun {
             input,
             sac,
             replay,
+            demos: None,
             rng,
             step: 0,
             episode: 0,
@@ -351,6 +397,7 @@ impl ExpertRun {
             return Err(ExpertError::NoCheckpoint(dir.display().to_string()));
         }
         let mut run = Self::fresh(config, dir, env, eval_env);
+        run.load_demos()?;
         run.load_checkpoint(&path)?;
         let cfg_path = dir.join(CONFIG_FILE);
         atomic_write(&cfg_path, run.config.to_toml().as_bytes()).map_err(io_err(&cfg_path))?;
@@ -364,6 +411,60 @@ impl ExpertRun {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The run's own replay memory (with the rewards it learns from).
+    pub fn replay(&self) -> &Replay {
+        &self.replay
+    }
+
+    /// Transitions in the demonstration memory (0 without `expert.demos`).
+    pub fn demo_transitions(&self) -> usize {
+        self.demos.as_ref().map_or(0, |d| d.len)
+    }
+
+    /// Fills the demonstration memory from `expert.demos`: every transition of the episodes
+    /// recorded for this run's mode, with their recorded rewards (the environment's, under
+    /// that mode) and a terminal flag on an episode's last step only if it ended by
+    /// termination.
+    fn load_demos(&mut self) -> Result<(), ExpertError> {
+        let e = &self.config.expert;
+        if e.demos.is_empty() {
+            return Ok(());
+        }
+        let path = Path::new(&e.demos);
+        let data = dpail_data::Dataset::read_for_env(path, self.env.spec())?;
+        let (od, ad) = (data.meta.obs_dim, data.meta.act_dim);
+        let episodes: Vec<_> = data
+            .episodes
+            .iter()
+            .filter(|ep| ep.mode == e.mode)
+            .collect();
+        let rows: usize = episodes.iter().map(|ep| ep.len()).sum();
+        if rows == 0 {
+            return Err(ExpertError::Invalid {
+                path: e.demos.clone(),
+                reason: format!("no demonstrations of mode {}", e.mode),
+            });
+        }
+        let mut demos = Replay::new(rows, self.input.dim(), ad);
+        for ep in episodes {
+            for t in 0..ep.len() {
+                // A recorded episode that terminated counts as a fall (the datasets' AntGoal
+                // episodes, which end at the goal, want fall_penalty 0).
+                let fell = t + 1 == ep.len() && ep.terminated;
+                demos.push(
+                    self.input.apply_f32(&ep.observations[t * od..(t + 1) * od]),
+                    &ep.actions[t * ad..(t + 1) * ad],
+                    e.learned_reward(ep.rewards[t] as f64, fell) as f32,
+                    self.input
+                        .apply_f32(&ep.next_observations[t * od..(t + 1) * od]),
+                    fell,
+                );
+            }
+        }
+        self.demos = Some(demos);
+        Ok(())
     }
 
     /// The actor as a stand-alone expert policy.
@@ -386,6 +487,10 @@ impl ExpertRun {
         let total = self.config.expert.steps;
         let batch = self.sac.config.batch_size;
         let (random_steps, mode) = (self.config.expert.random_steps, self.config.expert.mode);
+        // Rows of every batch drawn from the demonstrations (none without them).
+        let from_demos = self.demos.as_ref().map_or(0, |_| {
+            (batch as f64 * self.config.expert.demo_fraction).round() as usize
+        });
         let act_dim = self.env.spec().act_dim;
         let (mut rate_step, mut rate_time) = (self.step, Instant::now());
         let mut progress = Progress {
@@ -404,10 +509,16 @@ impl ExpertRun {
             let a64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
             let step = self.env.step(&a64)?;
             let next = self.input.apply(&step.obs);
+            let fell = step.terminated && !step.info.success;
+            let learned = self.config.expert.learned_reward(step.reward, fell);
             self.replay
-                .push(&inp, &action, step.reward as f32, &next, step.terminated);
+                .push(&inp, &action, learned as f32, &next, step.terminated);
             if self.step >= random_steps {
-                self.replay.sample(batch, &mut self.rng, &mut self.sampled);
+                self.replay
+                    .sample(batch - from_demos, &mut self.rng, &mut self.sampled);
+                if let Some(d) = self.demos.as_ref().filter(|_| from_demos > 0) {
+                    d.sample_more(from_demos, &mut self.rng, &mut self.sampled);
+                }
                 let s = self.sac.update(&self.sampled.batch(), &mut self.rng);
                 accumulate(&mut self.stats, &s);
             }
@@ -643,10 +754,11 @@ impl ExpertRun {
         sac.actor_opt.v = vec_of("actor.v", na)?;
         for (k, c) in sac.critics.iter_mut().enumerate() {
             let n = c.net.params.len();
-            let sizes = c.net.sizes().to_vec();
-            c.net = Mlp::from_params(&sizes, vec_of(&format!("q{k}"), n)?).map_err(bad)?;
-            c.target =
-                Mlp::from_params(&sizes, vec_of(&format!("q{k}.target"), n)?).map_err(bad)?;
+            c.net = c.net.reloaded(vec_of(&format!("q{k}"), n)?).map_err(bad)?;
+            c.target = c
+                .target
+                .reloaded(vec_of(&format!("q{k}.target"), n)?)
+                .map_err(bad)?;
             c.opt.m = vec_of(&format!("q{k}.m"), n)?;
             c.opt.v = vec_of(&format!("q{k}.v"), n)?;
         }
