@@ -73,6 +73,7 @@ fn hostile(kind: &str, id: u32, o: usize, a: usize, len: usize, max: usize) -> S
         states: (0..t * o).map(|i| (i % 5) as f32 * 0.1).collect(),
         actions: vec![0.1; t * a],
         episode_starts: vec![],
+        terminal_ends: vec![],
     };
     match kind {
         "non_finite" => s.actions[t * a / 2] = f32::NAN,

@@ -95,6 +95,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         states: (0..4 * a.len).map(|i| (i % 7) as f32 * 0.1).collect(),
         actions: vec![0.25; 2 * a.len],
         episode_starts: vec![],
+        terminal_ends: vec![],
     };
     // Wait for the go (the hub collecting version 0), so every peer starts together.
     while link.state()?.is_none_or(|s| s.phase != Phase::Collecting) {

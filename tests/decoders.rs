@@ -58,6 +58,7 @@ fn subtrajectory() -> Subtrajectory {
         states: (0..o * t).map(|i| i as f32 * 0.1).collect(),
         actions: (0..a * t).map(|i| -(i as f32) * 0.05).collect(),
         episode_starts: vec![2, 4],
+        terminal_ends: vec![4, 6],
     }
 }
 
@@ -71,6 +72,12 @@ fn check_accepted(s: &Subtrajectory) {
         assert!(s.states.iter().chain(&s.actions).all(|v| v.is_finite()));
         for (a, b) in s.segments() {
             assert!(a < b && b <= t, "segment {a}..{b} of {t}");
+        }
+        for &e in &s.terminal_ends {
+            assert!(
+                s.segments().iter().any(|&(_, b)| b == e as usize),
+                "terminal end {e}"
+            );
         }
     }
 }
@@ -191,9 +198,10 @@ fn grpc_messages_never_panic_their_decoders_or_conversions() {
         prop::collection::vec(any::<u32>(), 0..40),
         prop::collection::vec(any::<u32>(), 0..20),
         prop::collection::vec(0u32..20, 0..4),
+        prop::collection::vec(0u32..20, 0..4),
     );
     runner(2000)
-        .run(&message, |(id, o, a, states, actions, starts)| {
+        .run(&message, |(id, o, a, states, actions, starts, ends)| {
             let m = dpail_proto::SubtrajectoryMessage {
                 actor_id: id,
                 version: 1,
@@ -203,6 +211,7 @@ fn grpc_messages_never_panic_their_decoders_or_conversions() {
                 states: states.into_iter().map(f32::from_bits).collect(),
                 actions: actions.into_iter().map(f32::from_bits).collect(),
                 episode_starts: starts,
+                terminal_ends: ends,
             };
             check_accepted(&Subtrajectory::from(m));
             Ok(())

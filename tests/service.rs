@@ -526,6 +526,7 @@ fn sub(actor_id: u32, version: u64, t: usize) -> proto::SubtrajectoryMessage {
         states: vec![0.1; 4 * t],
         actions: vec![0.0; 2 * t],
         episode_starts: vec![],
+        terminal_ends: vec![],
     }
 }
 
@@ -647,8 +648,12 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
         nan.states[5] = f32::NAN;
         let mut dims = sub(id, 0, 16);
         dims.obs_dim = 3;
+        // A terminal end inside a piece, not at an episode start or the end.
+        let mut ends = sub(id, 0, 16);
+        ends.terminal_ends = vec![5];
         let cases = [
             (nan, tonic::Code::InvalidArgument, "non_finite"),
+            (ends, tonic::Code::InvalidArgument, "bad_boundaries"),
             (dims, tonic::Code::InvalidArgument, "wrong_dimensions"),
             (
                 sub(id, 99, 16),
@@ -684,6 +689,7 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
         });
         drop(end);
         assert_eq!(s["rejected"]["wrong_dimensions"], 1, "{s}");
+        assert_eq!(s["rejected"]["bad_boundaries"], 1);
         assert_eq!(s["rejected"]["unknown_version"], 1);
         assert_eq!(s["rejected"]["unknown_actor"], 1);
         assert_eq!(s["rejected"]["oversized"], 1);
@@ -1750,6 +1756,47 @@ fn gail_trains_through_the_actors_reproduces_and_resumes() {
     let mut slow = tiny_gail(6, 1000);
     slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
     stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "gail", 6);
+}
+
+/// The actors mark the episodes that end by termination, and the learner counts them
+/// (`terminated_episodes` in `metrics.jsonl`) and hands them to GAIL: from a random policy
+/// Walker2d falls within a few dozen steps, so every iteration's rollouts hold such ends;
+/// HalfCheetah's episodes end only at the time limit, so none of its do.
+#[test]
+fn the_actors_mark_the_episodes_that_end_by_termination() {
+    let dir = tempfile::tempdir().unwrap();
+    let terminated = |task: &str| -> Vec<u64> {
+        let run = dir.path().join(task);
+        let config = format!("{}/configs/{task}-quick.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut c = support::dpail();
+        c.args([
+            "train",
+            "--config",
+            &config,
+            "--listen",
+            "127.0.0.1:0",
+            "--quiet",
+        ])
+        .args(["--actors", "2", "--run-dir"])
+        .arg(&run)
+        .args(tiny_gail(2, 1000));
+        run_ok(&mut c);
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: Value = serde_json::from_str(l).unwrap();
+                v["terminated_episodes"]
+                    .as_u64()
+                    .expect("terminated_episodes")
+            })
+            .collect()
+    };
+    let walker = terminated("walker2d");
+    assert_eq!(walker.len(), 2);
+    // 1024 transitions of episodes that fall within ~10–60 steps: well over 10 falls each.
+    assert!(walker.iter().all(|&n| n > 10), "{walker:?}");
+    assert_eq!(terminated("halfcheetah"), vec![0, 0]);
 }
 
 /// A Gaussian-policy method's run stopped by SIGTERM after its second iteration, while

@@ -179,6 +179,7 @@ struct EnvTrack {
     states: Vec<f32>,
     actions: Vec<f32>,
     episode_starts: Vec<u32>,
+    terminal_ends: Vec<u32>,
     new_episode: bool,
 }
 
@@ -188,6 +189,7 @@ impl EnvTrack {
         self.states.clear();
         self.actions.clear();
         self.episode_starts.clear();
+        self.terminal_ends.clear();
         self.new_episode = false;
     }
 }
@@ -218,6 +220,7 @@ fn rollouts(
             states: Vec::new(),
             actions: Vec::new(),
             episode_starts: Vec::new(),
+            terminal_ends: Vec::new(),
             new_episode: false,
         })
         .collect();
@@ -320,6 +323,9 @@ fn rollouts(
                 t.new_episode = true;
                 t.plan.clear();
             }
+            if step.steps[i].terminated {
+                t.terminal_ends.push((t.actions.len() / a) as u32);
+            }
             if owed(sent_this_version) && t.actions.len() / a >= sub_len {
                 let sub = Subtrajectory {
                     actor_id: reg.actor_id,
@@ -330,6 +336,7 @@ fn rollouts(
                     states: std::mem::take(&mut t.states),
                     actions: std::mem::take(&mut t.actions),
                     episode_starts: std::mem::take(&mut t.episode_starts),
+                    terminal_ends: std::mem::take(&mut t.terminal_ends),
                 };
                 let t = Instant::now();
                 link.send(&sub)?;

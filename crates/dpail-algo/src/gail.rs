@@ -11,17 +11,19 @@
 //! - the rewards of the generated pairs under the discriminator: r = log D ("penalty", the
 //!   paper's choice on the mazes) or r = −log(1 − D) ("survival", its choice on MuJoCo);
 //! - GAE(γ, λ) along each window with V_φ, bootstrapped with V_φ at the window's last state
-//!   (so the window's last transition only bootstraps); advantages normalised over the batch;
+//!   (so the window's last transition only bootstraps), or, where the window's last transition
+//!   ended its episode by termination (a fall), with nothing after it (so that transition
+//!   counts too, and falling forfeits the survival reward's future); advantages normalised
+//!   over the batch;
 //! - one Adam step of PPO's clipped surrogate for θ against θ_old (the policy that generated
 //!   the windows, π_old = the published snapshot) and one of V_φ's squared error to the
 //!   GAE returns.
 //!
 //! The steps of an iteration are PPO's epochs × minibatches (`learner.updates_per_iteration`,
-//! `learner.batch_size` windows per step). What this leaves out: windows carry no episode-end
-//! flag, so a window that ends at a terminal state is bootstrapped like one cut by the window
-//! (harmless on the mazes' and time limits' ends, a bias where an episode ends by falling), and
-//! the advantages are computed per window, not over whole rollouts (λγ over a 64-step window
-//! is 0.1 of the first step's weight, so little is cut).
+//! `learner.batch_size` windows per step). What this leaves out: the advantages are computed
+//! per window, not over whole rollouts (λγ over a 64-step window is 0.1 of the first step's
+//! weight, so little is cut), and a window ending at the time limit bootstraps as one cut by
+//! the window does (as PPO's time-limit handling does).
 //!
 //! The hyperparameters are in [`GailConfig`] (the `[gail]` section), the policy's shape in
 //! `dpail_model::GaussianConfig` (`[gaussian]`; the paper: 64, 64).
@@ -280,16 +282,25 @@ pub struct GailTrainer {
     steps: u64,
 }
 
-/// GAE(γ, λ) along one window: `rewards` and `values` per transition (T of each); the last
-/// transition's value only bootstraps. Returns (advantages, returns), T − 1 of each.
-pub fn gae(rewards: &[f64], values: &[f64], gamma: f64, lambda: f64) -> (Vec<f64>, Vec<f64>) {
+/// GAE(γ, λ) along one window: `rewards` and `values` per transition (T of each). Unless
+/// `terminal`, the last transition's value only bootstraps: returns (advantages, returns), T − 1
+/// of each; `terminal` (the last transition ended its episode by termination): the value after
+/// it is 0, and all T transitions get theirs.
+pub fn gae(
+    rewards: &[f64],
+    values: &[f64],
+    terminal: bool,
+    gamma: f64,
+    lambda: f64,
+) -> (Vec<f64>, Vec<f64>) {
     let t = rewards.len();
     assert_eq!(t, values.len());
-    let n = t.saturating_sub(1);
+    let n = if terminal { t } else { t.saturating_sub(1) };
     let (mut adv, mut ret) = (vec![0.0; n], vec![0.0; n]);
     let mut running = 0.0;
     for i in (0..n).rev() {
-        let delta = rewards[i] + gamma * values[i + 1] - values[i];
+        let next = if i + 1 < t { values[i + 1] } else { 0.0 };
+        let delta = rewards[i] + gamma * next - values[i];
         running = delta + gamma * lambda * running;
         adv[i] = running;
         ret[i] = running + values[i];
@@ -343,6 +354,17 @@ impl GailTrainer {
     /// expert pairs and log(1 − D) on generated ones, `gap_expert` / `gap_generated` their mean
     /// logits, `grad_norm` the policy's.
     pub fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        self.step_with_ends(expert, generated, &[])
+    }
+
+    /// [`Self::step`] where `terminal[b]` says generated window b's last transition ended its
+    /// episode by termination (empty: none did).
+    pub fn step_with_ends(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        terminal: &[bool],
+    ) -> StepStats {
         let (o, a) = (self.theta.shape.obs_dim, self.theta.shape.act_dim);
         let d = o + a;
         let inner = self.theta.device().clone();
@@ -397,15 +419,17 @@ impl GailTrainer {
         let mut keep = Vec::with_capacity(n);
         for b in 0..generated.count {
             let r = b * w..(b + 1) * w;
+            let ends = terminal.get(b).copied().unwrap_or(false);
             let (ab, rb) = gae(
                 &rewards[r.clone()],
                 &v[r.clone()],
+                ends,
                 self.config.gamma,
                 self.config.lambda,
             );
+            keep.extend((r.start..r.start + ab.len()).map(|i| i as i64));
             adv.extend(ab);
             ret.extend(rb);
-            keep.extend((r.start..r.end - 1).map(|i| i as i64));
         }
         let m = adv.len();
         let mean = adv.iter().sum::<f64>() / m as f64;
@@ -535,13 +559,17 @@ mod tests {
     fn gae_at_a_known_point() {
         // γ = 1, λ = 1: the advantage is the sum of the rewards to the window's end plus the
         // bootstrap, less the value.
-        let (adv, ret) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], 1.0, 1.0);
+        let (adv, ret) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], false, 1.0, 1.0);
         assert_eq!(ret, vec![1.0 + 2.0 + 4.0, 2.0 + 4.0]);
         assert_eq!(adv, vec![7.0 - 0.5, 6.0 - 1.0]);
         // λ = 0: one-step TD errors.
-        let (adv, _) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], 0.9, 0.0);
+        let (adv, _) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], false, 0.9, 0.0);
         let want = [1.0 + 0.9 * 1.0 - 0.5, 2.0 + 0.9 * 4.0 - 1.0];
         assert!(adv.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12));
+        // Ended by termination: nothing after the last transition, which gets its own.
+        let (adv, ret) = gae(&[1.0, 2.0, 3.0], &[0.5, 1.0, 4.0], true, 1.0, 1.0);
+        assert_eq!(ret, vec![6.0, 5.0, 3.0]);
+        assert_eq!(adv, vec![6.0 - 0.5, 5.0 - 1.0, 3.0 - 4.0]);
     }
 
     fn setup() -> (GailTrainer, Vec<f32>, Vec<f32>) {
@@ -615,6 +643,42 @@ mod tests {
         let avg = |m: Tensor<2>| scalar(m.mean().reshape([1]));
         let (m0, m1) = (avg(mean0), avg(mean1));
         assert!(m1 > m0 + 0.1, "the policy's mean action {m0} → {m1}");
+    }
+
+    /// The policy's mean action on `states` after 150 steps on windows of which the +0.5 half
+    /// is marked as ending in a fall when `falls`, the other half acting −0.5; expert windows
+    /// are the same mixture, so the discriminator pays both halves alike and only the episode
+    /// ends differ. Returns (θ_old's mean before, θ's after).
+    fn mean_action_after_falls(falls: bool) -> (f64, f64) {
+        let (mut t, _, generated) = setup();
+        t.config.reward = GailReward::Survival;
+        let ends: Vec<bool> = (0..16).map(|b| falls && b % 2 == 0).collect();
+        for _ in 0..150 {
+            t.step_with_ends(w(&generated), w(&generated), &ends);
+        }
+        let states: Vec<f32> = generated.chunks(3).flat_map(|r| [r[0], r[1]]).collect();
+        let s = Tensor::<2>::from_data(
+            TensorData::new(states.clone(), [states.len() / 2, 2]),
+            &Device::flex(),
+        );
+        let avg = |m: Tensor<2>| scalar(m.mean().reshape([1]));
+        let (m0, _) = t.snapshot().forward(s.clone());
+        let (m1, _) = t.policy_net().forward(s);
+        (avg(m0), avg(m1))
+    }
+
+    #[test]
+    fn an_episode_that_ends_in_a_fall_loses_its_survival_reward() {
+        // With the survival reward a fall forfeits the reward to come, so the action of the
+        // windows that end in one loses ground: the mean action moves from +0.5 towards −0.5.
+        let (m0, m1) = mean_action_after_falls(true);
+        assert!(m1 < m0 - 0.05, "the mean action {m0} → {m1}");
+        // Unmarked, the two halves earn alike and the mean moves less.
+        let (n0, n1) = mean_action_after_falls(false);
+        assert!(
+            (n1 - n0).abs() < (m1 - m0).abs() / 2.0,
+            "{n0} → {n1} vs {m0} → {m1}"
+        );
     }
 
     #[test]

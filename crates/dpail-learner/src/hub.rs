@@ -757,6 +757,7 @@ mod tests {
             states,
             actions: vec![0.0; t * 2],
             episode_starts: vec![],
+            terminal_ends: vec![],
         }
     }
 

@@ -223,7 +223,7 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     let trainer = Trainer::new(&policy, dcfg, &device);
     let mut expert = windows::WindowBank::new(cfg.model.horizon, o, a);
     for e in &dataset.episodes {
-        expert.add_piece(&e.observations, &e.actions, &normalizer);
+        expert.add_piece(&e.observations, &e.actions, false, &normalizer);
     }
     if expert.num_windows() == 0 {
         return Err(LearnerError::EpisodesTooShort {
@@ -345,7 +345,7 @@ fn gaussian_setup(
     }
     let mut expert = windows::WindowBank::new(window, o, a);
     for e in &dataset.episodes {
-        expert.add_piece(&e.observations, &e.actions, &policy.normalizer);
+        expert.add_piece(&e.observations, &e.actions, false, &policy.normalizer);
     }
     if expert.num_windows() == 0 {
         return Err(LearnerError::EpisodesTooShort { horizon: window });

@@ -52,7 +52,10 @@ pub trait Method: Send {
     /// After the warm start: θ and θ_old from its result.
     fn end_warm_start(&mut self);
     /// One step on a batch of expert and generated windows; the statistics before it.
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats;
+    /// `terminal`, one per generated window (or empty): its last transition ended an episode
+    /// by termination, so nothing follows it (what a method that bootstraps values reads).
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, terminal: &[bool])
+    -> StepStats;
     /// The end of an iteration: θ_old follows θ.
     fn update_snapshot(&mut self);
     /// θ_old's weights as the actors load them.
@@ -129,7 +132,7 @@ impl Method for DpailMethod {
         }
     }
 
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[bool]) -> StepStats {
         self.trainer.dpail_step(expert, generated)
     }
 
@@ -164,7 +167,9 @@ pub trait GaussianTrainer: Send {
     fn window(&self) -> usize;
     /// One maximum-likelihood step on expert pairs: (loss, gradient norm).
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64);
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats;
+    /// As [`Method::step`].
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, terminal: &[bool])
+    -> StepStats;
     /// θ_old ← θ.
     fn update_snapshot(&mut self);
     fn snapshot(&self) -> &GaussianMlp;
@@ -180,7 +185,8 @@ impl GaussianTrainer for AsafTrainer {
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
         AsafTrainer::bc_step(self, pairs)
     }
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[bool]) -> StepStats {
+        // ASAF's windows are log-likelihood sums: nothing is bootstrapped past their end.
         AsafTrainer::step(self, expert, generated)
     }
     fn update_snapshot(&mut self) {
@@ -205,8 +211,13 @@ impl GaussianTrainer for GailTrainer {
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
         GailTrainer::bc_step(self, pairs)
     }
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        GailTrainer::step(self, expert, generated)
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        terminal: &[bool],
+    ) -> StepStats {
+        GailTrainer::step_with_ends(self, expert, generated, terminal)
     }
     fn update_snapshot(&mut self) {
         GailTrainer::update_snapshot(self)
@@ -314,8 +325,13 @@ impl<T: GaussianTrainer> Method for GaussianMethod<T> {
         self.trainer.update_snapshot();
     }
 
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        self.trainer.step(expert, generated)
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        terminal: &[bool],
+    ) -> StepStats {
+        self.trainer.step(expert, generated, terminal)
     }
 
     fn update_snapshot(&mut self) {

@@ -179,7 +179,7 @@ impl Training {
         self.hub.publish(self.snapshot());
         tracing::info!(version = self.version, "snapshot published");
         let mut saved_at = self.iteration;
-        let (mut xbuf, mut gbuf) = (Vec::new(), Vec::new());
+        let (mut xbuf, mut gbuf, mut gends) = (Vec::new(), Vec::new(), Vec::new());
         let mut generated = WindowBank::new(h, obs, act);
         let mut stopped = false;
         while self.iteration < cfg.iterations {
@@ -191,8 +191,10 @@ impl Training {
             };
             let collect_s = t_collect.elapsed().as_secs_f64();
             generated.clear();
+            let mut terminated_episodes = 0;
             for sub in &subs {
                 add_subtrajectory(&mut generated, sub, self.method.normalizer());
+                terminated_episodes += sub.terminal_ends.len();
             }
             let t_update = Instant::now();
             let mut stats = Vec::with_capacity(cfg.updates_per_iteration as usize);
@@ -203,7 +205,12 @@ impl Training {
                 }
                 self.expert
                     .sample(cfg.batch_size, &mut self.batch_rng, &mut xbuf);
-                generated.sample(cfg.batch_size, &mut self.batch_rng, &mut gbuf);
+                generated.sample_with_ends(
+                    cfg.batch_size,
+                    &mut self.batch_rng,
+                    &mut gbuf,
+                    &mut gends,
+                );
                 let s = self.method.step(
                     Windows {
                         data: &xbuf,
@@ -213,6 +220,7 @@ impl Training {
                         data: &gbuf,
                         count: gbuf.len() / width,
                     },
+                    &gends,
                 );
                 stats.push(s);
                 if last_log.elapsed().as_secs_f64() > 10.0 {
@@ -251,6 +259,9 @@ impl Training {
                     "transitions": s.transitions,
                     "transitions_total": s.transitions_total,
                     "generated_windows": generated.num_windows(),
+                    // Episodes of this iteration's rollouts that ended by termination (a fall,
+                    // a goal reached), not the time limit.
+                    "terminated_episodes": terminated_episodes,
                     "surplus_transitions": s.surplus_transitions,
                     "rejected": s.rejected,
                     "collect_s": collect_s,
@@ -316,10 +327,11 @@ impl Training {
 /// Adds a subtrajectory's episode pieces to a window bank.
 pub fn add_subtrajectory(bank: &mut WindowBank, sub: &Subtrajectory, normalizer: &Normalizer) {
     let (o, a) = (sub.obs_dim, sub.act_dim);
-    for (s, e) in sub.segments() {
+    for (s, e, terminal) in sub.pieces() {
         bank.add_piece(
             &sub.states[s * o..e * o],
             &sub.actions[s * a..e * a],
+            terminal,
             normalizer,
         );
     }

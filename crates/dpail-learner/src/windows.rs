@@ -21,6 +21,8 @@ pub struct WindowBank {
     width: usize,
     rows: Vec<f32>,
     starts: Vec<u32>,
+    /// Per window: its last transition ends an episode by termination.
+    terminal: Vec<bool>,
     transitions: usize,
 }
 
@@ -32,13 +34,21 @@ impl WindowBank {
             width: obs_dim + act_dim,
             rows: Vec::new(),
             starts: Vec::new(),
+            terminal: Vec::new(),
             transitions: 0,
         }
     }
 
     /// Adds one episode piece (raw states T × obs_dim, actions T × act_dim); pieces shorter
-    /// than H give no window but still count as transitions.
-    pub fn add_piece(&mut self, states: &[f32], actions: &[f32], normalizer: &Normalizer) {
+    /// than H give no window but still count as transitions. `terminal`: the piece's episode
+    /// ended by termination after its last transition, so the last window is marked.
+    pub fn add_piece(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        terminal: bool,
+        normalizer: &Normalizer,
+    ) {
         let (d, obs) = (self.width, self.obs_dim);
         let act = d - obs;
         let t = states.len() / obs;
@@ -56,8 +66,10 @@ impl WindowBank {
         normalizer.normalize(&mut self.rows[base * d..], d);
         self.transitions += t;
         if t >= self.horizon {
-            self.starts
-                .extend((0..=t - self.horizon).map(|k| (base + k) as u32));
+            let last = t - self.horizon;
+            self.starts.extend((0..=last).map(|k| (base + k) as u32));
+            self.terminal
+                .extend((0..=last).map(|k| terminal && k == last));
         }
     }
 
@@ -78,20 +90,36 @@ impl WindowBank {
     pub fn clear(&mut self) {
         self.rows.clear();
         self.starts.clear();
+        self.terminal.clear();
         self.transitions = 0;
     }
 
     /// `n` windows drawn uniformly with replacement, B × H × D row-major, into `out`.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Vec<f32>) {
+        self.sample_with_ends(n, rng, out, &mut Vec::new());
+    }
+
+    /// [`Self::sample`] (the same draws), and into `terminal` whether each window's last
+    /// transition ends an episode by termination.
+    pub fn sample_with_ends(
+        &self,
+        n: usize,
+        rng: &mut impl Rng,
+        out: &mut Vec<f32>,
+        terminal: &mut Vec<bool>,
+    ) {
         out.clear();
+        terminal.clear();
         if self.starts.is_empty() {
             return;
         }
         let len = self.horizon * self.width;
         out.reserve(n * len);
         for _ in 0..n {
-            let s = self.starts[rng.random_range(0..self.starts.len())] as usize * self.width;
+            let k = rng.random_range(0..self.starts.len());
+            let s = self.starts[k] as usize * self.width;
             out.extend_from_slice(&self.rows[s..s + len]);
+            terminal.push(self.terminal[k]);
         }
     }
 }
@@ -108,19 +136,30 @@ mod tests {
         // Piece A: 6 transitions (3 windows), piece B: 3 transitions (none).
         let sa: Vec<f32> = (0..12).map(|v| v as f32 * 0.01).collect();
         let aa: Vec<f32> = (0..6).map(|v| v as f32 * 0.1).collect();
-        bank.add_piece(&sa, &aa, &norm);
-        bank.add_piece(&[0.5; 6], &[0.9; 3], &norm);
+        bank.add_piece(&sa, &aa, true, &norm);
+        bank.add_piece(&[0.5; 6], &[0.9; 3], true, &norm);
         assert_eq!((bank.num_windows(), bank.num_transitions()), (3, 9));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let mut out = Vec::new();
-        bank.sample(50, &mut rng, &mut out);
-        assert_eq!(out.len(), 50 * 4 * 3);
-        for w in out.chunks(12) {
+        let (mut out, mut ends) = (Vec::new(), Vec::new());
+        bank.sample_with_ends(50, &mut rng, &mut out, &mut ends);
+        assert_eq!((out.len(), ends.len()), (50 * 4 * 3, 50));
+        for (w, &end) in out.chunks(12).zip(&ends) {
             // Every window is 4 consecutive rows of piece A (actions step by 0.1).
             assert!(w[2] < 0.25, "window starts too late: {w:?}");
             for r in 1..4 {
                 assert!((w[r * 3 + 2] - w[(r - 1) * 3 + 2] - 0.1).abs() < 1e-6);
             }
+            // Only the window that ends with piece A's last transition is terminal.
+            assert_eq!(end, (w[11] - 0.5).abs() < 1e-6, "{w:?}");
         }
+        assert!(ends.iter().any(|&e| e) && ends.iter().any(|&e| !e));
+        // The same draws with and without the ends.
+        let mut again = Vec::new();
+        bank.sample(
+            50,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(0),
+            &mut again,
+        );
+        assert_eq!(again, out);
     }
 }

@@ -15,6 +15,7 @@ impl From<&Subtrajectory> for SubtrajectoryMessage {
             states: s.states.clone(),
             actions: s.actions.clone(),
             episode_starts: s.episode_starts.clone(),
+            terminal_ends: s.terminal_ends.clone(),
         }
     }
 }
@@ -30,6 +31,7 @@ impl From<SubtrajectoryMessage> for Subtrajectory {
             states: m.states,
             actions: m.actions,
             episode_starts: m.episode_starts,
+            terminal_ends: m.terminal_ends,
         }
     }
 }

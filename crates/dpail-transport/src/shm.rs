@@ -399,6 +399,7 @@ mod tests {
             states: (0..2 * t).map(|v| v as f32).collect(),
             actions: (0..t).map(|v| v as f32 * 0.5).collect(),
             episode_starts: vec![],
+            terminal_ends: vec![],
         }
     }
 

@@ -18,6 +18,12 @@ pub struct Subtrajectory {
     /// Indices t (ascending, 0 < t < T) where a new episode starts: transitions t−1 and t
     /// belong to different episodes.
     pub episode_starts: Vec<u32>,
+    /// Indices t (ascending, 0 < t ≤ T) where an episode ended by termination (a fall, a goal
+    /// reached), not by the time limit or the piece's end: transition t−1 was its last, so
+    /// nothing follows its state (GAIL's returns stop there instead of bootstrapping). Each is
+    /// an episode start or T.
+    #[serde(default)]
+    pub terminal_ends: Vec<u32>,
 }
 
 /// Why a subtrajectory was refused: one stable name per reason, for counters and status.
@@ -34,7 +40,7 @@ pub enum Reject {
     Empty,
     /// More transitions than one message may carry.
     TooLong,
-    /// Episode boundaries out of range or out of order.
+    /// Episode boundaries (or terminal ends) out of range or out of order.
     BadBoundaries,
     /// From a snapshot version the learner does not accept now.
     StaleVersion,
@@ -69,10 +75,11 @@ impl std::fmt::Display for Reject {
     }
 }
 
-/// Marks the start of an encoded subtrajectory ("DPAS" as a little-endian u32, stored in f32
-/// bits) so a misrouted slice is refused rather than misread.
-const MAGIC: u32 = 0x5341_5044;
-const HEADER: usize = 10;
+/// Marks the start of an encoded subtrajectory ("DPA2" as a little-endian u32, stored in f32
+/// bits) so a misrouted slice is refused rather than misread; the layout with terminal ends
+/// ("DPAS" had none) is a new word, so a slice of the old layout is refused too.
+const MAGIC: u32 = 0x3241_5044;
+const HEADER: usize = 11;
 
 impl Subtrajectory {
     pub fn len(&self) -> usize {
@@ -115,27 +122,46 @@ impl Subtrajectory {
         if !in_order || !in_range {
             return Err(Reject::BadBoundaries);
         }
+        // Every terminal end closes a piece: it is an episode start or T.
+        let ends_in_order = self.terminal_ends.windows(2).all(|w| w[0] < w[1]);
+        let ends_close_pieces = self
+            .terminal_ends
+            .iter()
+            .all(|&e| e as usize == t || self.episode_starts.binary_search(&e).is_ok());
+        if !ends_in_order || !ends_close_pieces {
+            return Err(Reject::BadBoundaries);
+        }
         Ok(())
     }
 
     /// The episode pieces as (start, end) transition ranges.
     pub fn segments(&self) -> Vec<(usize, usize)> {
+        self.pieces().into_iter().map(|(s, e, _)| (s, e)).collect()
+    }
+
+    /// The episode pieces as (start, end, whether the episode ended by termination at end).
+    pub fn pieces(&self) -> Vec<(usize, usize, bool)> {
         let mut out = Vec::with_capacity(self.episode_starts.len() + 1);
         let mut start = 0;
+        let ends = |e: usize| self.terminal_ends.binary_search(&(e as u32)).is_ok();
         for &s in &self.episode_starts {
-            out.push((start, s as usize));
+            out.push((start, s as usize, ends(s as usize)));
             start = s as usize;
         }
-        out.push((start, self.len()));
+        out.push((start, self.len(), ends(self.len())));
         out
     }
 
     /// Flat f32 encoding for a shared-memory slice: a header (magic, ids and sizes as exact
-    /// f32-bit-cast u32 words), then states, actions and boundaries.
+    /// f32-bit-cast u32 words), then states, actions, boundaries and terminal ends.
     pub fn encode(&self) -> Vec<f32> {
         let word = |v: u32| f32::from_bits(v);
         let mut out = Vec::with_capacity(
-            HEADER + self.states.len() + self.actions.len() + self.episode_starts.len(),
+            HEADER
+                + self.states.len()
+                + self.actions.len()
+                + self.episode_starts.len()
+                + self.terminal_ends.len(),
         );
         out.extend([
             word(MAGIC),
@@ -148,10 +174,12 @@ impl Subtrajectory {
             word(self.act_dim as u32),
             word(self.episode_starts.len() as u32),
             word(self.len() as u32),
+            word(self.terminal_ends.len() as u32),
         ]);
         out.extend_from_slice(&self.states);
         out.extend_from_slice(&self.actions);
         out.extend(self.episode_starts.iter().map(|&s| word(s)));
+        out.extend(self.terminal_ends.iter().map(|&s| word(s)));
         out
     }
 
@@ -161,16 +189,22 @@ impl Subtrajectory {
             return Err(Reject::Malformed);
         }
         let w = |i: usize| data[i].to_bits();
-        let (obs_dim, act_dim, nb, t) =
-            (w(6) as usize, w(7) as usize, w(8) as usize, w(9) as usize);
+        let (obs_dim, act_dim, nb, t, ne) = (
+            w(6) as usize,
+            w(7) as usize,
+            w(8) as usize,
+            w(9) as usize,
+            w(10) as usize,
+        );
         let need = (obs_dim + act_dim)
             .checked_mul(t)
-            .and_then(|n| n.checked_add(nb + HEADER));
+            .and_then(|n| n.checked_add(nb)?.checked_add(ne)?.checked_add(HEADER));
         if need != Some(data.len()) {
             return Err(Reject::Malformed);
         }
         let (s, a) = (HEADER, HEADER + t * obs_dim);
         let b = a + t * act_dim;
+        let e = b + nb;
         Ok(Self {
             actor_id: w(1),
             version: u64::from(w(2)) | (u64::from(w(3)) << 32),
@@ -179,7 +213,8 @@ impl Subtrajectory {
             act_dim,
             states: data[s..a].to_vec(),
             actions: data[a..b].to_vec(),
-            episode_starts: data[b..].iter().map(|v| v.to_bits()).collect(),
+            episode_starts: data[b..e].iter().map(|v| v.to_bits()).collect(),
+            terminal_ends: data[e..].iter().map(|v| v.to_bits()).collect(),
         })
     }
 }
@@ -198,6 +233,7 @@ mod tests {
             states: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0],
             actions: vec![0.5, -0.5, 0.25, f32::MIN_POSITIVE],
             episode_starts: vec![2],
+            terminal_ends: vec![2],
         }
     }
 
@@ -206,6 +242,7 @@ mod tests {
         let ok = sample();
         assert_eq!(ok.validate(2, 1, 100), Ok(()));
         assert_eq!(ok.segments(), vec![(0, 2), (2, 4)]);
+        assert_eq!(ok.pieces(), vec![(0, 2, true), (2, 4, false)]);
         assert_eq!(ok.validate(3, 1, 100), Err(Reject::WrongDimensions));
         assert_eq!(ok.validate(2, 1, 3), Err(Reject::TooLong));
         let mut bad = ok.clone();
@@ -222,10 +259,22 @@ mod tests {
         assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
         bad.episode_starts = vec![3, 2];
         assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        // A terminal end must close a piece: at an episode start or at T, in order.
+        let mut bad = ok.clone();
+        bad.terminal_ends = vec![3];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        bad.terminal_ends = vec![4, 2];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        bad.terminal_ends = vec![5];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::BadBoundaries));
+        bad.terminal_ends = vec![2, 4];
+        assert_eq!(bad.validate(2, 1, 100), Ok(()));
+        assert_eq!(bad.pieces(), vec![(0, 2, true), (2, 4, true)]);
         let empty = Subtrajectory {
             states: vec![],
             actions: vec![],
             episode_starts: vec![],
+            terminal_ends: vec![],
             ..ok
         };
         assert_eq!(empty.validate(2, 1, 100), Err(Reject::Empty));
