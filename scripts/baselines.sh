@@ -39,6 +39,11 @@ ASAF_EVERY=${ASAF_EVERY:-10}
 # 400 steps of 16 windows of 64 transitions per iteration, about PPO's 40 epochs of 1000-pair
 # minibatches over the iteration's data.
 GAIL_SET=${GAIL_SET:-learner.warm_start_steps=0 actor.temperature=1 actor.subtrajectory_len=256 learner.transitions_per_iteration=10000 learner.updates_per_iteration=400 learner.batch_size=16 learner.iterations=100 gaussian.hidden=64 eval.every=0}
+# On the MuJoCo tasks GAIL takes the paper's survival reward −log(1 − D) (appendix D; the
+# actors mark falls, so a fall ends the reward to come), γ 0.99 and PPO's 50 epochs (Table 3:
+# 500 steps of 16 windows of 64 over 10 000 transitions); cut for 2 cores: 10 000 transitions
+# and 100 iterations per run where the paper rolls out 50 000 for 200 (Ant 10 000, AntGoal 600).
+GAIL_LOCOMOTION_SET=${GAIL_LOCOMOTION_SET:-gail.reward=survival gail.gamma=0.99 learner.updates_per_iteration=500}
 GAIL_EVERY=${GAIL_EVERY:-10}
 case $METHOD in
   bc)   STAGES=${STAGES:-10000 20000 40000 80000}; KEY=step ;;
@@ -95,6 +100,9 @@ for task in $TASKS; do
         [ -d "$run/checkpoints" ] && resume=(--resume)
         sets=()
         for kv in ${!ONLINE_SET}; do sets+=(--set "$kv"); done
+        if [ "$METHOD" = gail ] && [[ $task != maze2d-* ]]; then
+          for kv in $GAIL_LOCOMOTION_SET; do sets+=(--set "$kv"); done
+        fi
         "$DPAIL" train --config "$config" --run-dir "$run" --set "learner.method=$METHOD" "${sets[@]}" \
           --set "learner.checkpoint_every=$EVERY" --set learner.keep_checkpoints=1000 \
           --set "learner.seed=$seed" --set "demos.seed=$seed" "${data[@]}" "${resume[@]}" >/dev/null

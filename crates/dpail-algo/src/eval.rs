@@ -20,13 +20,15 @@ pub fn mode_entropy(labels: &[usize]) -> f64 {
         *counts.entry(l).or_default() += 1;
     }
     let n = labels.len() as f64;
-    counts
+    let h: f64 = counts
         .values()
         .map(|&c| {
             let p = c as f64 / n;
             -p * p.ln()
         })
-        .sum()
+        .sum();
+    // One mode sums to −1 · ln 1 = −0.0, which tables would print as "-0.00".
+    h + 0.0
 }
 
 /// The RBF bandwidths σ of the MMD kernel k(a, b) = Σ_σ exp(−‖a − b‖² / (2σ²)): 20 values
@@ -263,6 +265,7 @@ mod tests {
     fn entropy_of_hand_made_labels() {
         assert!((mode_entropy(&[0, 1, 2, 0, 1, 2]) - 3f64.ln()).abs() < 1e-12);
         assert_eq!(mode_entropy(&[2, 2, 2]), 0.0);
+        assert!(mode_entropy(&[2, 2, 2]).is_sign_positive());
         assert_eq!(mode_entropy(&[1]), 0.0);
         assert!((mode_entropy(&[0, 1]) - 2f64.ln()).abs() < 1e-12);
     }
