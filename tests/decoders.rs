@@ -70,12 +70,13 @@ fn check_accepted(s: &Subtrajectory) {
         assert_eq!(s.states.len(), t * s.obs_dim);
         assert_eq!(s.actions.len(), t * s.act_dim);
         assert!(s.states.iter().chain(&s.actions).all(|v| v.is_finite()));
-        for (a, b) in s.segments() {
+        let segments = s.segments();
+        for &(a, b) in &segments {
             assert!(a < b && b <= t, "segment {a}..{b} of {t}");
         }
         for &e in &s.terminal_ends {
             assert!(
-                s.segments().iter().any(|&(_, b)| b == e as usize),
+                segments.iter().any(|&(_, b)| b == e as usize),
                 "terminal end {e}"
             );
         }

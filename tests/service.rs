@@ -9,7 +9,7 @@ use dpail_proto::{self as proto, learner_client::LearnerClient};
 use serde_json::Value;
 
 mod support;
-use support::{CONFIG, Reaped, dpail, run_ok, signal, train_command};
+use support::{CONFIG, Reaped, dpail, run_ok, signal, train_command, train_command_for};
 
 /// A model and budget small enough for a test to train in seconds.
 fn tiny(transport: &str, iterations: u64, per_iteration: u64) -> Vec<String> {
@@ -72,13 +72,18 @@ fn last_json_line(out: &[u8]) -> Value {
 }
 
 fn metrics_versions(run_dir: &Path) -> Vec<u64> {
+    metrics_u64(run_dir, "version")
+}
+
+/// One whole-number field of every line of a run's `metrics.jsonl`.
+fn metrics_u64(run_dir: &Path, key: &str) -> Vec<u64> {
     std::fs::read_to_string(run_dir.join("metrics.jsonl"))
         .unwrap()
         .lines()
         .map(|l| {
-            serde_json::from_str::<Value>(l).unwrap()["version"]
+            serde_json::from_str::<Value>(l).unwrap()[key]
                 .as_u64()
-                .unwrap()
+                .unwrap_or_else(|| panic!("{key} in {l}"))
         })
         .collect()
 }
@@ -1768,29 +1773,8 @@ fn the_actors_mark_the_episodes_that_end_by_termination() {
     let terminated = |task: &str| -> Vec<u64> {
         let run = dir.path().join(task);
         let config = format!("{}/configs/{task}-quick.toml", env!("CARGO_MANIFEST_DIR"));
-        let mut c = support::dpail();
-        c.args([
-            "train",
-            "--config",
-            &config,
-            "--listen",
-            "127.0.0.1:0",
-            "--quiet",
-        ])
-        .args(["--actors", "2", "--run-dir"])
-        .arg(&run)
-        .args(tiny_gail(2, 1000));
-        run_ok(&mut c);
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                let v: Value = serde_json::from_str(l).unwrap();
-                v["terminated_episodes"]
-                    .as_u64()
-                    .expect("terminated_episodes")
-            })
-            .collect()
+        run_ok(train_command_for(&config, &run, 2).args(tiny_gail(2, 1000)));
+        metrics_u64(&run, "terminated_episodes")
     };
     let walker = terminated("walker2d");
     assert_eq!(walker.len(), 2);

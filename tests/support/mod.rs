@@ -13,11 +13,17 @@ pub fn dpail() -> Command {
 
 /// `dpail train` on loopback with `actors` actor processes and no progress line, into `run`.
 pub fn train_command(run: &Path, actors: usize) -> Command {
+    train_command_for(CONFIG, run, actors)
+}
+
+/// [`train_command`] with another task's `config`.
+#[allow(dead_code)] // each test binary compiles this module; not all of them use it
+pub fn train_command_for(config: &str, run: &Path, actors: usize) -> Command {
     let mut c = dpail();
     c.args([
         "train",
         "--config",
-        CONFIG,
+        config,
         "--listen",
         "127.0.0.1:0",
         "--quiet",
