@@ -39,6 +39,10 @@ pub struct EvalArgs {
     mmd_points: usize,
     #[arg(long, default_value = "flex")]
     backend: String,
+    /// A latent-conditioned policy (model.latent_codes = K): evaluate this one code in every
+    /// episode (0 ≤ CODE < K). Without it each episode's code is drawn from the uniform prior.
+    #[arg(long, value_name = "CODE")]
+    latent: Option<usize>,
     /// Where to write the result (default RUN/eval.json).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -137,6 +141,20 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| args.run.join("policy.safetensors"));
     let (mut policy, meta) = policy_to_evaluate(&policy_path, &args.run, &cfg, &device)?;
     policy.set_sampler(cfg.actor.sampler());
+    let codes = policy.latent_codes();
+    match args.latent {
+        Some(_) if codes == 0 => anyhow::bail!(
+            "--latent: {} is not latent-conditioned (model.latent_codes = 0)",
+            policy_path.display()
+        ),
+        Some(z) if z >= codes => {
+            anyhow::bail!(
+                "--latent {z}: the policy has codes 0..{codes}, so at most {}",
+                codes - 1
+            )
+        }
+        _ => {}
+    }
     let expert = expert_for(&args.run, &cfg)?;
     let (o, a) = (cfg.model.obs_dim, cfg.model.act_dim);
     let d = o + a;
@@ -159,6 +177,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         temperature: cfg.actor.temperature,
         batch: args.episodes.min(64),
         modes: modes_present,
+        latent: args.latent,
     };
     let bandwidths = eval::mmd_bandwidths();
     let bar = indicatif::ProgressBar::new(args.episodes as u64 * args.seeds).with_style(
@@ -170,6 +189,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut per_seed = Vec::new();
     let mut trajectories = Vec::new();
     let (mut scores, mut entropies, mut mmds) = (Vec::new(), Vec::new(), Vec::new());
+    // Latent-conditioned: per code, its episodes' modes (goals) and successes over all seeds.
+    let mut code_modes = vec![vec![0usize; spec.num_modes.max(1)]; codes];
+    let mut code_successes = vec![0usize; codes];
     for k in 0..args.seeds {
         let seed = args.seed + k;
         let eps = eval::run_episodes(
@@ -200,6 +222,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         for &l in &labels {
             mode_counts[l.min(last)] += 1;
         }
+        for e in &eps {
+            if let Some(z) = e.code {
+                code_modes[z][e.mode.min(last)] += 1;
+                code_successes[z] += e.success as usize;
+            }
+        }
         per_seed.push(serde_json::json!({
             "seed": seed, "score": score, "entropy": entropy, "mmd": mmd,
             "episodes": eps.len(), "mode_counts": mode_counts,
@@ -208,7 +236,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         if k == 0 {
             trajectories = eps
                 .iter()
-                .map(|e| serde_json::json!({"mode": e.mode, "success": e.success, "xy": e.xy}))
+                .map(|e| {
+                    serde_json::json!({"mode": e.mode, "success": e.success, "code": e.code,
+                        "xy": e.xy})
+                })
                 .collect();
         }
         scores.push(score);
@@ -240,6 +271,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "sampler": sampler_json(&policy, &rollout, cfg.model.steps),
         "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
+        "latent": latent_json(codes, args.latent, &code_modes, &code_successes),
     });
     let out = args
         .out
@@ -297,6 +329,34 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         }))?
     )?;
     Ok(())
+}
+
+/// A latent-conditioned policy's figures per code (null for others): the code evaluated (or
+/// null when drawn per episode) and, per code, its episodes' counts of each mode (goal), its
+/// successes and the entropy of its modes (0: the code picks one mode).
+fn latent_json(
+    codes: usize,
+    fixed: Option<usize>,
+    modes: &[Vec<usize>],
+    successes: &[usize],
+) -> serde_json::Value {
+    if codes == 0 {
+        return serde_json::Value::Null;
+    }
+    let per_code: Vec<serde_json::Value> = (0..codes)
+        .map(|z| {
+            let labels: Vec<usize> = modes[z]
+                .iter()
+                .enumerate()
+                .flat_map(|(m, &n)| std::iter::repeat_n(m, n))
+                .collect();
+            serde_json::json!({
+                "code": z, "episodes": labels.len(), "mode_counts": modes[z],
+                "successes": successes[z], "mode_entropy": eval::mode_entropy(&labels),
+            })
+        })
+        .collect();
+    serde_json::json!({"codes": codes, "evaluated": fixed, "per_code": per_code})
 }
 
 /// How closely the policy reproduces the expert on the expert's own states, apart from any

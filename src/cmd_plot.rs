@@ -429,6 +429,22 @@ fn episode_points(
 /// The x–y paths of the run's evaluation rollouts (`eval_trajectories.json`, written by
 /// `dpail eval`: its first seed), with their modes; empty before any evaluation.
 fn eval_paths(run: &Path) -> Vec<(usize, Vec<(f64, f64)>)> {
+    eval_rollouts(run)
+        .into_iter()
+        .map(|r| (r.mode, r.path))
+        .collect()
+}
+
+/// One evaluation episode as `eval_trajectories.json` holds it.
+struct Rollout {
+    /// A latent-conditioned policy's code (None for a policy without codes).
+    code: Option<usize>,
+    mode: usize,
+    path: Vec<(f64, f64)>,
+}
+
+/// The evaluation rollouts of `eval_paths`, with each episode's latent code.
+fn eval_rollouts(run: &Path) -> Vec<Rollout> {
     let rollouts: Vec<serde_json::Value> =
         std::fs::read_to_string(run.join("eval_trajectories.json"))
             .ok()
@@ -437,6 +453,7 @@ fn eval_paths(run: &Path) -> Vec<(usize, Vec<(f64, f64)>)> {
     rollouts
         .iter()
         .map(|r| {
+            let code = r["code"].as_u64().map(|c| c as usize);
             let mode = r["mode"].as_u64().unwrap_or(0) as usize;
             let pts = r["xy"]
                 .as_array()
@@ -446,9 +463,39 @@ fn eval_paths(run: &Path) -> Vec<(usize, Vec<(f64, f64)>)> {
                         .collect()
                 })
                 .unwrap_or_default();
-            (mode, pts)
+            Rollout {
+                code,
+                mode,
+                path: pts,
+            }
         })
         .collect()
+}
+
+/// A latent-conditioned maze policy's evaluation rollouts, one panel per code (the paths
+/// coloured by the goal they ended nearest): whether each code picks one goal.
+pub fn maze_latent_codes(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Result<()> {
+    register_font();
+    let layout = MazeLayout::by_name(cfg.env()).context("not a maze")?;
+    let rollouts = eval_rollouts(run);
+    let k = cfg.model.latent_codes;
+    let cols = layout.rows[0].len() as u32;
+    let rows = layout.rows.len() as u32;
+    let cell = 50;
+    let root = BitMapBackend::new(out, (k as u32 * cols * cell + 40, rows * cell + 60))
+        .into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    for (z, area) in root.split_evenly((1, k)).iter().enumerate() {
+        let paths: Vec<(usize, Vec<(f64, f64)>)> = rollouts
+            .iter()
+            .filter(|r| r.code == Some(z))
+            .map(|r| (r.mode, r.path.clone()))
+            .collect();
+        let title = format!("code {z} ({} episodes)", paths.len());
+        maze_panel(area, &layout, &title, &paths).map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
 }
 
 /// The paper's Figure 1 for a locomotion task, expert demonstrations beside the policy's
@@ -544,6 +591,11 @@ pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
         locomotion_trajectories(run, &cfg, &t)?;
     }
     out.push(t);
+    if cfg.model.latent_codes > 0 && cfg.env().starts_with("maze2d") {
+        let codes = run.join("latent_codes.png");
+        maze_latent_codes(run, &cfg, &codes)?;
+        out.push(codes);
+    }
     Ok(out)
 }
 

@@ -462,3 +462,109 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
         "a refused run makes no folder"
     );
 }
+
+/// A latent-conditioned run end to end (`model.latent_codes = 3`): `dpail train` with real
+/// actor processes (one code per episode), its metrics report the posterior, `dpail eval`
+/// labels every episode with its code, `--latent z` holds one code in every episode and a code
+/// out of range or a policy without codes is refused, and `dpail plot` draws a panel per code.
+#[test]
+fn a_latent_conditioned_run_trains_evaluates_each_code_and_draws_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let sets = TINY.into_iter().chain([
+        "model.latent_codes=3",
+        "model.latent_hidden=16",
+        "learner.iterations=1",
+        "learner.transitions_per_iteration=300",
+        "learner.updates_per_iteration=2",
+        "actor.num_envs=2",
+        "actor.subtrajectory_len=16",
+        "eval.every=0",
+    ]);
+    let mut train = train_command(&run, 1);
+    for s in sets {
+        train.args(["--set", s]);
+    }
+    ok(&mut train);
+    let last: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .rfind(|l| l.contains("\"iteration\""))
+            .unwrap(),
+    )
+    .unwrap();
+    let mi = last["mutual_information"].as_f64().unwrap();
+    assert!(
+        (0.0..=3f64.ln() + 1e-6).contains(&mi),
+        "mutual information {mi}: {last}"
+    );
+    assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+    let eval = |extra: &[&str]| {
+        let mut c = dpail();
+        c.args(["eval", "--run"])
+            .arg(&run)
+            .args(["--episodes", "3", "--seeds", "1"])
+            .args(extra);
+        c
+    };
+    ok(&mut eval(&[]));
+    let traj: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval_trajectories.json")).unwrap())
+            .unwrap();
+    assert!(
+        traj.iter()
+            .all(|t| t["code"].as_u64().is_some_and(|z| z < 3)),
+        "{traj:?}"
+    );
+    let fixed = dir.path().join("code2.json");
+    ok(eval(&["--latent", "2", "--out"]).arg(&fixed));
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&fixed).unwrap()).unwrap();
+    let per_code = e["latent"]["per_code"].as_array().unwrap();
+    let episodes: Vec<u64> = per_code
+        .iter()
+        .map(|c| c["episodes"].as_u64().unwrap())
+        .collect();
+    assert_eq!(episodes, vec![0, 0, 3], "{e}");
+    assert_eq!(e["latent"]["evaluated"], 2);
+    let out = eval(&["--latent", "3"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--latent 3") && err.contains("at most 2"),
+        "{err}"
+    );
+    // A policy without codes refuses --latent.
+    let plain = dir.path().join("plain");
+    let mut bc = dpail();
+    bc.args([
+        "bc",
+        "--config",
+        support::CONFIG,
+        "--steps",
+        "1",
+        "--run-dir",
+    ])
+    .arg(&plain);
+    for s in TINY {
+        bc.args(["--set", s]);
+    }
+    ok(&mut bc);
+    let mut refused = dpail();
+    refused.args(["eval", "--run"]).arg(&plain).args([
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--latent",
+        "0",
+    ]);
+    let out = refused.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not latent-conditioned"), "{err}");
+    ok(dpail().arg("plot").arg(&run));
+    let (w, h) = png_size(&run.join("latent_codes.png"));
+    assert!(w > 2 * h, "three panels side by side: {w} × {h}");
+}

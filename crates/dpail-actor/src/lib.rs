@@ -18,7 +18,7 @@ use dpail_model::Policy;
 use dpail_transport::link::ActorInfo;
 use dpail_transport::shm::ShmLimits;
 use dpail_transport::{ActorLink, LinkError, Phase, Subtrajectory, connect};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 #[derive(Debug, thiserror::Error)]
@@ -230,6 +230,19 @@ fn rollouts(
     let mut sent_this_version = 0u64;
     let owed = |sent: u64| reg.quota == 0 || sent < reg.quota;
     let mut rng = ChaCha8Rng::seed_from_u64(env_seed);
+    // A latent-conditioned policy's code z for each environment's episode, drawn from the
+    // uniform prior when the episode starts (appendix F's q(z)) and kept for all its windows,
+    // from a stream of its own so that the plans' noise does not depend on it.
+    let k = policy.latent_codes();
+    let mut code_rng = ChaCha8Rng::seed_from_u64(mix(env_seed, 0xc0de));
+    let mut draw_code = move || {
+        if k > 0 {
+            code_rng.random_range(0..k)
+        } else {
+            0
+        }
+    };
+    let mut codes: Vec<usize> = (0..cfg.num_envs).map(|_| draw_code()).collect();
     loop {
         if stop.load(Ordering::SeqCst) {
             return Ok(());
@@ -285,7 +298,14 @@ fn rollouts(
             .collect();
         if !need.is_empty() {
             let t = Instant::now();
-            let plans = policy.plan(&obs, &need, execute, cfg.temperature, &mut rng);
+            let plans = policy.plan(
+                &obs,
+                &need,
+                Some(&codes),
+                execute,
+                cfg.temperature,
+                &mut rng,
+            );
             if plans.iter().flatten().flatten().any(|x| !x.is_finite()) {
                 return Err(ActorError::NonFiniteActions {
                     version: version.unwrap_or_default(),
@@ -322,6 +342,7 @@ fn rollouts(
             if step.steps[i].done() {
                 t.new_episode = true;
                 t.plan.clear();
+                codes[i] = draw_code();
             }
             if step.steps[i].terminated {
                 t.terminal_ends.push((t.actions.len() / a) as u32);

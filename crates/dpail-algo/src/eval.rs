@@ -113,6 +113,9 @@ pub struct EpisodeRecord {
     /// score; empty for the mazes.
     pub mode_progress: Vec<f64>,
     pub length: usize,
+    /// A latent-conditioned policy's code for the episode (None for other policies).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub code: Option<usize>,
     /// x–y path, for trajectory pictures.
     pub xy: Vec<[f32; 2]>,
     /// T × obs_dim and T × act_dim, raw.
@@ -133,6 +136,18 @@ pub struct RolloutSpec {
     /// Locomotion: the modes an episode may be labelled with, those the expert data holds
     /// (the authors mask the rest); empty: every mode.
     pub modes: Vec<usize>,
+    /// A latent-conditioned policy's code for every episode; None: each episode's drawn from
+    /// the uniform prior (seeded by the episode's reset seed). Other policies ignore it.
+    pub latent: Option<usize>,
+}
+
+/// The code of the episode reset with `seed` for a policy with `k` codes: `fixed`, or one
+/// draw from the uniform prior seeded by the episode's own reset seed, so an episode's code
+/// does not depend on how episodes are batched.
+pub fn episode_code(k: usize, fixed: Option<usize>, seed: u64) -> Option<usize> {
+    (k > 0).then(|| {
+        fixed.unwrap_or_else(|| ChaCha8Rng::seed_from_u64(seed ^ 0xc0de_c0de).random_range(0..k))
+    })
 }
 
 /// `episodes` episodes from resets seeded `seed`, `seed + 1`, …
@@ -160,8 +175,14 @@ pub fn run_episodes(
             .collect();
         let maze = envs[0].spec().name.starts_with("maze2d");
         let modes = envs[0].spec().num_modes.max(1);
+        let k = policy.latent_codes();
+        let codes: Vec<Option<usize>> = (0..n)
+            .map(|i| episode_code(k, spec.latent, seed + (next + i) as u64))
+            .collect();
+        let plan_codes: Vec<usize> = codes.iter().map(|c| c.unwrap_or(0)).collect();
         let mut recs: Vec<EpisodeRecord> = (0..n)
-            .map(|_| EpisodeRecord {
+            .map(|i| EpisodeRecord {
+                code: codes[i],
                 mode: 0,
                 success: false,
                 mode_returns: vec![0.0; if maze { 1 } else { modes }],
@@ -180,7 +201,14 @@ pub fn run_episodes(
                 .filter(|&i| !done[i] && plans[i].is_empty())
                 .collect();
             if !need.is_empty() {
-                let fresh = policy.plan(&obs, &need, execute, spec.temperature, &mut rng);
+                let fresh = policy.plan(
+                    &obs,
+                    &need,
+                    Some(&plan_codes),
+                    execute,
+                    spec.temperature,
+                    &mut rng,
+                );
                 for (&i, plan) in need.iter().zip(fresh) {
                     plans[i] = plan;
                 }

@@ -120,6 +120,10 @@ pub struct DpailConfig {
     /// in fp32) where the CPU has AVX-512 BF16; elsewhere `bf16` runs fp32
     /// (`dpail_model::ops::bf16`).
     pub precision: Precision,
+    /// Weight of the mutual-information term MI(τ⁰, z) of appendix F that trains a
+    /// latent-conditioned model's posterior q_φ(z | τ⁰) beside the bound (in DPAIL and in
+    /// Diffusion-BC); unused with `model.latent_codes = 0`.
+    pub mi_weight: f64,
 }
 
 impl Default for DpailConfig {
@@ -141,6 +145,7 @@ impl Default for DpailConfig {
             seed: 0,
             threads: 2,
             precision: Precision::Fp32,
+            mi_weight: 1.0,
         }
     }
 }
@@ -163,6 +168,21 @@ pub struct StepStats {
     /// Where each term sits on its sigmoid and what it adds to the gradient.
     #[serde(flatten)]
     pub terms: TermDiagnostics,
+    /// A latent-conditioned model's posterior on the step's windows (zeros otherwise).
+    #[serde(flatten)]
+    pub latent: LatentStats,
+}
+
+/// How a latent-conditioned model's posterior q_φ(z | τ⁰) splits a batch of windows: the
+/// batch estimate of MI(τ⁰, z) = H(z) − H(z | τ⁰) that trains it, and its first part.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LatentStats {
+    /// H(p̄) − mean H(q_φ(· | τ⁰)) over the batch (nats; at most ln K).
+    #[serde(default)]
+    pub mutual_information: f64,
+    /// H(p̄), the entropy of the batch's mean posterior: ln K when the codes are used evenly.
+    #[serde(default)]
+    pub code_entropy: f64,
 }
 
 /// A term is saturated on a window when its sigmoid's argument is above this: log σ is then
@@ -248,6 +268,8 @@ impl StepStats {
             t.grad_norm_expert += u.grad_norm_expert / n;
             t.grad_norm_generated += u.grad_norm_generated / n;
             t.kappa_generated += u.kappa_generated / n;
+            m.latent.mutual_information += s.latent.mutual_information / n;
+            m.latent.code_entropy += s.latent.code_entropy / n;
         }
         m
     }
@@ -304,6 +326,8 @@ pub struct Trainer {
     /// The median gap e_θ − ê_old on generated windows of each step since the last iteration
     /// ended (what the adaptive κ_G is set from).
     median_gaps: Vec<f64>,
+    /// The posterior's figures of the last Diffusion-BC step.
+    last_latent: LatentStats,
 }
 
 /// How far the adaptive κ_G may move from κ unless configured (`generated_kappa_range`; a
@@ -342,6 +366,7 @@ impl Trainer {
             device: device.clone(),
             kappa_generated: config.generated_kappa.unwrap_or(config.kappa),
             median_gaps: Vec::new(),
+            last_latent: LatentStats::default(),
             config,
             steps_done: 0,
         }
@@ -430,6 +455,7 @@ impl Trainer {
         let steps: Vec<usize> = (0..b).map(|_| rng.random_range(0..n)).collect();
         let (xt, eps) = self.noised(&x0, b, &steps, rng);
         let old = (!self.config.shared_noise).then(|| self.noised(&x0, b, &steps, rng));
+        let codes = self.posterior_codes(&x0, b, rng);
         Draw {
             be,
             bg,
@@ -438,7 +464,78 @@ impl Trainer {
             xt,
             eps,
             old,
+            codes,
         }
+    }
+
+    /// A latent-conditioned model's code for each of `b` clean windows (normalised), one draw
+    /// each from θ's posterior q_φ(z | τ⁰) (drawn after everything else, so an unconditioned
+    /// model's stream is unchanged); None for an unconditioned model. The bound's terms take
+    /// the codes as given: the dependence of their expectation over z on φ is not
+    /// differentiated, and the mutual-information term alone trains φ.
+    fn posterior_codes(&self, x0: &[f32], b: usize, rng: &mut ChaCha8Rng) -> Option<Vec<usize>> {
+        if self.model.latent_codes == 0 || b == 0 {
+            return None;
+        }
+        let (h, d, k) = (
+            self.model.horizon,
+            self.model.transition_dim(),
+            self.model.latent_codes,
+        );
+        let x = Tensor::<3>::from_data(TensorData::new(x0.to_vec(), [b, h, d]), &self.device);
+        let logits = self
+            .theta
+            .valid()
+            .posterior_logits(x)
+            .expect("a latent-conditioned net has a posterior");
+        let probs: Vec<f32> = burn::tensor::activation::softmax(logits, 1)
+            .into_data()
+            .try_to_vec()
+            .expect("f32 data");
+        Some(
+            probs
+                .chunks_exact(k)
+                .map(|p| {
+                    let u: f32 = rng.random();
+                    let mut acc = 0.0;
+                    p.iter()
+                        .position(|&q| {
+                            acc += q;
+                            u < acc
+                        })
+                        .unwrap_or(k - 1)
+                })
+                .collect(),
+        )
+    }
+
+    /// The mutual-information term on `b` clean windows (normalised): −w·MI and its gradient
+    /// (which reaches only the posterior's parameters), with the batch's [`LatentStats`].
+    /// MI(τ⁰, z) = H(p̄) − mean_τ H(q_φ(· | τ)), p̄ the batch's mean posterior: the estimate of
+    /// appendix F's E_{q_φ(τ⁰, z)} log q_φ(τ⁰, z) / (q(τ⁰) q_φ(z)) over the batch. None for an
+    /// unconditioned model.
+    fn mutual_information_grads(
+        &self,
+        x0: &[f32],
+        b: usize,
+    ) -> Option<(GradientsParams, LatentStats)> {
+        if self.model.latent_codes == 0 || b == 0 {
+            return None;
+        }
+        let (h, d) = (self.model.horizon, self.model.transition_dim());
+        let ad = self.device.clone().autodiff();
+        let x = Tensor::<3>::from_data(TensorData::new(x0.to_vec(), [b, h, d]), &ad);
+        let logits = self.theta.posterior_logits(x)?;
+        let (mi, code_entropy) = mutual_information(logits);
+        let stats = LatentStats {
+            mutual_information: scalar(mi.clone().inner()),
+            code_entropy: scalar(code_entropy.inner()),
+        };
+        let loss = -mi * self.config.mi_weight;
+        Some((
+            GradientsParams::from_grads(loss.backward(), &self.theta),
+            stats,
+        ))
     }
 
     /// θ's (autodiff) and θ_old's errors on windows `rows` of a drawn batch, shape (rows,).
@@ -468,8 +565,16 @@ impl Trainer {
         let steps = &draw.steps[rows.clone()];
         let xt = tens(part(&draw.xt), &ad);
         let xt_old = tens(part(xt_old), plain);
-        let out_theta = theta.forward(xt.clone(), t_ad);
-        let out_old = self.snapshot.forward(xt_old.clone(), t_plain);
+        let k = self.model.latent_codes;
+        let codes = |dev: &Device| {
+            draw.codes
+                .as_ref()
+                .map(|c| dpail_model::unet::one_hot(&c[rows.clone()], k, dev))
+        };
+        let out_theta = theta.forward_coded(xt.clone(), t_ad, codes(&ad));
+        let out_old = self
+            .snapshot
+            .forward_coded(xt_old.clone(), t_plain, codes(plain));
         // What each output is measured against: the clean window in x0 terms, else the noise.
         let ((target, estimate), (target_old, estimate_old)) = if self.config.error_space
             == ErrorSpace::Prediction
@@ -695,7 +800,11 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let draw = self.draw(&expert, &generated, &mut rng);
         self.rng = rng;
-        let (grads, stats) = self.surrogate(&draw);
+        let (mut grads, mut stats) = self.surrogate(&draw);
+        if let Some((g, latent)) = self.mutual_information_grads(&draw.x0, draw.be + draw.bg) {
+            self.add_grads(&mut grads, g);
+            stats.latent = latent;
+        }
         let grad_norm = self.apply(grads);
         self.steps_done += 1;
         if draw.bg > 0 {
@@ -748,9 +857,11 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let steps: Vec<usize> = (0..b).map(|_| rng.random_range(0..n)).collect();
         let (xt, eps) = self.noised(expert.data, b, &steps, &mut rng);
+        let codes = self.posterior_codes(expert.data, b, &mut rng);
         self.rng = rng;
         let ad = self.device.clone().autodiff();
-        let (grads, shares) = self.sharded_grads(b, |theta, rows| {
+        let k = self.model.latent_codes;
+        let (mut grads, shares) = self.sharded_grads(b, |theta, rows| {
             let n = rows.len();
             let t: Vec<f32> = steps[rows.clone()].iter().map(|&s| s as f32).collect();
             let slice = |v: &[f32]| v[rows.start * w..rows.end * w].to_vec();
@@ -760,9 +871,12 @@ impl Trainer {
                 Prediction::Epsilon => slice(&eps),
                 Prediction::Sample => slice(expert.data),
             };
-            let pred = theta.forward(
+            let pred = theta.forward_coded(
                 Tensor::<3>::from_data(TensorData::new(slice(&xt), [n, h, d]), &ad),
                 Tensor::<1>::from_data(TensorData::new(t, [n]), &ad),
+                codes
+                    .as_ref()
+                    .map(|c| dpail_model::unet::one_hot(&c[rows.clone()], k, &ad)),
             );
             let mask = self
                 .entry_weights(n, action_weight)
@@ -777,9 +891,19 @@ impl Trainer {
             let value = scalar(loss.clone().inner());
             (loss, value)
         });
+        if let Some((g, latent)) = self.mutual_information_grads(expert.data, b) {
+            self.add_grads(&mut grads, g);
+            self.last_latent = latent;
+        }
         let g = self.apply(grads);
         self.steps_done += 1;
         (shares.iter().sum(), g)
+    }
+
+    /// The posterior's figures of the last Diffusion-BC step (zeros for an unconditioned
+    /// model).
+    pub fn last_latent(&self) -> &LatentStats {
+        &self.last_latent
     }
 
     /// Global-norm clip, Adam step. Returns the norm before clipping.
@@ -877,6 +1001,18 @@ impl Trainer {
     }
 }
 
+/// MI(τ⁰, z) = H(p̄) − mean H(p) of a batch's posterior logits (B, K), and H(p̄), each (1,).
+pub fn mutual_information(logits: Tensor<2>) -> (Tensor<1>, Tensor<1>) {
+    let [b, k] = logits.dims();
+    let logp = burn::tensor::activation::log_softmax(logits, 1);
+    let p = logp.clone().exp();
+    let conditional = -(p.clone() * logp).sum() / b as f64;
+    let mean = p.sum_dim(0).reshape([k]) / b as f64;
+    // Clamped inside the log only: p̄ = 0 contributes 0 · log 0 = 0.
+    let code_entropy = -(mean.clone() * mean.clamp_min(1e-12).log()).sum();
+    (code_entropy.clone() - conditional, code_entropy)
+}
+
 pub(crate) fn scalar(t: Tensor<1>) -> f64 {
     t.into_data().try_to_vec::<f32>().expect("f32 tensor")[0] as f64
 }
@@ -892,6 +1028,8 @@ struct Draw {
     eps: Vec<f32>,
     /// θ_old's own (x_t, ε) when the noise is not shared.
     old: Option<(Vec<f32>, Vec<f32>)>,
+    /// A latent-conditioned model's code for each window, drawn from q_φ(z | τ⁰).
+    codes: Option<Vec<usize>>,
 }
 
 /// One share's statistics (sums divided by the whole batch's counts) and its windows'

@@ -29,6 +29,7 @@ fn spec(modes: Vec<usize>) -> RolloutSpec {
         temperature: 1.0,
         batch: 2,
         modes,
+        latent: None,
     }
 }
 

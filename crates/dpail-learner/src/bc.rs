@@ -69,6 +69,16 @@ pub fn steps(
         if last_log.elapsed().as_secs_f64() > 10.0 || k == last {
             last_log = Instant::now();
             progress(k, loss);
+            if trainer.model.latent_codes > 0 {
+                let l = trainer.last_latent();
+                tracing::info!(
+                    "posterior q(z | window): mutual information {:.3} (at most ln K = {:.3}), \
+                     code entropy {:.3}",
+                    l.mutual_information,
+                    (trainer.model.latent_codes as f64).ln(),
+                    l.code_entropy
+                );
+            }
         }
         end = k + 1;
     }

@@ -282,6 +282,9 @@ impl Training {
                     "saturated_expert": mean.terms.saturated_expert,
                     "saturated_generated": mean.terms.saturated_generated,
                     "kappa_generated": mean.terms.kappa_generated,
+                    // A latent-conditioned model's posterior (0 for others).
+                    "mutual_information": mean.latent.mutual_information,
+                    "code_entropy": mean.latent.code_entropy,
                     "eval_version": s.last_evaluation.as_ref().map(|e| e.version),
                     "eval_score": s.last_evaluation.as_ref().map(|e| e.score),
                     "eval_entropy": s.last_evaluation.as_ref().map(|e| e.entropy),

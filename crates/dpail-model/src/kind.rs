@@ -168,18 +168,35 @@ impl Policy {
         }
     }
 
+    /// The latent codes K a policy is conditioned on (0: none; a Gaussian policy has none).
+    pub fn latent_codes(&self) -> usize {
+        match self {
+            Policy::Diffusion(p) => p.latent_codes(),
+            Policy::Gaussian(_) => 0,
+        }
+    }
+
     /// Plans for the environments `need` (indices into `obs`): each gets up to `execute`
-    /// actions (a Gaussian policy: one, sampled again at the next state).
+    /// actions (a Gaussian policy: one, sampled again at the next state). `codes`, one per
+    /// environment of `obs`, are the latent codes of a latent-conditioned policy's episodes
+    /// (None: each window's drawn from the prior); other policies ignore them.
     pub fn plan(
         &self,
         obs: &[Vec<f64>],
         need: &[usize],
+        codes: Option<&[usize]>,
         execute: usize,
         temperature: f64,
         rng: &mut impl Rng,
     ) -> Vec<VecDeque<Vec<f64>>> {
         let states = crate::policy::states_of(obs, need);
-        let actions = self.sample_actions(&states, temperature, rng);
+        let actions = match self {
+            Policy::Diffusion(p) if p.latent_codes() > 0 => {
+                let codes: Option<Vec<usize>> = codes.map(|c| need.iter().map(|&i| c[i]).collect());
+                p.sample_actions_coded(&states, codes.as_deref(), temperature, rng)
+            }
+            _ => self.sample_actions(&states, temperature, rng),
+        };
         crate::policy::plans_of(&actions, self.act_dim(), self.horizon(), execute)
     }
 

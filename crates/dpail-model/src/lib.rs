@@ -63,6 +63,13 @@ pub struct ModelConfig {
     pub prediction: Prediction,
     /// Clamp the x0 estimate to [-1, 1] while sampling (data are normalised to that range).
     pub clip_denoised: bool,
+    /// K, the latent codes z of the paper's latent-conditioned extension (section 4 and
+    /// appendix F). 0, the default, is the paper's unconditioned policy. K > 0 gives the U-Net
+    /// a learned embedding of a categorical code, added to the step embedding, and a
+    /// variational posterior q_φ(z | τ⁰) over windows ([`unet::LatentCodes`]).
+    pub latent_codes: usize,
+    /// Width of the posterior's two hidden layers (with `latent_codes` > 0).
+    pub latent_hidden: usize,
 }
 
 impl Default for ModelConfig {
@@ -80,6 +87,8 @@ impl Default for ModelConfig {
             schedule: BetaSchedule::Cosine,
             prediction: Prediction::Epsilon,
             clip_denoised: true,
+            latent_codes: 0,
+            latent_hidden: 256,
         }
     }
 }
@@ -91,6 +100,7 @@ pub const MAX_WIDTH: usize = 8192;
 pub const MAX_HORIZON: usize = 4096;
 pub const MAX_STEPS: usize = 10_000;
 pub const MAX_KERNEL: usize = 63;
+pub const MAX_LATENT_CODES: usize = 1024;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 #[error("model config: {0}")]
@@ -165,6 +175,23 @@ impl ModelConfig {
         if self.steps == 0 {
             return e("steps must be positive".into());
         }
+        if self.latent_codes > MAX_LATENT_CODES {
+            return e(format!(
+                "latent_codes {}: at most {MAX_LATENT_CODES}",
+                self.latent_codes
+            ));
+        }
+        if self.latent_codes > 0 && (self.latent_hidden == 0 || self.latent_hidden > MAX_WIDTH) {
+            return e(format!(
+                "latent_hidden {} must be in 1..={MAX_WIDTH}",
+                self.latent_hidden
+            ));
+        }
+        if self.latent_codes == 1 {
+            return e(
+                "latent_codes 1 is one code for every window: use 0 (none) or at least 2".into(),
+            );
+        }
         Ok(())
     }
 }
@@ -193,5 +220,11 @@ mod tests {
         bad(|c| c.horizon = 1 << 40);
         bad(|c| c.steps = usize::MAX);
         bad(|c| c.act_dim = 1 << 30);
+        bad(|c| c.latent_codes = 1);
+        bad(|c| c.latent_codes = 1 << 20);
+        bad(|c| {
+            c.latent_codes = 3;
+            c.latent_hidden = 0
+        });
     }
 }

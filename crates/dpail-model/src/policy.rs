@@ -171,10 +171,38 @@ impl DiffusionPolicy {
     /// overwriting it after every step. `temperature` scales the start noise and each step's
     /// noise (1 = DDPM; the authors use 0.5). Returns raw (unnormalised) windows, B × H × D.
     pub fn sample_windows(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        self.sample_windows_coded(states, None, temperature, rng)
+    }
+
+    /// The latent codes K of a latent-conditioned policy (0: unconditioned).
+    pub fn latent_codes(&self) -> usize {
+        self.config.latent_codes
+    }
+
+    /// [`DiffusionPolicy::sample_windows`] with each window's latent code (one per state, each
+    /// below K). A latent-conditioned policy given no codes draws each window's from the
+    /// uniform prior (before any noise, from `rng`); an unconditioned one ignores them.
+    pub fn sample_windows_coded(
+        &self,
+        states: &[f32],
+        codes: Option<&[usize]>,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
         let cfg = &self.config;
         let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
+        let k = cfg.latent_codes;
+        let codes: Option<Vec<usize>> = match (k, codes) {
+            (0, _) => None,
+            (_, Some(c)) => {
+                assert_eq!(c.len(), b, "one code per state");
+                assert!(c.iter().all(|&z| z < k), "codes must be below {k}");
+                Some(c.to_vec())
+            }
+            (_, None) => Some((0..b).map(|_| rng.random_range(0..k)).collect()),
+        };
         let cond = self.normalizer.normalize_states(states, o);
         // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;
@@ -193,10 +221,15 @@ impl DiffusionPolicy {
         let w = h * d;
         let mut out: Vec<f32> = crate::backend::run_shares(b, self.sample_threads, |r| {
             let part = |v: &[f32]| v[r.start * w..r.end * w].to_vec();
+            let codes = codes.as_ref().map(|c| &c[r.clone()]);
             bf16::with_precision(self.sampler.precision, || {
-                self.denoise(&cond[r.start * o..r.end * o], part(&start), &plan, |k| {
-                    steps.get(k).map(|z| part(z))
-                })
+                self.denoise(
+                    &cond[r.start * o..r.end * o],
+                    codes,
+                    part(&start),
+                    &plan,
+                    |k| steps.get(k).map(|z| part(z)),
+                )
             })
         })
         .concat();
@@ -211,10 +244,12 @@ impl DiffusionPolicy {
 
     /// Algorithm 3 on one batch: from `start` noise (normalised, n × H × D), conditioned on
     /// `cond` (n × obs_dim, normalised), taking the steps of `plan` and adding `noise(k)`
-    /// (when there is one) after the k-th step but the last. Returns the normalised windows.
+    /// (when there is one) after the k-th step but the last, each window with its latent code
+    /// when the policy has them. Returns the normalised windows.
     fn denoise(
         &self,
         cond: &[f32],
+        codes: Option<&[usize]>,
         start: Vec<f32>,
         plan: &[SubStep],
         noise: impl Fn(usize) -> Option<Vec<f32>>,
@@ -226,6 +261,7 @@ impl DiffusionPolicy {
         let net = self.net.valid();
         let cond = Tensor::<3>::from_data(TensorData::new(cond.to_vec(), [b, 1, o]), &device);
         let inpaint = |x: Tensor<3>| x.slice_assign([0..b, 0..1, 0..o], cond.clone());
+        let codes = codes.map(|c| crate::unet::one_hot(c, cfg.latent_codes, &device));
         let mut x = inpaint(Tensor::<3>::from_data(
             TensorData::new(start, [b, h, d]),
             &device,
@@ -234,7 +270,7 @@ impl DiffusionPolicy {
         let last = plan.len() - 1;
         for (k, &SubStep { i, cx0, cx, .. }) in plan.iter().enumerate() {
             let t = Tensor::<1>::full([b], i as f32, &device);
-            let out = net.forward(x.clone(), t);
+            let out = net.forward_coded(x.clone(), t, codes.clone());
             let mut x0 = match cfg.prediction {
                 crate::Prediction::Epsilon => x.clone() * s.recip[i] - out * s.recipm1[i],
                 crate::Prediction::Sample => out,
@@ -270,9 +306,21 @@ impl DiffusionPolicy {
 
     /// The H actions of each sampled window: B × H × act_dim, raw.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        self.sample_actions_coded(states, None, temperature, rng)
+    }
+
+    /// [`DiffusionPolicy::sample_actions`] with codes as
+    /// [`DiffusionPolicy::sample_windows_coded`] takes them.
+    pub fn sample_actions_coded(
+        &self,
+        states: &[f32],
+        codes: Option<&[usize]>,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
         let cfg = &self.config;
         let (o, d) = (cfg.obs_dim, cfg.transition_dim());
-        self.sample_windows(states, temperature, rng)
+        self.sample_windows_coded(states, codes, temperature, rng)
             .chunks_exact(d)
             .flat_map(|row| row[o..].to_vec())
             .collect()

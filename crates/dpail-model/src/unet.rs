@@ -235,6 +235,66 @@ pub struct UpLevel {
     up: Upsample,
 }
 
+/// Codes as the (B, K) one-hot rows [`TemporalUnet::forward_coded`] takes (a code of K or
+/// more is refused by the caller: see [`crate::DiffusionPolicy::sample_windows_coded`]).
+pub fn one_hot(codes: &[usize], k: usize, device: &Device) -> Tensor<2> {
+    let mut v = vec![0f32; codes.len() * k];
+    for (row, &c) in codes.iter().enumerate() {
+        v[row * k + c] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(v, [codes.len(), k]), device)
+}
+
+/// The latent-conditioned extension (the paper's section 4, appendix F): an embedding of each
+/// of K codes, added to the step embedding so that every residual block sees it, and the
+/// variational posterior q_φ(z | τ⁰), an MLP from a flattened (normalised) window to K logits.
+/// The posterior lives in the network's module so that policy files, checkpoints and published
+/// snapshots carry it with the embedding (a BC start hands both to DPAIL); actors never call
+/// it: they draw z from the uniform prior, once per episode.
+#[derive(Module, Debug)]
+pub struct LatentCodes {
+    /// K × dim.
+    embedding: Param<Tensor<2>>,
+    posterior: Vec<Linear>,
+    codes: usize,
+}
+
+impl LatentCodes {
+    fn new(cfg: &ModelConfig, device: &Device) -> Self {
+        let (k, hidden) = (cfg.latent_codes, cfg.latent_hidden);
+        let input = cfg.horizon * cfg.transition_dim();
+        Self {
+            // On the scale of the step embedding's output (its Linear layers' U(±1/√fan_in)
+            // weights give entries of about ±0.5), so a code moves the blocks from the start.
+            embedding: Initializer::Normal {
+                mean: 0.0,
+                std: 0.5,
+            }
+            .init([k, cfg.dim], device),
+            posterior: vec![
+                LinearConfig::new(input, hidden).init(device),
+                LinearConfig::new(hidden, hidden).init(device),
+                LinearConfig::new(hidden, k).init(device),
+            ],
+            codes: k,
+        }
+    }
+
+    /// Logits of q_φ(z | τ⁰) for windows (B, H, D): (B, K).
+    fn logits(&self, windows: Tensor<3>) -> Tensor<2> {
+        let [b, h, d] = windows.dims();
+        let mut x = windows.reshape([b, h * d]);
+        let last = self.posterior.len() - 1;
+        for (i, layer) in self.posterior.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last {
+                x = mish(x);
+            }
+        }
+        x
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct TemporalUnet {
     time1: Linear,
@@ -246,6 +306,7 @@ pub struct TemporalUnet {
     ups: Vec<UpLevel>,
     final_block: Conv1dBlock,
     final_conv: TemporalConv,
+    latent: Option<LatentCodes>,
     dim: usize,
 }
 
@@ -288,6 +349,7 @@ impl TemporalUnet {
             ups,
             final_block: Conv1dBlock::new(cfg.dim, cfg.dim, cfg.kernel, cfg.groups, device),
             final_conv: TemporalConv::new(cfg.dim, transition, 1, 1, device),
+            latent: (cfg.latent_codes > 0).then(|| LatentCodes::new(cfg, device)),
             dim: cfg.dim,
         }
     }
@@ -308,10 +370,32 @@ impl TemporalUnet {
     }
 
     /// x: (B, H, D) windows, t: (B,) diffusion steps as floats → predicted noise (B, H, D).
+    /// A latent-conditioned net run without codes adds no code embedding.
     pub fn forward(&self, x: Tensor<3>, t: Tensor<1>) -> Tensor<3> {
-        let temb = self
+        self.forward_coded(x, t, None)
+    }
+
+    /// The latent codes K (0: an unconditioned net).
+    pub fn latent_codes(&self) -> usize {
+        self.latent.as_ref().map_or(0, |l| l.codes)
+    }
+
+    /// The posterior's logits over the codes for windows (B, H, D), normalised: (B, K); None
+    /// for an unconditioned net.
+    pub fn posterior_logits(&self, windows: Tensor<3>) -> Option<Tensor<2>> {
+        self.latent.as_ref().map(|l| l.logits(windows))
+    }
+
+    /// [`TemporalUnet::forward`] with each window's code given as a (B, K) row (one-hot, or
+    /// any weights over the codes), whose embedding is added to the step embedding. Ignored
+    /// by an unconditioned net.
+    pub fn forward_coded(&self, x: Tensor<3>, t: Tensor<1>, codes: Option<Tensor<2>>) -> Tensor<3> {
+        let mut temb = self
             .time2
             .forward(mish(self.time1.forward(self.step_embedding(t))));
+        if let (Some(l), Some(c)) = (&self.latent, codes) {
+            temb = temb + c.matmul(l.embedding.val());
+        }
         // Channels-last throughout: (B, H, D) is already (batch, time, channels).
         let mut x = x;
         let mut skips = Vec::with_capacity(self.downs.len());
