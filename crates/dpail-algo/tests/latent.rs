@@ -5,32 +5,20 @@
 use burn::prelude::*;
 use dpail_algo::objective::{Windows, mutual_information};
 use dpail_algo::{DpailConfig, Trainer};
-use dpail_model::{DiffusionPolicy, ModelConfig, Normalizer, load_policy, save_policy};
+use dpail_model::{DiffusionPolicy, ModelConfig, load_policy, save_policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
+mod support;
+use support::{point_windows, policy, small};
+
 fn latent(obs: usize, act: usize, horizon: usize, codes: usize) -> ModelConfig {
     ModelConfig {
-        obs_dim: obs,
-        act_dim: act,
-        horizon,
-        dim: 16,
-        dim_mults: vec![1, 2],
         latent_codes: codes,
         latent_hidden: 64,
-        ..ModelConfig::default()
+        ..small(obs, act, horizon)
     }
-}
-
-fn policy(cfg: &ModelConfig, seed: u64) -> DiffusionPolicy {
-    let device = Device::flex();
-    device.seed(seed);
-    DiffusionPolicy::new(
-        cfg.clone(),
-        Normalizer::identity(cfg.transition_dim()),
-        &device,
-    )
 }
 
 fn logits(rows: &[[f32; 3]]) -> Tensor<2> {
@@ -137,14 +125,6 @@ fn a_code_changes_the_output_and_policy_files_carry_it() {
     let many = vec![0.1f32; 4 * 16];
     let draw = |seed| p.sample_windows(&many, 1.0, &mut ChaCha8Rng::seed_from_u64(seed));
     assert_eq!(draw(7), draw(7));
-}
-
-/// Windows whose every step is (state 0, the same 2-D action point).
-fn point_windows(points: &[[f32; 2]], h: usize) -> Vec<f32> {
-    points
-        .iter()
-        .flat_map(|p| (0..h).flat_map(move |_| [0.0, p[0], p[1]]))
-        .collect()
 }
 
 /// Diffusion-BC on four separated modes with four codes: the posterior comes to split the

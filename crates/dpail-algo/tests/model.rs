@@ -10,26 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-fn small(obs: usize, act: usize, horizon: usize) -> ModelConfig {
-    ModelConfig {
-        obs_dim: obs,
-        act_dim: act,
-        horizon,
-        dim: 16,
-        dim_mults: vec![1, 2],
-        ..ModelConfig::default()
-    }
-}
-
-fn policy(cfg: &ModelConfig, seed: u64) -> DiffusionPolicy {
-    let device = Device::flex();
-    device.seed(seed);
-    DiffusionPolicy::new(
-        cfg.clone(),
-        Normalizer::identity(cfg.transition_dim()),
-        &device,
-    )
-}
+mod support;
+use support::{point_windows, policy, small};
 
 fn random_windows(n: usize, len: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -502,14 +484,6 @@ fn save_then_load_gives_identical_outputs_and_refuses_other_shapes() {
             .to_string()
             .contains("corrupt")
     );
-}
-
-/// Windows whose every step is (state 0, the same 2-D action point).
-fn point_windows(points: &[[f32; 2]], h: usize) -> Vec<f32> {
-    points
-        .iter()
-        .flat_map(|p| (0..h).flat_map(move |_| [0.0, p[0], p[1]]))
-        .collect()
 }
 
 fn modes_of(actions: &[f32], h: usize, modes: &[[f32; 2]]) -> Vec<usize> {
