@@ -50,6 +50,13 @@ pub struct EvalArgs {
     expert: PathBuf,
     #[arg(long, default_value_t = 10)]
     episodes: usize,
+    /// Evaluate in another task with the same observation and action spaces than the one the
+    /// expert was trained for (e.g. the Ant's +x expert on AntGoal's goal 0); default: its own.
+    #[arg(long, requires = "mode")]
+    env: Option<String>,
+    /// The mode (direction or goal) to evaluate in, with --env.
+    #[arg(long, requires = "env")]
+    mode: Option<usize>,
 }
 
 pub fn run(cmd: ExpertsCommand) -> anyhow::Result<()> {
@@ -171,12 +178,35 @@ fn eval_expert(a: EvalArgs) -> anyhow::Result<()> {
         a.expert.clone()
     };
     let (mut policy, meta) = ExpertPolicy::load(&path)?;
+    let trained_for = policy.env.clone();
+    if let (Some(env), Some(mode)) = (&a.env, a.mode) {
+        let spec = dpail_env::spec_of(env)?;
+        if spec.obs_dim != policy.input.obs_dim || spec.act_dim != policy.act_dim() {
+            anyhow::bail!(
+                "{}: an expert for {} (observations {}, actions {}), not for {env} ({}, {})",
+                path.display(),
+                policy.env,
+                policy.input.obs_dim,
+                policy.act_dim(),
+                spec.obs_dim,
+                spec.act_dim
+            );
+        }
+        if mode >= spec.num_modes.max(1) {
+            anyhow::bail!(
+                "--mode {mode}: {env} has modes 0..{}",
+                spec.num_modes.max(1)
+            );
+        }
+        policy.env = env.clone();
+        policy.mode = mode;
+    }
     let mut env = dpail_env::make(&policy.env, Some(policy.mode))?;
     let r = train::evaluate(&mut policy, env.as_mut(), a.episodes)?;
     outln!(
         "{}",
         serde_json::json!({
-            "expert": path, "env": policy.env, "mode": policy.mode,
+            "expert": path, "env": policy.env, "mode": policy.mode, "trained_for": trained_for,
             "trained_step": meta.get("step"), "episodes": a.episodes,
             "return_mean": r.return_mean, "returns": r.returns,
             "progress_mean": r.progress_mean, "displacement_mean": r.displacement_mean,

@@ -422,3 +422,41 @@ fn demos_generate_with_the_planner_records_and_guards_its_partial_file() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("only mpc.KEY=VALUE"));
 }
+
+/// `dpail experts eval --env E --mode M` runs an expert in another task of the same spaces
+/// (the Ant's +x expert on AntGoal's goal 0, as its transfer is checked) and refuses one whose
+/// spaces differ, or a mode the task does not have.
+#[test]
+fn an_expert_is_evaluated_in_another_task_of_the_same_spaces_only() {
+    let expert = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/experts/ant-v3/mode0.safetensors"
+    );
+    let out = run_ok(dpail().args([
+        "experts",
+        "eval",
+        expert,
+        "--episodes",
+        "1",
+        "--env",
+        "antgoal-v3",
+        "--mode",
+        "0",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(v["env"], "antgoal-v3", "{v}");
+    assert_eq!(v["trained_for"], "ant-v3", "{v}");
+    assert_eq!(v["returns"].as_array().map(Vec::len), Some(1), "{v}");
+    for (env, mode, want) in [
+        ("halfcheetah-v3", "0", "not for halfcheetah-v3"),
+        ("antgoal-v3", "8", "--mode 8"),
+    ] {
+        let out = dpail()
+            .args(["experts", "eval", expert, "--env", env, "--mode", mode])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{err}");
+    }
+}
