@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 mod support;
-use support::{point_windows, policy, small};
+use support::{FOUR_MODES, bc_trainer, mode_samples, point_windows, policy, small};
 
 fn latent(obs: usize, act: usize, horizon: usize, codes: usize) -> ModelConfig {
     ModelConfig {
@@ -135,26 +135,12 @@ fn each_code_comes_to_pick_one_of_four_modes() {
     let h = 4;
     let cfg = latent(1, 2, h, 4);
     let p = policy(&cfg, 12);
-    let modes = [[0.6f32, 0.6], [-0.6, 0.6], [-0.6, -0.6], [0.6, -0.6]];
+    let modes = FOUR_MODES;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut t = Trainer::new(
-        &p,
-        DpailConfig {
-            lr: 2e-3,
-            ..DpailConfig::default()
-        },
-        &Device::flex(),
-    );
+    let mut t = bc_trainer(&p);
     let mut mi = Vec::new();
     for _ in 0..2500 {
-        let points: Vec<[f32; 2]> = (0..64)
-            .map(|_| {
-                let m = modes[rng.random_range(0..4)];
-                let (a, b): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
-                [m[0] + (a * 0.05) as f32, m[1] + (b * 0.05) as f32]
-            })
-            .collect();
-        let batch = point_windows(&points, h);
+        let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
         t.bc_step(
             Windows {
                 data: &batch,

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 mod support;
-use support::{point_windows, policy, small};
+use support::{FOUR_MODES, bc_trainer, mode_samples, point_windows, policy, small};
 
 fn random_windows(n: usize, len: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -502,17 +502,6 @@ fn modes_of(actions: &[f32], h: usize, modes: &[[f32; 2]]) -> Vec<usize> {
     counts
 }
 
-fn mode_samples(rng: &mut ChaCha8Rng, modes: &[[f32; 2]], n: usize, std: f64) -> Vec<[f32; 2]> {
-    (0..n)
-        .map(|_| {
-            let m = modes[rng.random_range(0..modes.len())];
-            let nx: f64 = rng.sample(StandardNormal);
-            let ny: f64 = rng.sample(StandardNormal);
-            [m[0] + (nx * std) as f32, m[1] + (ny * std) as f32]
-        })
-        .collect()
-}
-
 #[test]
 fn diffusion_bc_covers_four_separated_modes() {
     bc_covers_four_separated_modes(Prediction::Epsilon);
@@ -531,16 +520,9 @@ fn bc_covers_four_separated_modes(prediction: Prediction) {
         ..small(1, 2, h)
     };
     let p = policy(&cfg, 12);
-    let modes = [[0.6, 0.6], [-0.6, 0.6], [-0.6, -0.6], [0.6, -0.6]];
+    let modes = FOUR_MODES;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut t = Trainer::new(
-        &p,
-        DpailConfig {
-            lr: 2e-3,
-            ..DpailConfig::default()
-        },
-        &Device::flex(),
-    );
+    let mut t = bc_trainer(&p);
     for _ in 0..2500 {
         let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
         t.bc_step(
