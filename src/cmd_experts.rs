@@ -192,12 +192,7 @@ fn eval_expert(a: EvalArgs) -> anyhow::Result<()> {
                 spec.act_dim
             );
         }
-        if mode >= spec.num_modes.max(1) {
-            anyhow::bail!(
-                "--mode {mode}: {env} has modes 0..{}",
-                spec.num_modes.max(1)
-            );
-        }
+        // An out-of-range mode is refused by `dpail_env::make` below (EnvError::BadMode).
         policy.env = env.clone();
         policy.mode = mode;
     }

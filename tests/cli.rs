@@ -449,7 +449,7 @@ fn an_expert_is_evaluated_in_another_task_of_the_same_spaces_only() {
     assert_eq!(v["returns"].as_array().map(Vec::len), Some(1), "{v}");
     for (env, mode, want) in [
         ("halfcheetah-v3", "0", "not for halfcheetah-v3"),
-        ("antgoal-v3", "8", "--mode 8"),
+        ("antgoal-v3", "8", "mode 8 out of range"),
     ] {
         let out = dpail()
             .args(["experts", "eval", expert, "--env", env, "--mode", mode])

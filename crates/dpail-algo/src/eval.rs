@@ -179,7 +179,8 @@ pub fn run_episodes(
         let codes: Vec<Option<usize>> = (0..n)
             .map(|i| episode_code(k, spec.latent, seed + (next + i) as u64))
             .collect();
-        let plan_codes: Vec<usize> = codes.iter().map(|c| c.unwrap_or(0)).collect();
+        // Every episode's code, or None for a policy without codes.
+        let plan_codes: Option<Vec<usize>> = codes.iter().copied().collect();
         let mut recs: Vec<EpisodeRecord> = (0..n)
             .map(|i| EpisodeRecord {
                 code: codes[i],
@@ -204,7 +205,7 @@ pub fn run_episodes(
                 let fresh = policy.plan(
                     &obs,
                     &need,
-                    Some(&plan_codes),
+                    plan_codes.as_deref(),
                     execute,
                     spec.temperature,
                     &mut rng,
