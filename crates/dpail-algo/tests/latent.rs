@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 mod support;
-use support::{FOUR_MODES, bc_trainer, mode_samples, point_windows, policy, small};
+use support::{FOUR_MODES, bc_on_four_modes, bc_trainer, policy, small};
 
 fn latent(obs: usize, act: usize, horizon: usize, codes: usize) -> ModelConfig {
     ModelConfig {
@@ -139,17 +139,9 @@ fn each_code_comes_to_pick_one_of_four_modes() {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut t = bc_trainer(&p);
     let mut mi = Vec::new();
-    for _ in 0..2500 {
-        let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
-        t.bc_step(
-            Windows {
-                data: &batch,
-                count: 64,
-            },
-            1.0,
-        );
-        mi.push(t.last_latent().mutual_information);
-    }
+    bc_on_four_modes(&mut t, &mut rng, h, 2500, |t| {
+        mi.push(t.last_latent().mutual_information)
+    });
     let late = mi[mi.len() - 100..].iter().sum::<f64>() / 100.0;
     assert!(
         mi[0] < 0.5,

@@ -11,7 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 mod support;
-use support::{FOUR_MODES, bc_trainer, mode_samples, point_windows, policy, small};
+use support::{
+    FOUR_MODES, bc_on_four_modes, bc_trainer, mode_samples, point_windows, policy, small,
+};
 
 fn random_windows(n: usize, len: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -523,16 +525,7 @@ fn bc_covers_four_separated_modes(prediction: Prediction) {
     let modes = FOUR_MODES;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut t = bc_trainer(&p);
-    for _ in 0..2500 {
-        let batch = point_windows(&mode_samples(&mut rng, &modes, 64, 0.05), h);
-        t.bc_step(
-            Windows {
-                data: &batch,
-                count: 64,
-            },
-            1.0,
-        );
-    }
+    bc_on_four_modes(&mut t, &mut rng, h, 2500, |_| {});
     let mut trained = p.clone();
     trained.net = t.theta_plain();
     let actions = trained.sample_actions(&vec![0.0; 1000], 1.0, &mut ChaCha8Rng::seed_from_u64(5));

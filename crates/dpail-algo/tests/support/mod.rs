@@ -19,14 +19,23 @@ pub fn small(obs: usize, act: usize, horizon: usize) -> ModelConfig {
     }
 }
 
+/// A policy of `cfg` initialised from `seed`. The device's random stream is one for the whole
+/// process and burn initialises parameters lazily, so tests running side by side would
+/// interleave their draws: the seeding and every parameter's first draw (forced here by
+/// reading the weights) happen under one lock, so a seed gives the same weights whatever else
+/// runs.
 pub fn policy(cfg: &ModelConfig, seed: u64) -> DiffusionPolicy {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = INIT.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     device.seed(seed);
-    DiffusionPolicy::new(
+    let p = DiffusionPolicy::new(
         cfg.clone(),
         Normalizer::identity(cfg.transition_dim()),
         &device,
-    )
+    );
+    dpail_model::checkpoint::weights_to_bytes(&p.net);
+    p
 }
 
 /// Windows whose every step is (state 0, the same 2-D action point).
@@ -62,4 +71,26 @@ pub fn bc_trainer(p: &DiffusionPolicy) -> Trainer {
         },
         &Device::flex(),
     )
+}
+
+/// `steps` Diffusion-BC steps of `t` on batches of 64 windows of horizon `h` drawn from
+/// [`FOUR_MODES`] (noise 0.05), calling `after` with the trainer after each step.
+pub fn bc_on_four_modes(
+    t: &mut Trainer,
+    rng: &mut ChaCha8Rng,
+    h: usize,
+    steps: usize,
+    mut after: impl FnMut(&Trainer),
+) {
+    for _ in 0..steps {
+        let batch = point_windows(&mode_samples(rng, &FOUR_MODES, 64, 0.05), h);
+        t.bc_step(
+            dpail_algo::objective::Windows {
+                data: &batch,
+                count: 64,
+            },
+            1.0,
+        );
+        after(t);
+    }
 }
