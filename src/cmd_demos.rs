@@ -227,6 +227,13 @@ fn generate_locomotion(
             path.clone()
         };
         let (policy, meta) = ExpertPolicy::load(&file)?;
+        if env == "antgoal-v3" && policy.env == "ant-v3" {
+            // The Ant's running expert walks to AntGoal's goals steered (dpail_experts::steer).
+            if experts.len() != 1 {
+                anyhow::bail!("one ant-v3 expert walks to every goal of {env}: give it alone");
+            }
+            return generate_steered(env, policy, &file, &meta, modes, cfg, out);
+        }
         if policy.env != env {
             anyhow::bail!(
                 "{}: an expert for {}, not {env}",
@@ -263,6 +270,40 @@ fn generate_locomotion(
         policies.push(policy);
     }
     record_to(env, &mut policies, "sac-experts", sources, &cfg, out)
+}
+
+/// `demos generate --env antgoal-v3 --expert <an ant-v3 expert>`: the Ant's expert, turned to
+/// +x, walks to every requested goal (default: all eight), steered.
+fn generate_steered(
+    env: &str,
+    policy: dpail_experts::ExpertPolicy,
+    file: &Path,
+    meta: &dpail_io::Metadata,
+    modes: &[usize],
+    cfg: dpail_experts::RecordConfig,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let spec = dpail_env::spec_of(env)?;
+    let modes: Vec<usize> = if modes.is_empty() {
+        (0..spec.num_modes).collect()
+    } else {
+        modes.to_vec()
+    };
+    let mut seekers = modes
+        .iter()
+        .map(|&m| dpail_experts::GoalSeeker::new(policy.clone(), m))
+        .collect::<Result<Vec<_>, _>>()?;
+    let sources = modes
+        .iter()
+        .map(|&m| {
+            serde_json::json!({
+                "mode": m, "file": file, "method": "steered", "trained_env": policy.env,
+                "trained_mode": meta.get("mode"), "trained_step": meta.get("step"),
+                "trained_eval": meta.get("eval"),
+            })
+        })
+        .collect();
+    record_to(env, &mut seekers, "sac-expert-steered", sources, &cfg, out)
 }
 
 /// `demos generate --mpc`: the MPPI planner records every requested mode (default: all).

@@ -460,3 +460,71 @@ fn an_expert_is_evaluated_in_another_task_of_the_same_spaces_only() {
         assert!(err.contains(want), "{err}");
     }
 }
+
+/// `dpail demos generate --env antgoal-v3 --expert <the Ant's +x expert>` walks it to the goals
+/// asked for, steered, each episode walking there and staying for its 1000 steps; two experts
+/// are refused (one walks to every goal).
+#[test]
+fn the_ant_expert_records_antgoal_demonstrations_steered() {
+    let expert = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/experts/ant-v3/mode0.safetensors"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("antgoal.safetensors");
+    let file_s = file.to_str().unwrap();
+    let out = run_ok(dpail().args([
+        "demos",
+        "generate",
+        "--env",
+        "antgoal-v3",
+        "--expert",
+        expert,
+        "--modes",
+        "1,6",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--max-attempts",
+        "3",
+        "--out",
+        file_s,
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(v["generator"], "sac-expert-steered", "{v}");
+    assert_eq!(v["episodes"], 4, "{v}");
+    for goal in ["1", "6"] {
+        assert_eq!(v["reached"][goal]["goal_reached"], 2, "{v}");
+    }
+    assert!(
+        v["episode_lengths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|l| l.as_u64() == Some(1000)),
+        "{v}"
+    );
+    assert_eq!(v["params"]["experts"][1]["method"], "steered", "{v}");
+    let out = dpail()
+        .args([
+            "demos",
+            "generate",
+            "--env",
+            "antgoal-v3",
+            "--expert",
+            expert,
+            "--expert",
+            expert,
+            "--out",
+            file_s,
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("give it alone"), "{err}");
+    // The refused command left the dataset as it was.
+    let after = dpail_data::Dataset::read(&file).unwrap();
+    assert_eq!(after.episodes.len(), 4);
+}

@@ -306,7 +306,10 @@ impl Env for Locomotion {
             .iter()
             .map(|p| p + healthy_reward - ctrl_cost - contact_cost)
             .collect();
-        let terminated = !healthy || success;
+        // AntGoal's episode goes on at its goal, as the authors' MultimodalAntGoal does: their
+        // expert buffers walk there and stay for the rest of the 1000 steps, and their
+        // evaluation sums the progress over the whole episode (leaving the goal costs it).
+        let terminated = !healthy;
         let truncated = !terminated && self.elapsed >= self.spec.max_episode_steps;
         self.done = terminated || truncated;
         Ok(Step {

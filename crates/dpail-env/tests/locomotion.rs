@@ -167,7 +167,7 @@ fn termination_rules() {
 }
 
 #[test]
-fn antgoal_succeeds_at_its_goal() {
+fn antgoal_succeeds_at_its_goal_and_goes_on() {
     let goals = antgoal_goals();
     assert_eq!(goals.len(), 8);
     for (g, xy) in goals.iter().enumerate() {
@@ -177,8 +177,9 @@ fn antgoal_succeeds_at_its_goal() {
         (q[0], q[1], q[2], q[3]) = (xy[0] * 0.99, xy[1] * 0.99, 0.55, 1.0);
         e.set_qpos_qvel(&q, &[0.0; 14]).unwrap();
         let s = e.step(&[0.0; 8]).unwrap();
+        // Success does not end the episode (the authors' env): the Ant may stay.
         assert!(
-            s.info.success && s.terminated,
+            s.info.success && !s.terminated && !s.truncated,
             "goal {g}: distance {:?}",
             s.info.goal_distances
         );

@@ -6,11 +6,13 @@
 //!   modes SAC does not master within this machine's budget; nothing to train.
 //!
 //! [`record`] runs either for a number of episodes per mode and writes the dataset;
-//! [`symmetry`] lets one Ant expert act for every direction of its quarter-turn orbit.
+//! [`symmetry`] lets one Ant expert act for every direction of its quarter-turn orbit, and
+//! [`steer`] walks it to each of AntGoal's goals.
 
 pub mod mpc;
 pub mod record;
 pub mod sac;
+pub mod steer;
 pub mod symmetry;
 
 pub use mpc::{Mpc, MpcConfig, MpcError};
@@ -19,3 +21,4 @@ pub use sac::{
     ExpertConfig, ExpertError, ExpertFileError, ExpertPolicy, ExpertRun, ExpertRunConfig, InputMap,
     Progress, Sac, SacConfig,
 };
+pub use steer::{GoalSeeker, SteerError};

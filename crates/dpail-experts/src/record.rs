@@ -28,8 +28,8 @@ pub struct RecordConfig {
     pub action_noise: f64,
     /// Fixes every episode's reset and noise.
     pub seed: u64,
-    /// Tries per episode: one that ends early (a fall, not a reached goal) is recorded again
-    /// from another reset, up to this many times, the last try kept whatever it did. Each
+    /// Tries per episode: one that ends early (a fall) or, in AntGoal, does not end at its goal
+    /// is recorded again from another reset, up to this many times, the last try kept whatever it did. Each
     /// try's seed says which try it is ([`attempt_seed`]), so the dataset shows how many
     /// episodes were recorded again. 1: every episode as it comes.
     pub max_attempts: usize,
@@ -123,6 +123,9 @@ pub enum Failure {
     Fell,
     /// The torso tilted past [`RecordConfig::max_tilt`].
     Flipped,
+    /// A goal task's episode ran to its time limit and did not end at its goal (AntGoal's
+    /// demonstrations walk to their goal and stay, as the authors' do).
+    Missed,
 }
 
 impl std::fmt::Display for Failure {
@@ -130,6 +133,7 @@ impl std::fmt::Display for Failure {
         f.write_str(match self {
             Self::Fell => "ended early (a fall)",
             Self::Flipped => "tilted past max_tilt (flipped)",
+            Self::Missed => "did not end at its goal",
         })
     }
 }
@@ -215,6 +219,8 @@ pub fn record<D: Demonstrator>(
             let seed = attempt_seed(config.seed, mode, e, attempt);
             let (ep, failed) =
                 run_episode(env, expert, seed, &noise, config, &spec, &mut *progress)?;
+            let failed = failed
+                .or_else(|| missed_goal(&ep, env_name, spec.obs_dim).then_some(Failure::Missed));
             let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
             let Some(why) = failed.filter(|_| attempt + 1 < tries) else {
                 return Ok((ep, ret));
@@ -297,10 +303,14 @@ pub fn record<D: Demonstrator>(
 }
 
 /// Why a recorded episode failed, if it did, by the test [`run_episode`] makes as it runs:
-/// it ended early ([`ended_early`]) or, with `config.max_tilt`, some state's torso tilts past it.
+/// it ended early ([`ended_early`]), a goal task's did not end at its goal, or, with
+/// `config.max_tilt`, some state's torso tilts past it.
 fn failure(ep: &Episode, env_name: &str, obs_dim: usize, config: &RecordConfig) -> Option<Failure> {
     if ended_early(ep, env_name, obs_dim) {
         return Some(Failure::Fell);
+    }
+    if missed_goal(ep, env_name, obs_dim) {
+        return Some(Failure::Missed);
     }
     let (kind, limit) = (env::LocomotionKind::by_name(env_name)?, config.max_tilt?);
     // The observation begins with qpos, whose first 7 entries are all the tilt reads.
@@ -313,8 +323,30 @@ fn failure(ep: &Episode, env_name: &str, obs_dim: usize, config: &RecordConfig) 
         .then_some(Failure::Flipped)
 }
 
+/// Whether a goal task's episode (AntGoal's) ran to its time limit and did not end within
+/// `ANTGOAL_SUCCESS` of its goal: the authors' expert buffers walk to the goal and stay there.
+fn missed_goal(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
+    let Some(kind @ env::LocomotionKind::AntGoal) = env::LocomotionKind::by_name(env_name) else {
+        return false;
+    };
+    if ep.terminated || !ep.truncated || ep.next_observations.len() < obs_dim {
+        return false;
+    }
+    let last = &ep.next_observations[ep.next_observations.len() - obs_dim..];
+    !within_goal(kind, last, ep.mode)
+}
+
+/// Whether the state `last` (float32, as stored) lies within `ANTGOAL_SUCCESS` of goal `mode`.
+fn within_goal(kind: env::LocomotionKind, last: &[f32], mode: usize) -> bool {
+    let at = kind.ground_position(&[f64::from(last[0]), f64::from(last[1])]);
+    env::antgoal_goals().get(mode).is_some_and(|g| {
+        ((at[0] - g[0]).powi(2) + (at[1] - g[1]).powi(2)).sqrt() < env::ANTGOAL_SUCCESS
+    })
+}
+
 /// Whether a recorded episode ended early: terminated, and not on AntGoal's goal (within
-/// `ANTGOAL_SUCCESS` of it at its last state).
+/// `ANTGOAL_SUCCESS` of it at its last state: AntGoal's episodes ended at the goal when the
+/// MPPI dataset was recorded; they now go on, as the authors' do).
 fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
     if !ep.terminated || ep.next_observations.len() < obs_dim {
         return false;
@@ -322,10 +354,7 @@ fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
     match env::LocomotionKind::by_name(env_name) {
         Some(kind @ env::LocomotionKind::AntGoal) => {
             let last = &ep.next_observations[ep.next_observations.len() - obs_dim..];
-            let at = kind.ground_position(&[f64::from(last[0]), f64::from(last[1])]);
-            env::antgoal_goals().get(ep.mode).is_none_or(|g| {
-                ((at[0] - g[0]).powi(2) + (at[1] - g[1]).powi(2)).sqrt() >= env::ANTGOAL_SUCCESS
-            })
+            !within_goal(kind, last, ep.mode)
         }
         _ => true,
     }

@@ -7,6 +7,9 @@
 //! the +x expert acts for +y by seeing the state turned into its own frame and its action
 //! turned back. `tests/symmetry.rs` checks the map against MuJoCo step by step.
 //!
+//! The world also turns by any angle with the body carried along ([`yaw_obs`]): that is how
+//! [`crate::steer::GoalSeeker`] lets the +x expert walk to any point.
+//!
 //! Observation layout (29): qpos x, y, z, quaternion (w, x, y, z), joints hip_1, ankle_1, …,
 //! hip_4, ankle_4; qvel linear (world frame), angular (body frame), joint velocities.
 //! Action layout (8), gym's actuator order: hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2,
@@ -91,6 +94,56 @@ pub fn unturn_action(a: &[f64], turns: usize) -> Vec<f64> {
 
 pub fn turn_action(a: &[f64], turns: usize) -> Vec<f64> {
     (0..turns % 4).fold(a.to_vec(), |a, _| turn_action_once(&a))
+}
+
+/// The world turned by `angle` (rad, counter-clockwise) about the vertical through the origin,
+/// the body and its legs carried with it: the plane floor and vertical gravity make this a
+/// symmetry of the simulator for every angle (no relabelling, unlike the quarter turn, which
+/// also maps the body onto itself). Root position and linear velocity (world frame) turn,
+/// the orientation becomes q_z(angle) ⊗ q, and the body-frame angular velocity, the joints
+/// and the action stay as they are.
+pub fn yaw_obs(o: &[f64], angle: f64) -> Vec<f64> {
+    assert_eq!(o.len(), ANT_OBS_DIM, "an Ant observation has 29 values");
+    let (s, c) = angle.sin_cos();
+    let mut t = o.to_vec();
+    for base in [0, 15] {
+        (t[base], t[base + 1]) = (c * o[base] - s * o[base + 1], s * o[base] + c * o[base + 1]);
+    }
+    let (hs, hc) = (0.5 * angle).sin_cos();
+    let (w, x, y, z) = (o[3], o[4], o[5], o[6]);
+    (t[3], t[4], t[5], t[6]) = (
+        hc * w - hs * z,
+        hc * x - hs * y,
+        hc * y + hs * x,
+        hc * z + hs * w,
+    );
+    t
+}
+
+/// A PD action bringing the joints (observation order: hip_1, ankle_1, …) towards `pose`, in
+/// gym's actuator order, clipped to the action bounds.
+pub fn hold_action(o: &[f64], pose: &[f64; 8], kp: f64, kd: f64) -> Vec<f64> {
+    let mut a = vec![0.0; ANT_ACT_DIM];
+    for (leg, act) in ACTUATOR.iter().enumerate() {
+        for (part, &i) in act.iter().enumerate() {
+            let j = 2 * leg + part;
+            a[i] = (-kp * (o[7 + j] - pose[j]) - kd * o[21 + j]).clamp(-1.0, 1.0);
+        }
+    }
+    a
+}
+
+/// The torso's heading (rad): the yaw of its orientation quaternion (w, x, y, z).
+pub fn heading(o: &[f64]) -> f64 {
+    let (w, x, y, z) = (o[3], o[4], o[5], o[6]);
+    (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+}
+
+/// `a` wrapped into (−π, π].
+pub fn wrap_angle(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let r = a.rem_euclid(t);
+    if r > std::f64::consts::PI { r - t } else { r }
 }
 
 #[cfg(test)]

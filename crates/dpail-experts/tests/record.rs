@@ -391,3 +391,72 @@ fn tries_that_tilt_past_the_limit_are_recorded_again() {
     let again = resume(&cfg);
     assert_eq!(again.episodes, plain.episodes);
 }
+
+/// An AntGoal try that does not end at its goal missed it and is recorded again; a try that
+/// ends there is kept at once.
+#[test]
+fn antgoal_tries_that_miss_their_goal_are_recorded_again() {
+    use dpail_experts::record::{Failure, attempt_seed};
+    /// Stands still: never falls, never arrives.
+    struct Still;
+    impl Demonstrator for Still {
+        fn mode(&self) -> usize {
+            2
+        }
+        fn act(
+            &mut self,
+            _env: &dyn dpail_env::Env,
+            _obs: &[f64],
+        ) -> Result<Vec<f64>, RecordError> {
+            Ok(vec![0.0; 8])
+        }
+    }
+    let cfg = RecordConfig {
+        episodes_per_mode: 1,
+        action_noise: 0.0,
+        seed: 4,
+        max_attempts: 2,
+        max_tilt: None,
+    };
+    let mut whys = Vec::new();
+    let ds = dpail_experts::record(
+        "antgoal-v3",
+        &mut [Still],
+        "test",
+        vec![],
+        &cfg,
+        Vec::new(),
+        |_| Ok(()),
+        |p| {
+            if let RecordProgress::Retry { why, steps, .. } = p {
+                whys.push((why, steps));
+            }
+        },
+    )
+    .unwrap();
+    assert_eq!(whys, [(Failure::Missed, 1000)]);
+    // The last try is kept whatever it did.
+    assert_eq!(ds.episodes[0].seed, attempt_seed(4, 2, 0, 1));
+    assert!(ds.episodes[0].truncated && !ds.episodes[0].terminated);
+    assert_eq!(ds.meta.params["early_ends_redone"][2], 1);
+    // The steered +x expert ends at goal 2 on its first try.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/experts/ant-v3/mode0.safetensors");
+    let ant = ExpertPolicy::load(&path).unwrap().0;
+    let mut seeker = [dpail_experts::GoalSeeker::new(ant, 2).unwrap()];
+    let ds = dpail_experts::record(
+        "antgoal-v3",
+        &mut seeker,
+        "test",
+        vec![],
+        &cfg,
+        Vec::new(),
+        |_| Ok(()),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(ds.episodes[0].seed, attempt_seed(4, 2, 0, 0));
+    // It walked there and stayed for the episode's 1000 steps.
+    let ep = &ds.episodes[0];
+    assert!(!ep.terminated && ep.truncated && ep.len() == 1000);
+}
