@@ -423,15 +423,18 @@ fn demos_generate_with_the_planner_records_and_guards_its_partial_file() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("only mpc.KEY=VALUE"));
 }
 
+/// The shipped +x Ant expert.
+const ANT_EXPERT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/data/experts/ant-v3/mode0.safetensors"
+);
+
 /// `dpail experts eval --env E --mode M` runs an expert in another task of the same spaces
 /// (the Ant's +x expert on AntGoal's goal 0, as its transfer is checked) and refuses one whose
 /// spaces differ, or a mode the task does not have.
 #[test]
 fn an_expert_is_evaluated_in_another_task_of_the_same_spaces_only() {
-    let expert = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/data/experts/ant-v3/mode0.safetensors"
-    );
+    let expert = ANT_EXPERT;
     let out = run_ok(dpail().args([
         "experts",
         "eval",
@@ -466,10 +469,7 @@ fn an_expert_is_evaluated_in_another_task_of_the_same_spaces_only() {
 /// are refused (one walks to every goal).
 #[test]
 fn the_ant_expert_records_antgoal_demonstrations_steered() {
-    let expert = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/data/experts/ant-v3/mode0.safetensors"
-    );
+    let expert = ANT_EXPERT;
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("antgoal.safetensors");
     let file_s = file.to_str().unwrap();
