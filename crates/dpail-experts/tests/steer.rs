@@ -1,5 +1,5 @@
 //! The shipped +x Ant expert, steered, walks to every one of AntGoal's goals and stays there:
-//! the axis goals (where the unsteered expert walks past goal 0 in 4 of 5 episodes) and the
+//! the axis goals (where the unsteered expert runs on past goal 0) and the
 //! diagonal ones (which no quarter turn reaches).
 
 use std::path::Path;
