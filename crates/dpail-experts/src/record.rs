@@ -29,8 +29,8 @@ pub struct RecordConfig {
     /// Fixes every episode's reset and noise.
     pub seed: u64,
     /// Tries per episode: one that ends early (a fall) or, in AntGoal, does not end at its goal
-    /// is recorded again from another reset, up to this many times, the last try kept whatever it did. Each
-    /// try's seed says which try it is ([`attempt_seed`]), so the dataset shows how many
+    /// is recorded again from another reset, up to this many times, the last try kept
+    /// whatever it did. Each try's seed says which try it is ([`attempt_seed`]), so the dataset shows how many
     /// episodes were recorded again. 1: every episode as it comes.
     pub max_attempts: usize,
     /// A try whose torso tilts further than this from upright (rad) at any step has failed
@@ -219,8 +219,6 @@ pub fn record<D: Demonstrator>(
             let seed = attempt_seed(config.seed, mode, e, attempt);
             let (ep, failed) =
                 run_episode(env, expert, seed, &noise, config, &spec, &mut *progress)?;
-            let failed = failed
-                .or_else(|| missed_goal(&ep, env_name, spec.obs_dim).then_some(Failure::Missed));
             let ret: f64 = ep.rewards.iter().map(|&r| r as f64).sum();
             let Some(why) = failed.filter(|_| attempt + 1 < tries) else {
                 return Ok((ep, ret));
@@ -361,7 +359,8 @@ fn ended_early(ep: &Episode, env_name: &str, obs_dim: usize) -> bool {
 }
 
 /// One episode from the reset with `seed`; why it failed, if it did: it ended early (a fall,
-/// not a goal), or with `config.max_tilt` its torso tilted past that.
+/// not a goal), with `config.max_tilt` its torso tilted past that, or a goal task's ran out of
+/// time away from its goal.
 fn run_episode<D: Demonstrator>(
     env: &mut dyn Env,
     expert: &mut D,
@@ -396,10 +395,16 @@ fn run_episode<D: Demonstrator>(
         if step.done() {
             ep.terminated = step.terminated;
             ep.truncated = step.truncated;
+            // A goal task's try that ran out of time away from its goal (AntGoal's episodes go
+            // on at the goal, so a truncated one that ends there arrived and stayed).
+            let goal_task =
+                env::LocomotionKind::by_name(&spec.name) == Some(env::LocomotionKind::AntGoal);
             let why = if step.terminated && !step.info.success {
                 Some(Failure::Fell)
+            } else if flipped {
+                Some(Failure::Flipped)
             } else {
-                flipped.then_some(Failure::Flipped)
+                (step.truncated && goal_task && !step.info.success).then_some(Failure::Missed)
             };
             return Ok((ep, why));
         }

@@ -44,8 +44,8 @@ const SETTLE: f64 = 0.35;
 /// 150 N·m at gym's gear). Over 24 episodes (8 goals × 3 resets) all of these end within the
 /// success radius, the Ant standing there for about 800 of the 1000 steps with returns of
 /// 1040–1080 (kp 2 and kd 0.2 do as well with more effort; kp 0.3 leaves 3 of 24 outside).
-pub const HOLD_KP: f64 = 1.0;
-pub const HOLD_KD: f64 = 0.1;
+const HOLD_KP: f64 = 1.0;
+const HOLD_KD: f64 = 0.1;
 /// The pose the hold brakes towards: hips straight, each ankle in the middle of its range
 /// (gym's ant.xml: ankles 1 and 4 over 30°…70°, 2 and 3 over −70°…−30°), in observation order.
 const STAND: [f64; 8] = [0.0, 0.873, 0.0, -0.873, 0.0, -0.873, 0.0, 0.873];
@@ -59,8 +59,6 @@ pub struct GoalSeeker {
     /// The quarter turns of this walk (`None` before its first step).
     turns: Option<usize>,
     phase: Phase,
-    /// The hold's PD gains (kp, kd).
-    gains: (f64, f64),
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -101,14 +99,7 @@ impl GoalSeeker {
             goal,
             turns: None,
             phase: Phase::Walk,
-            gains: (HOLD_KP, HOLD_KD),
         })
-    }
-
-    /// The same seeker with other PD gains for its hold.
-    pub fn with_hold_gains(mut self, kp: f64, kd: f64) -> Self {
-        self.gains = (kp, kd);
-        self
     }
 
     /// The goal this seeker walks to.
@@ -128,7 +119,6 @@ impl GoalSeeker {
                 .round()
                 .rem_euclid(4.0) as usize
         });
-        self.turns = Some(k);
         let residual = wrap_angle(bearing - k as f64 * FRAC_PI_2);
         (yaw_obs(obs, -residual), k)
     }
@@ -163,12 +153,7 @@ impl Demonstrator for GoalSeeker {
             p => p,
         };
         if self.phase == Phase::Hold {
-            return Ok(symmetry::hold_action(
-                obs,
-                &STAND,
-                self.gains.0,
-                self.gains.1,
-            ));
+            return Ok(symmetry::hold_action(obs, &STAND, HOLD_KP, HOLD_KD));
         }
         let (seen, k) = self.frame(obs);
         // The expert turns what it is given by its own turns (to +x) and relabels its action
