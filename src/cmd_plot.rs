@@ -194,7 +194,7 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
             "generated, log(1 - D)",
             "expert log-ratio S_theta - S_old",
         ],
-        "gail" => [
+        "gail" | "drail" | "diffail" => [
             "PPO clipped surrogate loss (minimised)",
             "discriminator's terms",
             "expert, log D",
@@ -226,7 +226,7 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         ],
     )
     .map_err(err)?;
-    if evals.is_empty() && method == "gail" {
+    if evals.is_empty() && matches!(method.as_str(), "gail" | "drail" | "diffail") {
         panel(
             &panels[2],
             "the discriminator's mean logit",
@@ -273,7 +273,7 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         )
         .map_err(err)?;
     }
-    if method == "gail" {
+    if matches!(method.as_str(), "gail" | "drail" | "diffail") {
         // PPO has no sigmoid terms: the policy's step size instead.
         panel(
             &panels[3],

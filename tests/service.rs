@@ -1763,6 +1763,53 @@ fn gail_trains_through_the_actors_reproduces_and_resumes() {
     stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "gail", 6);
 }
 
+/// DRAIL and DiffAIL (GAIL's loop with a diffusion model as the discriminator) through the
+/// same service: each trains with its own discriminator (`dpail status` names the method), its
+/// discriminator's terms are log-likelihoods and its fit improves them, two runs from one seed learn the
+/// same thing (the diffusion draws follow the seed), and a stopped DRAIL run resumes to the
+/// end with its denoiser and random stream.
+#[test]
+fn drail_and_diffail_train_through_the_actors_reproduce_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = |method: &str, iterations: u64| {
+        let mut args = tiny_gail(iterations, 1000);
+        for kv in [
+            format!("learner.method={method}"),
+            "diffusion_discriminator.hidden=16".into(),
+            "diffusion_discriminator.layers=2".into(),
+            "diffusion_discriminator.steps=10".into(),
+            "diffusion_discriminator.reward_draws=2".into(),
+            "gail.discriminator_lr=1e-3".into(),
+            // Enough discriminator steps for its one-draw logits to part beyond their noise.
+            "learner.updates_per_iteration=40".into(),
+        ] {
+            args.extend(["--set".to_string(), kv]);
+        }
+        args
+    };
+    for method in ["drail", "diffail"] {
+        let runs = two_runs(&dir.path().join(method), &args(method, 4));
+        assert_eq!(runs[0].len(), 4, "{method}");
+        for it in &runs[0] {
+            let (l_expert, l_generated) = (it[5].as_f64().unwrap(), it[6].as_f64().unwrap());
+            assert!(l_expert < 0.0 && l_generated < 0.0, "{method}: {it}");
+        }
+        // The discriminator's objective, mean log D(expert) + mean log(1 − D(generated)),
+        // rises as it is fitted.
+        let fit = |it: &Value| it[5].as_f64().unwrap() + it[6].as_f64().unwrap();
+        assert!(
+            fit(&runs[0][3]) > fit(&runs[0][0]),
+            "{method}: the discriminator's log-likelihood {} → {}",
+            fit(&runs[0][0]),
+            fit(&runs[0][3])
+        );
+        assert_eq!(runs[0], runs[1], "lockstep {method} runs reproduce");
+    }
+    let mut slow = args("drail", 6);
+    slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
+    stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "drail", 6);
+}
+
 /// The actors mark the episodes that end by termination, and the learner counts them
 /// (`terminated_episodes` in `metrics.jsonl`) and hands them to GAIL: from a random policy
 /// Walker2d falls within a few dozen steps, so every iteration's rollouts hold such ends;

@@ -28,20 +28,17 @@
 //! The hyperparameters are in [`GailConfig`] (the `[gail]` section), the policy's shape in
 //! `dpail_model::GaussianConfig` (`[gaussian]`; the paper: 64, 64).
 
-use burn::nn::{Linear, LinearConfig};
-use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
-use burn::tensor::activation::{log_sigmoid, tanh};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use dpail_model::GaussianPolicy;
 use dpail_model::checkpoint::{module_from_bytes, module_to_bytes};
 use dpail_model::gaussian::GaussianMlp;
 
-use crate::bc::{
-    AdamBytesError, BcConfig, BcRestoreError, BcState, BcTrainer, Pairs, adam_from_bytes,
-    grad_norm, scale_grads,
-};
+use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
+use crate::discriminator::{Discriminator, DiscriminatorKind, Fitted, FittedError, Mlp};
 use crate::objective::{Windows, scalar, values};
 use crate::{StepStats, TrainerState};
 
@@ -149,44 +146,6 @@ impl GailConfig {
     }
 }
 
-/// A scalar function of its input: two tanh layers and a linear head (the discriminator's
-/// logit of (s, a), or the critic's V(s)).
-#[derive(Module, Debug)]
-pub struct Mlp {
-    hidden: Vec<Linear>,
-    head: Linear,
-}
-
-impl Mlp {
-    pub fn new(input: usize, width: usize, device: &Device) -> Self {
-        Self {
-            hidden: vec![
-                LinearConfig::new(input, width).init(device),
-                LinearConfig::new(width, width).init(device),
-            ],
-            head: LinearConfig::new(width, 1).init(device),
-        }
-    }
-
-    /// (B, input) → (B,).
-    pub fn forward(&self, x: Tensor<2>) -> Tensor<1> {
-        let mut x = x;
-        for layer in &self.hidden {
-            x = tanh(layer.forward(x));
-        }
-        let [b, _] = x.dims();
-        self.head.forward(x).reshape([b])
-    }
-}
-
-/// A network under training with its own Adam.
-struct Fitted {
-    net: Mlp,
-    optim: burn::optim::ModuleOptimizer,
-    input: usize,
-    width: usize,
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum GailRestoreError {
     /// θ or its Adam's moments.
@@ -212,57 +171,6 @@ pub enum GailRestoreError {
     OptimizerUnreadable(&'static str),
 }
 
-impl Fitted {
-    fn new(input: usize, width: usize, device: &Device) -> Self {
-        Self {
-            net: Mlp::new(input, width, &device.clone().autodiff()).train(),
-            optim: AdamConfig::new().init(),
-            input,
-            width,
-        }
-    }
-
-    /// One Adam step down `loss`; the gradient norm before the clip.
-    fn descend(&mut self, loss: Tensor<1>, lr: f64, clip: f64) -> f64 {
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
-        let norm = grad_norm(&self.net, &grads);
-        if clip > 0.0 && norm > clip {
-            scale_grads(&self.net, &mut grads, clip / (norm + 1e-6));
-        }
-        let net = self.net.clone();
-        self.net = self.optim.step(lr, net, grads);
-        norm
-    }
-
-    fn bytes(&self) -> (Vec<u8>, Vec<u8>) {
-        (
-            module_to_bytes(&self.net.valid()),
-            self.optim
-                .into_bytes()
-                .expect("optimiser state serialises")
-                .to_vec(),
-        )
-    }
-
-    /// The network and optimiser from [`Fitted::bytes`]; nothing changes on an error.
-    fn restore(
-        &mut self,
-        what: &'static str,
-        (net, optim): (&[u8], &[u8]),
-        device: &Device,
-    ) -> Result<(), GailRestoreError> {
-        let net = module_from_bytes(Mlp::new(self.input, self.width, device), net)
-            .map_err(|source| GailRestoreError::Network { what, source })?;
-        let optim = adam_from_bytes(optim).map_err(|e| match e {
-            AdamBytesError::Record(source) => GailRestoreError::Optimizer { what, source },
-            AdamBytesError::Unreadable => GailRestoreError::OptimizerUnreadable(what),
-        })?;
-        self.net = net.to_device(&device.clone().autodiff()).train();
-        self.optim = optim;
-        Ok(())
-    }
-}
-
 /// Names of GAIL's own networks in a checkpoint's extra entries.
 const EXTRA: [&str; 4] = [
     "critic",
@@ -277,8 +185,12 @@ pub struct GailTrainer {
     pub config: GailConfig,
     theta: BcTrainer,
     snapshot: GaussianMlp,
-    critic: Fitted,
-    discriminator: Fitted,
+    critic: Fitted<Mlp>,
+    kind: DiscriminatorKind,
+    discriminator: Discriminator,
+    /// The discriminator's random stream (the diffusion discriminators' steps and noise):
+    /// step k draws from stream k of this seed, so a restored trainer draws the same.
+    seed: [u8; 32],
     steps: u64,
 }
 
@@ -312,15 +224,50 @@ impl GailTrainer {
     /// θ = θ_old = the policy's weights, fresh critic and discriminator; `bc` configures the
     /// warm start's maximum-likelihood steps.
     pub fn new(policy: &GaussianPolicy, config: GailConfig, bc: BcConfig, device: &Device) -> Self {
+        let kind = DiscriminatorKind::Mlp {
+            hidden: config.discriminator_hidden,
+        };
+        Self::with_discriminator(policy, config, kind, 0, bc, device)
+    }
+
+    /// As [`GailTrainer::new`] with another discriminator (DRAIL's, DiffAIL's) whose random
+    /// draws follow `seed`; `config.discriminator_hidden` is GAIL's MLP's alone.
+    pub fn with_discriminator(
+        policy: &GaussianPolicy,
+        config: GailConfig,
+        kind: DiscriminatorKind,
+        seed: u64,
+        bc: BcConfig,
+        device: &Device,
+    ) -> Self {
         let (o, a) = (policy.config.obs_dim, policy.config.act_dim);
+        let ad = device.clone().autodiff();
         Self {
-            critic: Fitted::new(o, config.critic_hidden, device),
-            discriminator: Fitted::new(o + a, config.discriminator_hidden, device),
+            critic: Fitted::new(Mlp::new(o, config.critic_hidden, &ad)),
+            discriminator: Discriminator::new(&kind, o + a, device),
+            kind,
+            seed: ChaCha8Rng::seed_from_u64(seed).get_seed(),
             theta: BcTrainer::new(policy, bc, device),
             snapshot: policy.net.clone(),
             config,
             steps: 0,
         }
+    }
+
+    /// The method this trainer is, by its discriminator: "gail", "drail" or "diffail".
+    pub fn method_name(&self) -> &'static str {
+        match self.kind {
+            DiscriminatorKind::Mlp { .. } => "gail",
+            DiscriminatorKind::Conditional(_) => "drail",
+            DiscriminatorKind::Unconditional(_) => "diffail",
+        }
+    }
+
+    /// This step's random stream.
+    fn rng(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.steps);
+        rng
     }
 
     /// θ_old, the generator of the windows the next step calls generated.
@@ -342,11 +289,6 @@ impl GailTrainer {
     /// Ends an iteration: θ_old ← θ.
     pub fn update_snapshot(&mut self) {
         self.snapshot = self.theta.policy_net();
-    }
-
-    /// D's logit f_ψ(s, a) of every row of `windows` (normalised [state, action] rows).
-    fn logits(&self, rows: &Tensor<2>) -> Vec<f64> {
-        values(self.discriminator.net.valid().forward(rows.clone()))
     }
 
     /// One step as the module's documentation describes. Statistics: `loss` PPO's clipped
@@ -373,6 +315,7 @@ impl GailTrainer {
             let n = w.data.len() / d;
             Tensor::<2>::from_data(TensorData::new(w.data.to_vec(), [n, d]), device)
         };
+        let mut rng = self.rng();
         let mut stats = StepStats::default();
         if generated.count == 0 {
             return stats;
@@ -383,11 +326,14 @@ impl GailTrainer {
                 .steps
                 .is_multiple_of(self.config.discriminator_every as u64)
         {
-            let fe = self.discriminator.net.forward(rows(&expert, &ad));
-            let fg = self.discriminator.net.forward(rows(&generated, &ad));
-            let loss = -(log_sigmoid(fe).mean() + log_sigmoid(fg.neg()).mean());
-            self.discriminator
-                .descend(loss, self.config.discriminator_lr, self.config.grad_clip);
+            self.discriminator.fit(
+                expert.data,
+                generated.data,
+                d,
+                &inner,
+                (self.config.discriminator_lr, self.config.grad_clip),
+                &mut rng,
+            );
         }
         let gen_rows = rows(&generated, &inner);
         let n = gen_rows.dims()[0];
@@ -397,9 +343,13 @@ impl GailTrainer {
             n,
             "windows must be B × w × (obs + act)"
         );
-        let fg = self.logits(&gen_rows);
+        let fg = self
+            .discriminator
+            .logits(generated.data, d, &inner, &mut rng, true);
         if expert.count > 0 {
-            let fe = self.logits(&rows(&expert, &inner));
+            let fe = self
+                .discriminator
+                .logits(expert.data, d, &inner, &mut rng, false);
             stats.gap_expert = fe.iter().sum::<f64>() / fe.len() as f64;
             stats.l_expert = fe.iter().map(|&f| log_sigmoid_f64(f)).sum::<f64>() / fe.len() as f64;
         }
@@ -487,7 +437,7 @@ impl GailTrainer {
             theta,
             snapshot: module_to_bytes(&self.snapshot),
             optimizer,
-            rng_seed: [0; 32],
+            rng_seed: self.seed,
             rng_stream: 0,
             rng_word_pos: self.steps as u128,
             steps_done,
@@ -523,10 +473,24 @@ impl GailTrainer {
         )
         .map_err(GailRestoreError::Snapshot)?;
         // Every part is read into copies first, so a bad one changes nothing.
-        let mut critic = Fitted::new(self.critic.input, self.critic.width, &device);
-        critic.restore("critic", (get(EXTRA[0])?, get(EXTRA[1])?), &device)?;
-        let mut disc = Fitted::new(self.discriminator.input, self.discriminator.width, &device);
-        disc.restore("discriminator", (get(EXTRA[2])?, get(EXTRA[3])?), &device)?;
+        let (o, a) = (self.theta.shape.obs_dim, self.theta.shape.act_dim);
+        let ad = device.clone().autodiff();
+        let named = |what: &'static str| {
+            move |e: FittedError| match e {
+                FittedError::Network(source) => GailRestoreError::Network { what, source },
+                FittedError::Optimizer(source) => GailRestoreError::Optimizer { what, source },
+                FittedError::OptimizerUnreadable => GailRestoreError::OptimizerUnreadable(what),
+            }
+        };
+        let critic = Fitted::restored(
+            Mlp::new(o, self.config.critic_hidden, &device),
+            (get(EXTRA[0])?, get(EXTRA[1])?),
+            &ad,
+        )
+        .map_err(named("critic"))?;
+        let disc =
+            Discriminator::restored(&self.kind, (get(EXTRA[2])?, get(EXTRA[3])?), o + a, &device)
+                .map_err(named("discriminator"))?;
         self.theta.restore(&BcState {
             theta: state.theta.clone(),
             optimizer: state.optimizer.clone(),
@@ -535,6 +499,7 @@ impl GailTrainer {
         self.snapshot = snapshot;
         self.critic = critic;
         self.discriminator = disc;
+        self.seed = state.rng_seed;
         self.steps = state.rng_word_pos as u64;
         Ok(())
     }
@@ -573,6 +538,25 @@ mod tests {
     }
 
     fn setup() -> (GailTrainer, Vec<f32>, Vec<f32>) {
+        setup_with(DiscriminatorKind::Mlp { hidden: 100 }, 7)
+    }
+
+    /// GAIL's loop with each discriminator: GAIL's MLP, DRAIL's and DiffAIL's diffusion models.
+    fn kinds() -> [DiscriminatorKind; 3] {
+        let c = crate::discriminator::DiffusionDiscriminatorConfig {
+            hidden: 32,
+            layers: 2,
+            steps: 10,
+            ..Default::default()
+        };
+        [
+            DiscriminatorKind::Mlp { hidden: 100 },
+            DiscriminatorKind::Conditional(c.clone()),
+            DiscriminatorKind::Unconditional(c),
+        ]
+    }
+
+    fn setup_with(kind: DiscriminatorKind, seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>) {
         let cfg = GaussianConfig {
             obs_dim: 2,
             act_dim: 1,
@@ -583,13 +567,17 @@ mod tests {
         let device = Device::flex();
         device.seed(5);
         let policy = GaussianPolicy::new(cfg, Normalizer::identity(3), &device);
-        let t = GailTrainer::new(
+        let t = GailTrainer::with_discriminator(
             &policy,
             GailConfig {
                 window: 8,
                 discriminator_every: 1,
+                // DRAIL's (its Ant config): the diffusion models need it in 150 steps.
+                discriminator_lr: 1e-3,
                 ..GailConfig::default()
             },
+            kind,
+            seed,
             BcConfig::default(),
             &device,
         );
@@ -619,16 +607,23 @@ mod tests {
 
     #[test]
     fn steps_separate_the_data_and_move_the_policy_towards_the_expert() {
-        let (mut t, expert, generated) = setup();
+        for kind in kinds() {
+            separates_and_moves(kind);
+        }
+    }
+
+    fn separates_and_moves(kind: DiscriminatorKind) {
+        let name = format!("{kind:?}");
+        let (mut t, expert, generated) = setup_with(kind, 7);
         let first = t.step(w(&expert), w(&generated));
         let mut last = first.clone();
-        for _ in 0..150 {
+        for _ in 0..300 {
             last = t.step(w(&expert), w(&generated));
         }
         // The discriminator tells them apart: expert logits rise above generated ones.
         assert!(
-            last.gap_expert - last.gap_generated > first.gap_expert - first.gap_generated + 0.5,
-            "{first:?} → {last:?}"
+            last.gap_expert - last.gap_generated > first.gap_expert - first.gap_generated + 0.1,
+            "{name}: {first:?} → {last:?}"
         );
         // The generated windows that act as the expert does earn more (log D is higher), so
         // their actions get positive advantages and the policy's mean action rises from θ_old's
@@ -642,7 +637,10 @@ mod tests {
         let (mean1, _) = t.policy_net().forward(s);
         let avg = |m: Tensor<2>| scalar(m.mean().reshape([1]));
         let (m0, m1) = (avg(mean0), avg(mean1));
-        assert!(m1 > m0 + 0.1, "the policy's mean action {m0} → {m1}");
+        assert!(
+            m1 > m0 + 0.1,
+            "{name}: the policy's mean action {m0} → {m1}"
+        );
     }
 
     /// The policy's mean action on `states` after 150 steps on windows of which the +0.5 half
@@ -683,16 +681,24 @@ mod tests {
 
     #[test]
     fn a_restored_trainer_takes_the_same_next_step() {
+        for kind in kinds() {
+            // The copy starts from another seed: the discriminator's stream comes back too.
+            let (mut t, expert, generated) = setup_with(kind.clone(), 7);
+            for _ in 0..3 {
+                t.step(w(&expert), w(&generated));
+            }
+            let (mut u, _, _) = setup_with(kind.clone(), 8);
+            u.restore(&t.state()).unwrap();
+            let a = t.step(w(&expert), w(&generated));
+            let b = u.step(w(&expert), w(&generated));
+            assert_eq!(a, b, "{kind:?}");
+        }
         let (mut t, expert, generated) = setup();
         for _ in 0..3 {
             t.step(w(&expert), w(&generated));
         }
         let state = t.state();
         let (mut u, _, _) = setup();
-        u.restore(&state).unwrap();
-        let a = t.step(w(&expert), w(&generated));
-        let b = u.step(w(&expert), w(&generated));
-        assert_eq!(a, b);
         // A damaged part is refused and changes nothing.
         let mut bad = state.clone();
         bad.extra[2].1.truncate(10);

@@ -6,6 +6,7 @@
 
 pub mod asaf;
 pub mod bc;
+pub mod discriminator;
 pub mod eval;
 pub mod gail;
 pub mod objective;

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use dpail_algo::DpailConfig;
 pub use dpail_algo::asaf::AsafConfig;
 pub use dpail_algo::bc::BcConfig;
+pub use dpail_algo::discriminator::{DiffusionDiscriminatorConfig, DiscriminatorKind};
 pub use dpail_algo::gail::{GailConfig, GailReward};
 use dpail_data::demos::MazeDemoConfig;
 pub use dpail_model::GaussianConfig;
@@ -51,6 +52,12 @@ pub enum Method {
     /// GAIL with PPO: the Gaussian MLP policy trained on a discriminator's reward (`[gaussian]`,
     /// `[gail]`): `dpail train`, through the actors.
     Gail,
+    /// DRAIL: GAIL's loop with a conditional diffusion model as the discriminator
+    /// (`[gail]`, `[diffusion_discriminator]`): `dpail train`, through the actors.
+    Drail,
+    /// DiffAIL: GAIL's loop with an unconditional diffusion model as the discriminator
+    /// (`[gail]`, `[diffusion_discriminator]`): `dpail train`, through the actors.
+    Diffail,
 }
 
 impl Method {
@@ -61,18 +68,25 @@ impl Method {
             Method::Bc => "bc",
             Method::Asaf => "asaf",
             Method::Gail => "gail",
+            Method::Drail => "drail",
+            Method::Diffail => "diffail",
         }
     }
 
     /// Whether the learner service trains it (through actors' rollouts); the others learn
     /// from the demonstrations alone (`dpail bc`).
     pub fn is_online(self) -> bool {
-        matches!(self, Method::Dpail | Method::Asaf | Method::Gail)
+        matches!(self, Method::Dpail | Method::Asaf) || self.is_gail_like()
+    }
+
+    /// Whether it is GAIL's PPO loop on a discriminator's reward (GAIL, DRAIL, DiffAIL).
+    pub fn is_gail_like(self) -> bool {
+        matches!(self, Method::Gail | Method::Drail | Method::Diffail)
     }
 
     /// Whether its policy is the Gaussian MLP (`[gaussian]`) rather than the diffusion model.
     pub fn is_gaussian(self) -> bool {
-        matches!(self, Method::Bc | Method::Asaf | Method::Gail)
+        matches!(self, Method::Bc | Method::Asaf) || self.is_gail_like()
     }
 }
 
@@ -270,8 +284,10 @@ pub struct RunConfig {
     pub bc: BcConfig,
     /// ASAF's hyperparameters.
     pub asaf: AsafConfig,
-    /// GAIL's hyperparameters.
+    /// GAIL's hyperparameters (also DRAIL's and DiffAIL's PPO and discriminator steps).
     pub gail: GailConfig,
+    /// The diffusion discriminators of DRAIL and DiffAIL.
+    pub diffusion_discriminator: DiffusionDiscriminatorConfig,
 }
 
 impl RunConfig {
@@ -291,6 +307,19 @@ impl RunConfig {
             self.model.obs_dim + self.model.act_dim,
             self.actor.subtrajectory_len,
         )
+    }
+
+    /// The discriminator a GAIL-like method fits (None for the others).
+    pub fn discriminator(&self) -> Option<DiscriminatorKind> {
+        let d = &self.diffusion_discriminator;
+        match self.learner.method {
+            Method::Gail => Some(DiscriminatorKind::Mlp {
+                hidden: self.gail.discriminator_hidden,
+            }),
+            Method::Drail => Some(DiscriminatorKind::Conditional(d.clone())),
+            Method::Diffail => Some(DiscriminatorKind::Unconditional(d.clone())),
+            _ => None,
+        }
     }
 
     /// The environment the run trains on.
@@ -356,6 +385,9 @@ impl RunConfig {
         self.bc.validate().map_err(ConfigError::Invalid)?;
         self.asaf.validate().map_err(ConfigError::Invalid)?;
         self.gail.validate().map_err(ConfigError::Invalid)?;
+        self.diffusion_discriminator
+            .validate()
+            .map_err(ConfigError::Invalid)?;
         let l = &self.learner;
         if l.method == Method::Asaf && self.actor.subtrajectory_len < self.asaf.window {
             // An ASAF window lies inside one message's piece of an episode.
@@ -364,7 +396,7 @@ impl RunConfig {
                 self.actor.subtrajectory_len, self.asaf.window
             ));
         }
-        if l.method == Method::Gail && self.actor.subtrajectory_len < self.gail.window {
+        if l.method.is_gail_like() && self.actor.subtrajectory_len < self.gail.window {
             return bad(format!(
                 "[actor] subtrajectory_len {} is shorter than [gail] window {}: no generated window would form",
                 self.actor.subtrajectory_len, self.gail.window
@@ -614,6 +646,10 @@ mod tests {
             let set = format!("dpail.generated_kappa_range={bad}");
             assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
         }
+        for bad in ["hidden=0", "layers=0", "steps=1", "reward_draws=0"] {
+            let set = format!("diffusion_discriminator.{bad}");
+            assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
+        }
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }
@@ -641,13 +677,14 @@ mod tests {
                 GailReward::Survival
             };
             assert_eq!(cfg.gail.reward, want, "{name}");
-            for method in ["asaf", "gail"] {
+            for method in ["asaf", "gail", "drail", "diffail"] {
                 let set = [
                     format!("learner.method=\"{method}\""),
                     "actor.subtrajectory_len=256".to_string(),
                 ];
-                RunConfig::from_toml(&text, &set, &name)
+                let cfg = RunConfig::from_toml(&text, &set, &name)
                     .unwrap_or_else(|e| panic!("{name} with {method}: {e}"));
+                assert_eq!(cfg.learner.method.is_gail_like(), method != "asaf");
             }
             seen += 1;
         }

@@ -299,7 +299,7 @@ pub fn check_method(cfg: &RunConfig) -> Result<(), LearnerError> {
     }
     Err(LearnerError::Method(format!(
         "learner.method = \"{}\" is trained offline by `dpail bc`; `dpail train` and the \
-         learner service train \"dpail\", \"asaf\" and \"gail\"",
+         learner service train \"dpail\", \"asaf\", \"gail\", \"drail\" and \"diffail\"",
         m.name()
     )))
 }
@@ -371,12 +371,15 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
                 let m = method::AsafMethod::new(trainer, policy, cfg.bc.batch_size);
                 (Box::new(m), expert, batch_rng_of(cfg))
             }
-            dpail_config::Method::Gail => {
+            m if m.is_gail_like() => {
                 let (policy, expert, device) =
                     gaussian_setup(cfg, &opts.run_dir, &opts.backend, cfg.gail.window)?;
-                let trainer = dpail_algo::gail::GailTrainer::new(
+                let trainer = dpail_algo::gail::GailTrainer::with_discriminator(
                     &policy,
                     cfg.gail.clone(),
+                    cfg.discriminator()
+                        .expect("a GAIL-like method has a discriminator"),
+                    cfg.learner.seed,
                     cfg.bc.clone(),
                     &device,
                 );

@@ -5,7 +5,9 @@
 //!
 //! - [`DpailMethod`]: DPAIL (`learner.method = "dpail"`), the diffusion policy and the bound.
 //! - [`AsafMethod`]: ASAF (`"asaf"`), the Gaussian policy as its structured discriminator.
-//! - [`GailMethod`]: GAIL (`"gail"`), PPO on the Gaussian policy with a discriminator's reward.
+//! - [`GailMethod`]: GAIL (`"gail"`), PPO on the Gaussian policy with a discriminator's reward;
+//!   DRAIL (`"drail"`) and DiffAIL (`"diffail"`) are the same loop with a diffusion model as
+//!   the discriminator ([`dpail_algo::discriminator`]).
 
 use std::ops::Range;
 use std::path::Path;
@@ -162,7 +164,7 @@ impl Method for DpailMethod {
 /// its warm start's maximum-likelihood step, θ_old, and its state.
 pub trait GaussianTrainer: Send {
     /// Its `learner.method` name.
-    const NAME: &'static str;
+    fn name(&self) -> &'static str;
     /// Transitions per window of its steps.
     fn window(&self) -> usize;
     /// One maximum-likelihood step on expert pairs: (loss, gradient norm).
@@ -178,7 +180,9 @@ pub trait GaussianTrainer: Send {
 }
 
 impl GaussianTrainer for AsafTrainer {
-    const NAME: &'static str = "asaf";
+    fn name(&self) -> &'static str {
+        "asaf"
+    }
     fn window(&self) -> usize {
         self.config.window
     }
@@ -204,7 +208,9 @@ impl GaussianTrainer for AsafTrainer {
 }
 
 impl GaussianTrainer for GailTrainer {
-    const NAME: &'static str = "gail";
+    fn name(&self) -> &'static str {
+        GailTrainer::method_name(self)
+    }
     fn window(&self) -> usize {
         self.config.window
     }
@@ -250,7 +256,7 @@ pub struct GaussianMethod<T> {
 
 /// ASAF through the actors.
 pub type AsafMethod = GaussianMethod<AsafTrainer>;
-/// GAIL through the actors.
+/// GAIL (and DRAIL, DiffAIL) through the actors.
 pub type GailMethod = GaussianMethod<GailTrainer>;
 
 impl<T> GaussianMethod<T> {
@@ -268,7 +274,7 @@ impl<T> GaussianMethod<T> {
 
 impl<T: GaussianTrainer> Method for GaussianMethod<T> {
     fn name(&self) -> &'static str {
-        T::NAME
+        self.trainer.name()
     }
 
     fn warm_start_name(&self) -> &'static str {
