@@ -5,11 +5,11 @@
 //!
 //! - GAIL ([`Discriminator::Mlp`]): D = σ(f_ψ(s, a)), an MLP of two tanh layers.
 //! - DRAIL (Lai et al. 2024; `../shared/spec/reference.md` D.2, the paper's Eq. 11–12):
-//!   [`Discriminator::Conditional`], a conditional DDPM ε_φ(x_t, t | c) over x = (s, a) with a
+//!   [`DiscriminatorKind::Conditional`], a conditional DDPM ε_φ(x_t, t | c) over x = (s, a) with a
 //!   label c (1: expert, 0: agent), and D = σ(L(x, c⁻) − L(x, c⁺)), L(x, c) = mean over x's
 //!   dimensions of ‖ε − ε_φ(x_t, t | c)‖² at one draw of (t, ε) shared by both labels: the
 //!   label whose denoiser fits x better is the class.
-//! - DiffAIL (Wang et al. 2024; reference D.3): [`Discriminator::Unconditional`], an
+//! - DiffAIL (Wang et al. 2024; reference D.3): [`DiscriminatorKind::Unconditional`], an
 //!   unconditional DDPM ε_φ(x_t, t) and D = exp(−L(x)): pairs the denoiser fits well are the
 //!   expert's.
 //!
@@ -239,15 +239,22 @@ pub enum DiscriminatorKind {
 /// A diffusion discriminator's denoiser under training and its schedule.
 pub(crate) struct Diffusion {
     fitted: Fitted<Denoiser>,
+    /// DRAIL's (the label is an input) rather than DiffAIL's.
+    conditional: bool,
     config: DiffusionDiscriminatorConfig,
     schedule: Schedule,
 }
 
+/// A saved network's bytes and its optimiser's ([`Fitted::bytes`]).
+type Saved<'a> = (&'a [u8], &'a [u8]);
+
 /// A discriminator of `dim`-wide (s, a) rows, one per [`DiscriminatorKind`].
+// One per trainer, built once and never moved on a hot path: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub(crate) enum Discriminator {
     Mlp(Fitted<Mlp>),
-    Conditional(Diffusion),
-    Unconditional(Diffusion),
+    /// DRAIL's or DiffAIL's, as [`Diffusion::conditional`] says.
+    Diffusion(Diffusion),
 }
 
 /// One draw of the forward process for `n` rows of `x0`: the noised rows, their noise and
@@ -282,18 +289,24 @@ fn noise_rows(
 }
 
 impl Diffusion {
+    /// A fresh denoiser on `device`, or `saved`'s network and optimiser moved to `autodiff`.
     fn new(
-        config: DiffusionDiscriminatorConfig,
+        config: &DiffusionDiscriminatorConfig,
         dim: usize,
         conditional: bool,
         device: &Device,
-    ) -> Self {
-        let input = dim + usize::from(conditional);
-        Self {
-            fitted: Fitted::new(Denoiser::new(input, dim, &config, device)),
+        saved: Option<(Saved<'_>, &Device)>,
+    ) -> Result<Self, FittedError> {
+        let blank = Denoiser::new(dim + usize::from(conditional), dim, config, device);
+        Ok(Self {
+            fitted: match saved {
+                None => Fitted::new(blank),
+                Some((saved, autodiff)) => Fitted::restored(blank, saved, autodiff)?,
+            },
+            conditional,
             schedule: Schedule::new(config.schedule, config.steps),
-            config,
-        }
+            config: config.clone(),
+        })
     }
 
     /// L(x, c) per row at one draw: mean over the row of (ε − ε̂)², with `label` appended to
@@ -321,13 +334,12 @@ impl Diffusion {
     }
 
     /// The statistic D is made of, per row, at one draw: DRAIL's L(x, c⁻) − L(x, c⁺) (D's
-    /// logit) when `conditional`, else DiffAIL's L(x) (D = exp(−L)).
+    /// logit) when conditional, else DiffAIL's L(x) (D = exp(−L)).
     fn statistic(
         &self,
         net: &Denoiser,
         x0: &[f32],
         dim: usize,
-        conditional: bool,
         device: &Device,
         rng: &mut ChaCha8Rng,
     ) -> Tensor<1> {
@@ -336,7 +348,7 @@ impl Diffusion {
         let xt = Tensor::<2>::from_data(TensorData::new(xt, [n, dim]), device);
         let eps = Tensor::<2>::from_data(TensorData::new(eps, [n, dim]), device);
         let t = Tensor::<1, Int>::from_data(TensorData::new(t, [n]), device);
-        if conditional {
+        if self.conditional {
             Self::errors(net, &xt, &eps, &t, Some(0.0))
                 - Self::errors(net, &xt, &eps, &t, Some(1.0))
         } else {
@@ -357,11 +369,10 @@ impl Discriminator {
             DiscriminatorKind::Mlp { hidden } => {
                 Discriminator::Mlp(Fitted::new(Mlp::new(dim, *hidden, &ad)))
             }
-            DiscriminatorKind::Conditional(c) => {
-                Discriminator::Conditional(Diffusion::new(c.clone(), dim, true, &ad))
-            }
-            DiscriminatorKind::Unconditional(c) => {
-                Discriminator::Unconditional(Diffusion::new(c.clone(), dim, false, &ad))
+            DiscriminatorKind::Conditional(c) | DiscriminatorKind::Unconditional(c) => {
+                let conditional = matches!(kind, DiscriminatorKind::Conditional(_));
+                let fresh = Diffusion::new(c, dim, conditional, &ad, None);
+                Discriminator::Diffusion(fresh.expect("a fresh denoiser needs no reading"))
             }
         }
     }
@@ -382,12 +393,12 @@ impl Discriminator {
                 let logit = f.net.forward(x);
                 (log_sigmoid(logit.clone()), log_sigmoid(logit.neg()))
             }
-            Discriminator::Conditional(d) => {
-                let logit = d.statistic(&d.fitted.net, rows, dim, true, device, rng);
+            Discriminator::Diffusion(d) if d.conditional => {
+                let logit = d.statistic(&d.fitted.net, rows, dim, device, rng);
                 (log_sigmoid(logit.clone()), log_sigmoid(logit.neg()))
             }
-            Discriminator::Unconditional(d) => {
-                let l = d.statistic(&d.fitted.net, rows, dim, false, device, rng);
+            Discriminator::Diffusion(d) => {
+                let l = d.statistic(&d.fitted.net, rows, dim, device, rng);
                 (l.clone().neg(), log_one_minus_exp_neg(l))
             }
         }
@@ -409,9 +420,7 @@ impl Discriminator {
         let loss = -(log_d.mean() + log_1m_d.mean());
         match self {
             Discriminator::Mlp(f) => f.descend(loss, lr, clip),
-            Discriminator::Conditional(d) | Discriminator::Unconditional(d) => {
-                d.fitted.descend(loss, lr, clip)
-            }
+            Discriminator::Diffusion(d) => d.fitted.descend(loss, lr, clip),
         };
     }
 
@@ -426,12 +435,12 @@ impl Discriminator {
         rng: &mut ChaCha8Rng,
         for_reward: bool,
     ) -> Vec<f64> {
-        let mut mean_statistic = |d: &Diffusion, conditional: bool| -> Vec<f64> {
+        let mut mean_statistic = |d: &Diffusion| -> Vec<f64> {
             let net = d.fitted.net.valid();
             let draws = if for_reward { d.config.reward_draws } else { 1 };
             let mut sum = vec![0.0; rows.len() / dim];
             for _ in 0..draws {
-                let s = values(d.statistic(&net, rows, dim, conditional, device, rng));
+                let s = values(d.statistic(&net, rows, dim, device, rng));
                 sum.iter_mut()
                     .zip(s)
                     .for_each(|(a, b)| *a += b / draws as f64);
@@ -444,8 +453,8 @@ impl Discriminator {
                 let x = Tensor::<2>::from_data(TensorData::new(rows.to_vec(), [n, dim]), device);
                 values(f.net.valid().forward(x))
             }
-            Discriminator::Conditional(d) => mean_statistic(d, true),
-            Discriminator::Unconditional(d) => mean_statistic(d, false)
+            Discriminator::Diffusion(d) if d.conditional => mean_statistic(d),
+            Discriminator::Diffusion(d) => mean_statistic(d)
                 .into_iter()
                 // D = e^{−L}: logit = −L − log(1 − e^{−L}).
                 .map(|l| {
@@ -459,35 +468,33 @@ impl Discriminator {
     pub(crate) fn bytes(&self) -> (Vec<u8>, Vec<u8>) {
         match self {
             Discriminator::Mlp(f) => f.bytes(),
-            Discriminator::Conditional(d) | Discriminator::Unconditional(d) => d.fitted.bytes(),
+            Discriminator::Diffusion(d) => d.fitted.bytes(),
         }
     }
 
     /// A discriminator of `kind` with the saved network and optimiser.
     pub(crate) fn restored(
         kind: &DiscriminatorKind,
-        saved: (&[u8], &[u8]),
+        saved: Saved<'_>,
         dim: usize,
         device: &Device,
     ) -> Result<Self, FittedError> {
         let ad = device.clone().autodiff();
-        let diffusion = |c: &DiffusionDiscriminatorConfig, conditional: bool| {
-            let blank = Denoiser::new(dim + usize::from(conditional), dim, c, device);
-            Ok::<_, FittedError>(Diffusion {
-                fitted: Fitted::restored(blank, saved, &ad)?,
-                config: c.clone(),
-                schedule: Schedule::new(c.schedule, c.steps),
-            })
-        };
         Ok(match kind {
             DiscriminatorKind::Mlp { hidden } => Discriminator::Mlp(Fitted::restored(
                 Mlp::new(dim, *hidden, device),
                 saved,
                 &ad,
             )?),
-            DiscriminatorKind::Conditional(c) => Discriminator::Conditional(diffusion(c, true)?),
-            DiscriminatorKind::Unconditional(c) => {
-                Discriminator::Unconditional(diffusion(c, false)?)
+            DiscriminatorKind::Conditional(c) | DiscriminatorKind::Unconditional(c) => {
+                let conditional = matches!(kind, DiscriminatorKind::Conditional(_));
+                Discriminator::Diffusion(Diffusion::new(
+                    c,
+                    dim,
+                    conditional,
+                    device,
+                    Some((saved, &ad)),
+                )?)
             }
         })
     }
@@ -541,7 +548,7 @@ mod tests {
         device.seed(3);
         let x0 = rows(0.5);
         // DRAIL with the label's input weights zeroed: both labels denoise alike, logit 0.
-        let Discriminator::Conditional(mut d) =
+        let Discriminator::Diffusion(mut d) =
             Discriminator::new(&DiscriminatorKind::Conditional(small()), DIM, &device)
         else {
             unreachable!()
@@ -551,12 +558,12 @@ mod tests {
         let [input, hidden] = w.dims();
         let w = w.slice_assign([DIM..input, 0..hidden], Tensor::zeros([1, hidden], &device));
         first.weight = Param::from_tensor(w);
-        let disc = Discriminator::Conditional(d);
+        let disc = Discriminator::Diffusion(d);
         let f = disc.logits(&x0, DIM, &device, &mut ChaCha8Rng::seed_from_u64(2), true);
         assert!(f.iter().all(|v| v.abs() < 1e-5), "{f:?}");
         // DiffAIL with the head zeroed predicts ε̂ = 0, so L is the mean of ε² over the row
         // and D = e^{−L}: its logit is −L − log(1 − e^{−L}), the draws averaged.
-        let Discriminator::Unconditional(mut d) =
+        let Discriminator::Diffusion(mut d) =
             Discriminator::new(&DiscriminatorKind::Unconditional(small()), DIM, &device)
         else {
             unreachable!()
@@ -569,7 +576,7 @@ mod tests {
             .map(|b| Param::from_tensor(b.val().valid().zeros_like()));
         let draws = d.config.reward_draws;
         let schedule = d.schedule.clone();
-        let disc = Discriminator::Unconditional(d);
+        let disc = Discriminator::Diffusion(d);
         let f = disc.logits(&x0, DIM, &device, &mut ChaCha8Rng::seed_from_u64(2), true);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut l = vec![0.0; 64];
