@@ -6,6 +6,10 @@
 #   with the paper's settings where they fit (ASAF_SET), a checkpoint every ASAF_EVERY
 #   iterations, each one a stage;
 # - METHOD=gail: GAIL with PPO the same way (`--set learner.method=gail`, GAIL_SET, GAIL_EVERY);
+# - METHOD=infogail: GAIL with a policy conditioned on a code drawn per episode (the configs'
+#   gaussian.latent_codes = 8) and the code's posterior paid as a mutual-information reward
+#   (gail.info_weight: Table 2's coef MI per task), GAIL's settings otherwise (INFOGAIL_SET);
+#   the evaluation also counts each code's goals (`latent` in the eval files);
 # - METHOD=drail, METHOD=diffail: GAIL's loop with DRAIL's conditional or DiffAIL's
 #   unconditional diffusion discriminator (`[diffusion_discriminator]`), GAIL's settings
 #   (GAIL_SET) with the paper's discriminator learning rate (Table 2: DRAIL 3e-4, DiffAIL 2e-4).
@@ -48,16 +52,18 @@ GAIL_SET=${GAIL_SET:-learner.warm_start_steps=0 actor.temperature=1 actor.subtra
 # and 100 iterations per run where the paper rolls out 50 000 for 200 (Ant 10 000, AntGoal 600).
 GAIL_LOCOMOTION_SET=${GAIL_LOCOMOTION_SET:-gail.reward=survival gail.gamma=0.99 learner.updates_per_iteration=500}
 GAIL_EVERY=${GAIL_EVERY:-10}
+INFOGAIL_SET=${INFOGAIL_SET:-$GAIL_SET}
 DRAIL_SET=${DRAIL_SET:-$GAIL_SET gail.discriminator_lr=3e-4}
 DIFFAIL_SET=${DIFFAIL_SET:-$GAIL_SET gail.discriminator_lr=2e-4}
 case $METHOD in
   bc)   STAGES=${STAGES:-10000 20000 40000 80000}; KEY=step ;;
-  asaf|gail|drail|diffail) STAGES=${STAGES:-10 20 30 40 50 60 70 80 90 100}; KEY=iteration ;;
-  *) echo "METHOD is bc, asaf, gail, drail or diffail" >&2; exit 1 ;;
+  asaf|gail|infogail|drail|diffail) STAGES=${STAGES:-10 20 30 40 50 60 70 80 90 100}; KEY=iteration ;;
+  *) echo "METHOD is bc, asaf, gail, infogail, drail or diffail" >&2; exit 1 ;;
 esac
 ONLINE_SET=ASAF_SET; EVERY=$ASAF_EVERY
 case $METHOD in
   gail) ONLINE_SET=GAIL_SET; EVERY=$GAIL_EVERY ;;
+  infogail) ONLINE_SET=INFOGAIL_SET; EVERY=$GAIL_EVERY ;;
   drail) ONLINE_SET=DRAIL_SET; EVERY=$GAIL_EVERY ;;
   diffail) ONLINE_SET=DIFFAIL_SET; EVERY=$GAIL_EVERY ;;
 esac
@@ -109,7 +115,7 @@ for task in $TASKS; do
         [ -d "$run/checkpoints" ] && resume=(--resume)
         sets=()
         for kv in ${!ONLINE_SET}; do sets+=(--set "$kv"); done
-        if [[ $METHOD == gail || $METHOD == drail || $METHOD == diffail ]] && [[ $task != maze2d-* ]]; then
+        if [[ $METHOD == gail || $METHOD == infogail || $METHOD == drail || $METHOD == diffail ]] && [[ $task != maze2d-* ]]; then
           for kv in $GAIL_LOCOMOTION_SET; do sets+=(--set "$kv"); done
         fi
         "$DPAIL" train --config "$config" --run-dir "$run" --set "learner.method=$METHOD" "${sets[@]}" \

@@ -74,6 +74,7 @@ fn hostile(kind: &str, id: u32, o: usize, a: usize, len: usize, max: usize) -> S
         actions: vec![0.1; t * a],
         episode_starts: vec![],
         terminal_ends: vec![],
+        episode_codes: vec![],
     };
     match kind {
         "non_finite" => s.actions[t * a / 2] = f32::NAN,

@@ -96,6 +96,7 @@ pub fn peer(a: PeerArgs) -> anyhow::Result<()> {
         actions: vec![0.25; 2 * a.len],
         episode_starts: vec![],
         terminal_ends: vec![],
+        episode_codes: vec![],
     };
     // Wait for the go (the hub collecting version 0), so every peer starts together.
     while link.state()?.is_none_or(|s| s.phase != Phase::Collecting) {
@@ -156,6 +157,7 @@ pub fn run(a: TransportArgs) -> anyhow::Result<()> {
                 updates_per_iteration: 0,
                 max_version_lag: 0,
                 lockstep_actors: 0,
+                latent_codes: 0,
             };
             let hub = Hub::new(
                 facts,

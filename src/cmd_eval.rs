@@ -39,7 +39,8 @@ pub struct EvalArgs {
     mmd_points: usize,
     #[arg(long, default_value = "flex")]
     backend: String,
-    /// A latent-conditioned policy (model.latent_codes = K): evaluate this one code in every
+    /// A policy with latent codes (latent DPAIL's model.latent_codes or InfoGAIL's
+    /// gaussian.latent_codes = K): evaluate this one code in every
     /// episode (0 ≤ CODE < K). Without it each episode's code is drawn from the uniform prior.
     #[arg(long, value_name = "CODE")]
     latent: Option<usize>,
@@ -144,7 +145,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let codes = policy.latent_codes();
     match args.latent {
         Some(_) if codes == 0 => anyhow::bail!(
-            "--latent: {} is not latent-conditioned (model.latent_codes = 0)",
+            "--latent: {} is not conditioned on latent codes (it has none)",
             policy_path.display()
         ),
         Some(z) if z >= codes => {

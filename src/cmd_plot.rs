@@ -194,7 +194,7 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
             "generated, log(1 - D)",
             "expert log-ratio S_theta - S_old",
         ],
-        "gail" | "drail" | "diffail" => [
+        "gail" | "infogail" | "drail" | "diffail" => [
             "PPO clipped surrogate loss (minimised)",
             "discriminator's terms",
             "expert, log D",
@@ -226,7 +226,7 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         ],
     )
     .map_err(err)?;
-    if evals.is_empty() && matches!(method.as_str(), "gail" | "drail" | "diffail") {
+    if evals.is_empty() && matches!(method.as_str(), "gail" | "infogail" | "drail" | "diffail") {
         panel(
             &panels[2],
             "the discriminator's mean logit",
@@ -273,7 +273,27 @@ pub fn learning_curves(run: &Path, out: &Path) -> anyhow::Result<()> {
         )
         .map_err(err)?;
     }
-    if matches!(method.as_str(), "gail" | "drail" | "diffail") {
+    if method == "infogail" {
+        // What the codes carry: the posterior's bound on I(c; s, a) against its ceiling ln K.
+        panel(
+            &panels[3],
+            "code information, ln K + mean log Q(c | s, a) (nats)",
+            "iteration",
+            &[
+                (
+                    "mutual information bound",
+                    series(&m, "iteration", "mutual_information"),
+                    blue,
+                ),
+                (
+                    "entropy of the mean posterior",
+                    series(&m, "iteration", "code_entropy"),
+                    orange,
+                ),
+            ],
+        )
+        .map_err(err)?;
+    } else if matches!(method.as_str(), "gail" | "drail" | "diffail") {
         // PPO has no sigmoid terms: the policy's step size instead.
         panel(
             &panels[3],
@@ -478,14 +498,27 @@ pub fn maze_latent_codes(run: &Path, cfg: &RunConfig, out: &Path) -> anyhow::Res
     register_font();
     let layout = MazeLayout::by_name(cfg.env()).context("not a maze")?;
     let rollouts = eval_rollouts(run);
-    let k = cfg.model.latent_codes;
+    let k = cfg.latent_codes();
     let cols = layout.rows[0].len() as u32;
     let rows = layout.rows.len() as u32;
     let cell = 50;
-    let root = BitMapBackend::new(out, (k as u32 * cols * cell + 40, rows * cell + 60))
-        .into_drawing_area();
+    // At most four panels a row (InfoGAIL's 8 codes: two rows of four).
+    let (grid_rows, grid_cols) = (k.div_ceil(4), k.min(4));
+    let root = BitMapBackend::new(
+        out,
+        (
+            grid_cols as u32 * cols * cell + 40,
+            grid_rows as u32 * (rows * cell + 60),
+        ),
+    )
+    .into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    for (z, area) in root.split_evenly((1, k)).iter().enumerate() {
+    for (z, area) in root
+        .split_evenly((grid_rows, grid_cols))
+        .iter()
+        .take(k)
+        .enumerate()
+    {
         let paths: Vec<(usize, Vec<(f64, f64)>)> = rollouts
             .iter()
             .filter(|r| r.code == Some(z))
@@ -591,7 +624,7 @@ pub fn plot_run(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
         locomotion_trajectories(run, &cfg, &t)?;
     }
     out.push(t);
-    if cfg.model.latent_codes > 0 && cfg.env().starts_with("maze2d") {
+    if cfg.latent_codes() > 0 && cfg.env().starts_with("maze2d") {
         let codes = run.join("latent_codes.png");
         maze_latent_codes(run, &cfg, &codes)?;
         out.push(codes);

@@ -59,6 +59,7 @@ fn subtrajectory() -> Subtrajectory {
         actions: (0..a * t).map(|i| -(i as f32) * 0.05).collect(),
         episode_starts: vec![2, 4],
         terminal_ends: vec![4, 6],
+        episode_codes: vec![0, 3, 1],
     }
 }
 
@@ -79,6 +80,11 @@ fn check_accepted(s: &Subtrajectory) {
                 segments.iter().any(|&(_, b)| b == e as usize),
                 "terminal end {e}"
             );
+        }
+        // A code per piece or none; the learner reads piece i's code without a bound check.
+        assert!(s.episode_codes.is_empty() || s.episode_codes.len() == segments.len());
+        for i in 0..segments.len() {
+            s.piece_code(i);
         }
     }
 }
@@ -200,23 +206,28 @@ fn grpc_messages_never_panic_their_decoders_or_conversions() {
         prop::collection::vec(any::<u32>(), 0..20),
         prop::collection::vec(0u32..20, 0..4),
         prop::collection::vec(0u32..20, 0..4),
+        prop::collection::vec(any::<u32>(), 0..4),
     );
     runner(2000)
-        .run(&message, |(id, o, a, states, actions, starts, ends)| {
-            let m = dpail_proto::SubtrajectoryMessage {
-                actor_id: id,
-                version: 1,
-                seed: 2,
-                obs_dim: o,
-                act_dim: a,
-                states: states.into_iter().map(f32::from_bits).collect(),
-                actions: actions.into_iter().map(f32::from_bits).collect(),
-                episode_starts: starts,
-                terminal_ends: ends,
-            };
-            check_accepted(&Subtrajectory::from(m));
-            Ok(())
-        })
+        .run(
+            &message,
+            |(id, o, a, states, actions, starts, ends, codes)| {
+                let m = dpail_proto::SubtrajectoryMessage {
+                    actor_id: id,
+                    version: 1,
+                    seed: 2,
+                    obs_dim: o,
+                    act_dim: a,
+                    states: states.into_iter().map(f32::from_bits).collect(),
+                    actions: actions.into_iter().map(f32::from_bits).collect(),
+                    episode_starts: starts,
+                    terminal_ends: ends,
+                    episode_codes: codes,
+                };
+                check_accepted(&Subtrajectory::from(m));
+                Ok(())
+            },
+        )
         .unwrap();
 }
 

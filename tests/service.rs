@@ -532,6 +532,7 @@ fn sub(actor_id: u32, version: u64, t: usize) -> proto::SubtrajectoryMessage {
         actions: vec![0.0; 2 * t],
         episode_starts: vec![],
         terminal_ends: vec![],
+        episode_codes: vec![],
     }
 }
 
@@ -656,9 +657,13 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
         // A terminal end inside a piece, not at an episode start or the end.
         let mut ends = sub(id, 0, 16);
         ends.terminal_ends = vec![5];
+        // Episode codes for a policy that has none.
+        let mut codes = sub(id, 0, 16);
+        codes.episode_codes = vec![0];
         let cases = [
             (nan, tonic::Code::InvalidArgument, "non_finite"),
             (ends, tonic::Code::InvalidArgument, "bad_boundaries"),
+            (codes, tonic::Code::InvalidArgument, "bad_codes"),
             (dims, tonic::Code::InvalidArgument, "wrong_dimensions"),
             (
                 sub(id, 99, 16),
@@ -695,6 +700,7 @@ fn bad_input_is_refused_counted_and_the_run_goes_on() {
         drop(end);
         assert_eq!(s["rejected"]["wrong_dimensions"], 1, "{s}");
         assert_eq!(s["rejected"]["bad_boundaries"], 1);
+        assert_eq!(s["rejected"]["bad_codes"], 1);
         assert_eq!(s["rejected"]["unknown_version"], 1);
         assert_eq!(s["rejected"]["unknown_actor"], 1);
         assert_eq!(s["rejected"]["oversized"], 1);
@@ -1808,6 +1814,72 @@ fn drail_and_diffail_train_through_the_actors_reproduce_and_resume() {
     let mut slow = args("drail", 6);
     slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
     stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "drail", 6);
+}
+
+/// InfoGAIL trains through the same service with a code per episode: the actors draw each
+/// episode's code and send it with its piece (a random Walker2d falls every few dozen steps,
+/// so each 32-transition piece crosses episodes and a code out of place would be refused as
+/// `bad_codes`), over shared memory and over gRPC alike (lockstep runs from one seed learn
+/// the same thing either way), the posterior's figures are logged, the saved policy keeps
+/// its codes (`dpail eval --latent`), and a stopped run resumes with its posterior.
+#[test]
+fn infogail_trains_through_the_actors_with_each_episodes_code() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = format!("{}/configs/walker2d-quick.toml", env!("CARGO_MANIFEST_DIR"));
+    let info = |transport: &str, iterations: u64| {
+        let mut args = tiny_gail(iterations, 1000);
+        for kv in [
+            &format!("actor.transport={transport}"),
+            "learner.method=infogail",
+            "gaussian.latent_codes=4",
+            "gail.info_weight=0.3",
+        ] {
+            args.extend(["--set".to_string(), kv.to_string()]);
+        }
+        args
+    };
+    let mut figures = Vec::new();
+    for transport in ["shm", "grpc"] {
+        let run = dir.path().join(transport);
+        run_ok(train_command_for(&config, &run, 2).args(info(transport, 3)));
+        let lines: Vec<Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 3, "{transport}");
+        for it in &lines {
+            assert_eq!(it["rejected"], serde_json::json!({}), "{transport}: {it}");
+            assert!(it["terminated_episodes"].as_u64().unwrap() > 10, "{it}");
+            let (mi, h) = (
+                it["mutual_information"].as_f64().unwrap(),
+                it["code_entropy"].as_f64().unwrap(),
+            );
+            // The bound ln K + mean log Q is at most ln K; the mean posterior's entropy too.
+            let ln_k = 4f64.ln();
+            assert!(mi.is_finite() && mi <= ln_k + 1e-9, "{it}");
+            assert!(h > 0.0 && h <= ln_k + 1e-9, "{it}");
+        }
+        figures.push(learning(&run));
+    }
+    assert_eq!(figures[0], figures[1], "shm and gRPC runs learn the same");
+    // The saved policy keeps its codes: one code evaluated alone.
+    let out = run_ok(
+        dpail()
+            .args(["eval", "--run"])
+            .arg(dir.path().join("shm"))
+            .args(["--episodes", "2", "--seeds", "1", "--latent", "3", "--out"])
+            .arg(dir.path().join("eval.json")),
+    );
+    assert!(out.contains("score"), "{out}");
+    let eval: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval.json")).unwrap())
+            .unwrap();
+    assert_eq!(eval["latent"]["codes"], 4, "{eval}");
+    assert_eq!(eval["latent"]["evaluated"], 3, "{eval}");
+    let mut slow = info("shm", 6);
+    slow.extend(["--set".into(), "learner.updates_per_iteration=2000".into()]);
+    stop_mid_run_and_resume(&dir.path().join("stopped"), &slow, "infogail", 6);
 }
 
 /// The actors mark the episodes that end by termination, and the learner counts them

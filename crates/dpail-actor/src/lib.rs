@@ -180,6 +180,8 @@ struct EnvTrack {
     actions: Vec<f32>,
     episode_starts: Vec<u32>,
     terminal_ends: Vec<u32>,
+    /// Each piece's episode code (for a policy with latent codes).
+    episode_codes: Vec<u32>,
     new_episode: bool,
 }
 
@@ -190,6 +192,7 @@ impl EnvTrack {
         self.actions.clear();
         self.episode_starts.clear();
         self.terminal_ends.clear();
+        self.episode_codes.clear();
         self.new_episode = false;
     }
 }
@@ -221,6 +224,7 @@ fn rollouts(
             actions: Vec::new(),
             episode_starts: Vec::new(),
             terminal_ends: Vec::new(),
+            episode_codes: Vec::new(),
             new_episode: false,
         })
         .collect();
@@ -322,8 +326,14 @@ fn rollouts(
             .map(|t| t.plan.pop_front().expect("planned above"))
             .collect();
         for (i, t) in tracks.iter_mut().enumerate() {
-            if t.new_episode && !t.actions.is_empty() {
+            let starts_piece = t.actions.is_empty();
+            if t.new_episode && !starts_piece {
                 t.episode_starts.push((t.actions.len() / a) as u32);
+            }
+            // The code the learner reads this piece's actions under (InfoGAIL's policy and
+            // critic take it as an input).
+            if k > 0 && (starts_piece || t.new_episode) {
+                t.episode_codes.push(codes[i] as u32);
             }
             t.new_episode = false;
             t.states.extend(obs[i].iter().map(|&x| x as f32));
@@ -358,6 +368,7 @@ fn rollouts(
                     actions: std::mem::take(&mut t.actions),
                     episode_starts: std::mem::take(&mut t.episode_starts),
                     terminal_ends: std::mem::take(&mut t.terminal_ends),
+                    episode_codes: std::mem::take(&mut t.episode_codes),
                 };
                 let t = Instant::now();
                 link.send(&sub)?;

@@ -91,8 +91,9 @@ impl DiffusionDiscriminatorConfig {
     }
 }
 
-/// A scalar function of its input: two tanh layers and a linear head (GAIL's discriminator
-/// logit of (s, a), or the critic's V(s)).
+/// Two tanh layers and a linear head: a scalar function of its input (GAIL's discriminator
+/// logit of (s, a), the critic's V(s)) or, with K outputs, InfoGAIL's posterior logits of the
+/// code given (s, a).
 #[derive(Module, Debug)]
 pub struct Mlp {
     hidden: Vec<Linear>,
@@ -100,24 +101,34 @@ pub struct Mlp {
 }
 
 impl Mlp {
+    /// A scalar function of `input` columns.
     pub fn new(input: usize, width: usize, device: &Device) -> Self {
+        Self::with_outputs(input, width, 1, device)
+    }
+
+    pub fn with_outputs(input: usize, width: usize, outputs: usize, device: &Device) -> Self {
         Self {
             hidden: vec![
                 LinearConfig::new(input, width).init(device),
                 LinearConfig::new(width, width).init(device),
             ],
-            head: LinearConfig::new(width, 1).init(device),
+            head: LinearConfig::new(width, outputs).init(device),
         }
     }
 
-    /// (B, input) → (B,).
-    pub fn forward(&self, x: Tensor<2>) -> Tensor<1> {
+    /// (B, input) → (B, outputs).
+    pub fn forward_all(&self, x: Tensor<2>) -> Tensor<2> {
         let mut x = x;
         for layer in &self.hidden {
             x = tanh(layer.forward(x));
         }
+        self.head.forward(x)
+    }
+
+    /// (B, input) → (B,), the first output.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<1> {
         let [b, _] = x.dims();
-        self.head.forward(x).reshape([b])
+        self.forward_all(x).slice([0..b, 0..1]).reshape([b])
     }
 }
 

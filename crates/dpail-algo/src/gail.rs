@@ -25,6 +25,18 @@
 //! weight, so little is cut), and a window ending at the time limit bootstraps as one cut by
 //! the window does (as PPO's time-limit handling does).
 //!
+//! **InfoGAIL** (Li, Song and Ermon 2017; the paper's appendix D) is this loop with a policy
+//! conditioned on a categorical latent code c (`gaussian.latent_codes` = K, the paper's 8):
+//! the actors draw c from the uniform prior per episode and append its one-hot vector to the
+//! state, and each generated window carries its episode's code ([`WindowTag::code`]). A
+//! posterior Q_ψ(c | s, a) (an MLP of two tanh layers, `posterior_hidden`, K logits) is fitted
+//! by cross-entropy on the generated pairs at the discriminator's steps, and the policy is paid
+//! r + λ·(log Q_ψ(c | s, a) + ln K) per step (`info_weight` = λ, the paper's "coef MI"): the
+//! variational lower bound L_I(π, Q) = E log Q(c | τ) + H(c) of the mutual information between
+//! the code and the behaviour, so that each code comes to mean one way of acting. The critic
+//! reads the code too. The paper's discriminator and posterior share their two hidden layers;
+//! here each has its own (the same shape), so the posterior's fit does not move D.
+//!
 //! The hyperparameters are in [`GailConfig`] (the `[gail]` section), the policy's shape in
 //! `dpail_model::GaussianConfig` (`[gaussian]`; the paper: 64, 64).
 
@@ -33,13 +45,16 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use burn::tensor::activation::log_softmax;
+
 use dpail_model::GaussianPolicy;
 use dpail_model::checkpoint::{module_from_bytes, module_to_bytes};
-use dpail_model::gaussian::GaussianMlp;
+use dpail_model::gaussian::{GaussianMlp, coded_states};
+use dpail_model::unet::one_hot;
 
 use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
 use crate::discriminator::{Discriminator, DiscriminatorKind, Fitted, FittedError, Mlp};
-use crate::objective::{Windows, scalar, values};
+use crate::objective::{LatentStats, WindowTag, Windows, scalar, values};
 use crate::{StepStats, TrainerState};
 
 /// What the discriminator's output pays the policy.
@@ -84,6 +99,12 @@ pub struct GailConfig {
     pub discriminator_every: usize,
     /// Global gradient-norm clip of each network's step (0: none; the authors' PPO: 0.5).
     pub grad_clip: f64,
+    /// InfoGAIL's λ, the weight of the mutual-information reward (Table 2's "coef MI": 0.3 on
+    /// the mazes, 0.1 on Ant and AntGoal, 0.2 on HalfCheetah and Walker2d); read only when
+    /// the policy has latent codes.
+    pub info_weight: f64,
+    /// Hidden width of InfoGAIL's posterior's two tanh layers (appendix D: 100).
+    pub posterior_hidden: usize,
 }
 
 impl Default for GailConfig {
@@ -101,6 +122,8 @@ impl Default for GailConfig {
             window: 64,
             discriminator_every: 5,
             grad_clip: 0.5,
+            info_weight: 0.3,
+            posterior_hidden: 100,
         }
     }
 }
@@ -114,15 +137,21 @@ impl GailConfig {
         ] {
             crate::check_positive("gail", name, lr)?;
         }
-        if self.critic_hidden == 0 || self.discriminator_hidden == 0 {
-            return Err("[gail] critic_hidden and discriminator_hidden must be positive".into());
-        }
-        if self.critic_hidden > dpail_model::MAX_WIDTH
-            || self.discriminator_hidden > dpail_model::MAX_WIDTH
-        {
+        let widths = [
+            self.critic_hidden,
+            self.discriminator_hidden,
+            self.posterior_hidden,
+        ];
+        if widths.iter().any(|&w| w == 0 || w > dpail_model::MAX_WIDTH) {
             return Err(format!(
-                "[gail] critic_hidden and discriminator_hidden must be at most {}",
+                "[gail] critic_hidden, discriminator_hidden and posterior_hidden must be within 1..={}",
                 dpail_model::MAX_WIDTH
+            ));
+        }
+        if !(self.info_weight.is_finite() && self.info_weight >= 0.0) {
+            return Err(format!(
+                "[gail] info_weight {} must be 0 or positive",
+                self.info_weight
             ));
         }
         for (name, v) in [("gamma", self.gamma), ("lambda", self.lambda)] {
@@ -171,16 +200,18 @@ pub enum GailRestoreError {
     OptimizerUnreadable(&'static str),
 }
 
-/// Names of GAIL's own networks in a checkpoint's extra entries.
-const EXTRA: [&str; 4] = [
+/// Names of GAIL's own networks in a checkpoint's extra entries (InfoGAIL's posterior last).
+const EXTRA: [&str; 6] = [
     "critic",
     "critic_optimizer",
     "discriminator",
     "discriminator_optimizer",
+    "posterior",
+    "posterior_optimizer",
 ];
 
-/// θ (with Adam), θ_old (the generator of this iteration's windows), the critic and the
-/// discriminator.
+/// θ (with Adam), θ_old (the generator of this iteration's windows), the critic, the
+/// discriminator and, for a policy with latent codes (InfoGAIL), the code's posterior.
 pub struct GailTrainer {
     pub config: GailConfig,
     theta: BcTrainer,
@@ -188,6 +219,8 @@ pub struct GailTrainer {
     critic: Fitted<Mlp>,
     kind: DiscriminatorKind,
     discriminator: Discriminator,
+    /// Q_ψ(c | s, a) when the policy has latent codes.
+    posterior: Option<Fitted<Mlp>>,
     /// The discriminator's random stream (the diffusion discriminators' steps and noise):
     /// step k draws from stream k of this seed, so a restored trainer draws the same.
     seed: [u8; 32],
@@ -231,7 +264,8 @@ impl GailTrainer {
     }
 
     /// As [`GailTrainer::new`] with another discriminator (DRAIL's, DiffAIL's) whose random
-    /// draws follow `seed`; `config.discriminator_hidden` is GAIL's MLP's alone.
+    /// draws follow `seed`; `config.discriminator_hidden` is GAIL's MLP's alone. A policy with
+    /// latent codes gets InfoGAIL's posterior.
     pub fn with_discriminator(
         policy: &GaussianPolicy,
         config: GailConfig,
@@ -241,10 +275,13 @@ impl GailTrainer {
         device: &Device,
     ) -> Self {
         let (o, a) = (policy.config.obs_dim, policy.config.act_dim);
+        let k = policy.config.latent_codes;
         let ad = device.clone().autodiff();
         Self {
-            critic: Fitted::new(Mlp::new(o, config.critic_hidden, &ad)),
+            critic: Fitted::new(Mlp::new(o + k, config.critic_hidden, &ad)),
             discriminator: Discriminator::new(&kind, o + a, device),
+            posterior: (k > 0)
+                .then(|| Fitted::new(Mlp::with_outputs(o + a, config.posterior_hidden, k, &ad))),
             kind,
             seed: ChaCha8Rng::seed_from_u64(seed).get_seed(),
             theta: BcTrainer::new(policy, bc, device),
@@ -254,9 +291,11 @@ impl GailTrainer {
         }
     }
 
-    /// The method this trainer is, by its discriminator: "gail", "drail" or "diffail".
+    /// The method this trainer is, by its discriminator and whether the policy has latent
+    /// codes: "gail", "infogail", "drail" or "diffail".
     pub fn method_name(&self) -> &'static str {
         match self.kind {
+            DiscriminatorKind::Mlp { .. } if self.posterior.is_some() => "infogail",
             DiscriminatorKind::Mlp { .. } => "gail",
             DiscriminatorKind::Conditional(_) => "drail",
             DiscriminatorKind::Unconditional(_) => "diffail",
@@ -296,18 +335,21 @@ impl GailTrainer {
     /// expert pairs and log(1 − D) on generated ones, `gap_expert` / `gap_generated` their mean
     /// logits, `grad_norm` the policy's.
     pub fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        self.step_with_ends(expert, generated, &[])
+        self.step_tagged(expert, generated, &[])
     }
 
-    /// [`Self::step`] where `terminal[b]` says generated window b's last transition ended its
-    /// episode by termination (empty: none did).
-    pub fn step_with_ends(
+    /// [`Self::step`] with what is known of each generated window (empty: no window ended by
+    /// termination, every code 0): `tags[b].terminal`, window b's last transition ended its
+    /// episode by termination; `tags[b].code`, its episode's latent code (InfoGAIL, which needs
+    /// one tag per window).
+    pub fn step_tagged(
         &mut self,
         expert: Windows<'_>,
         generated: Windows<'_>,
-        terminal: &[bool],
+        tags: &[WindowTag],
     ) -> StepStats {
         let (o, a) = (self.theta.shape.obs_dim, self.theta.shape.act_dim);
+        let k = self.theta.shape.latent_codes;
         let d = o + a;
         let inner = self.theta.device().clone();
         let ad = inner.clone().autodiff();
@@ -321,11 +363,10 @@ impl GailTrainer {
             return stats;
         }
         // The discriminator: −(mean log D(expert) + mean log(1 − D(generated))).
-        if expert.count > 0
-            && self
-                .steps
-                .is_multiple_of(self.config.discriminator_every as u64)
-        {
+        let fits = self
+            .steps
+            .is_multiple_of(self.config.discriminator_every as u64);
+        if expert.count > 0 && fits {
             self.discriminator.fit(
                 expert.data,
                 generated.data,
@@ -343,6 +384,14 @@ impl GailTrainer {
             n,
             "windows must be B × w × (obs + act)"
         );
+        // Each generated row's code (none for a policy without codes).
+        let codes: Vec<usize> = if k > 0 {
+            assert_eq!(tags.len(), generated.count, "one tag per generated window");
+            (0..n).map(|i| tags[i / w].code as usize).collect()
+        } else {
+            Vec::new()
+        };
+        let info = self.posterior_step(&generated, &codes, &ad, fits);
         let fg = self
             .discriminator
             .logits(generated.data, d, &inner, &mut rng, true);
@@ -355,21 +404,29 @@ impl GailTrainer {
         }
         stats.gap_generated = fg.iter().sum::<f64>() / n as f64;
         stats.l_generated = fg.iter().map(|&f| log_sigmoid_f64(-f)).sum::<f64>() / n as f64;
-        let rewards: Vec<f64> = fg
+        let mut rewards: Vec<f64> = fg
             .iter()
             .map(|&f| match self.config.reward {
                 GailReward::Penalty => log_sigmoid_f64(f),
                 GailReward::Survival => -log_sigmoid_f64(-f),
             })
             .collect();
-        // Values of every state, GAE along each window.
-        let states = gen_rows.clone().slice([0..n, 0..o]);
+        if let Some((log_q, latent)) = info {
+            // InfoGAIL: λ·(log Q(c | s, a) + H(c)), H(c) = ln K under the uniform prior.
+            let ln_k = (k as f64).ln();
+            for (r, lq) in rewards.iter_mut().zip(log_q) {
+                *r += self.config.info_weight * (lq + ln_k);
+            }
+            stats.latent = latent;
+        }
+        // Values of every state (with its code), GAE along each window.
+        let states = coded_states(gen_rows.clone().slice([0..n, 0..o]), &codes, k);
         let v = values(self.critic.net.valid().forward(states));
         let (mut adv, mut ret) = (Vec::new(), Vec::new());
         let mut keep = Vec::with_capacity(n);
         for b in 0..generated.count {
             let r = b * w..(b + 1) * w;
-            let ends = terminal.get(b).copied().unwrap_or(false);
+            let ends = tags.get(b).is_some_and(|t| t.terminal);
             let (ab, rb) = gae(
                 &rewards[r.clone()],
                 &v[r.clone()],
@@ -390,10 +447,15 @@ impl GailTrainer {
             .collect();
         let ret: Vec<f32> = ret.iter().map(|&x| x as f32).collect();
         // The transitions that carry an advantage (every window's but its last).
+        let kept_codes: Vec<usize> = if k > 0 {
+            keep.iter().map(|&i| codes[i as usize]).collect()
+        } else {
+            Vec::new()
+        };
         let index = Tensor::<1, Int>::from_data(TensorData::new(keep, [m]), &inner);
         let used = gen_rows.select(0, index);
         let (s_in, a_in) = (
-            used.clone().slice([0..m, 0..o]),
+            coded_states(used.clone().slice([0..m, 0..o]), &kept_codes, k),
             used.clone().slice([0..m, o..d]),
         );
         let old = self
@@ -401,7 +463,10 @@ impl GailTrainer {
             .log_prob_clipped(s_in.clone(), a_in.clone())
             .into_data();
         let used = Tensor::<2>::from_data(used.into_data(), &ad);
-        let (s, act) = (used.clone().slice([0..m, 0..o]), used.slice([0..m, o..d]));
+        let (s, act) = (
+            coded_states(used.clone().slice([0..m, 0..o]), &kept_codes, k),
+            used.slice([0..m, o..d]),
+        );
         let old = Tensor::<1>::from_data(old, &ad);
         let advantage = Tensor::<1>::from_data(TensorData::new(adv, [m]), &ad);
         let ratio = (self.theta.theta().log_prob_clipped(s.clone(), act) - old).exp();
@@ -423,6 +488,43 @@ impl GailTrainer {
         stats
     }
 
+    /// InfoGAIL's posterior on the generated rows and their `codes`: at a discriminator step
+    /// (`fits`), one Adam step of −mean log Q_ψ(c | s, a); then each row's log Q_ψ(c | s, a)
+    /// and the batch's [`LatentStats`] (the bound's estimate of the mutual information,
+    /// ln K + mean log Q, and the entropy of the mean posterior). None without codes.
+    fn posterior_step(
+        &mut self,
+        generated: &Windows<'_>,
+        codes: &[usize],
+        ad: &Device,
+        fits: bool,
+    ) -> Option<(Vec<f64>, LatentStats)> {
+        let k = self.theta.shape.latent_codes;
+        let q = self.posterior.as_mut()?;
+        let d = self.theta.shape.obs_dim + self.theta.shape.act_dim;
+        let n = codes.len();
+        let x = Tensor::<2>::from_data(TensorData::new(generated.data.to_vec(), [n, d]), ad);
+        let target = one_hot(codes, k, ad);
+        if fits {
+            let log_q = (log_softmax(q.net.forward_all(x.clone()), 1) * target.clone()).sum_dim(1);
+            let loss = log_q.mean().neg().reshape([1]);
+            q.descend(loss, self.config.discriminator_lr, self.config.grad_clip);
+        }
+        let log_p = log_softmax(q.net.valid().forward_all(x.inner()), 1);
+        let log_q = values((log_p.clone() * target.inner()).sum_dim(1).reshape([n]));
+        let mean_p = values(log_p.exp().mean_dim(0).reshape([k]));
+        let code_entropy = -mean_p
+            .iter()
+            .filter(|&&p| p > 0.0)
+            .map(|&p| p * p.ln())
+            .sum::<f64>();
+        let latent = LatentStats {
+            mutual_information: (k as f64).ln() + log_q.iter().sum::<f64>() / n as f64,
+            code_entropy,
+        };
+        Some((log_q, latent))
+    }
+
     /// θ, θ_old and θ's Adam in the checkpoint's fields; the critic, the discriminator, their
     /// Adams and the step count (which picks the discriminator's steps) beside them.
     pub fn state(&self) -> TrainerState {
@@ -433,6 +535,7 @@ impl GailTrainer {
         } = self.theta.state();
         let (critic, critic_optimizer) = self.critic.bytes();
         let (discriminator, discriminator_optimizer) = self.discriminator.bytes();
+        let posterior = self.posterior.as_ref().map(Fitted::bytes);
         TrainerState {
             theta,
             snapshot: module_to_bytes(&self.snapshot),
@@ -445,12 +548,16 @@ impl GailTrainer {
             extra: EXTRA
                 .iter()
                 .map(|s| s.to_string())
-                .zip([
-                    critic,
-                    critic_optimizer,
-                    discriminator,
-                    discriminator_optimizer,
-                ])
+                .zip(
+                    [
+                        critic,
+                        critic_optimizer,
+                        discriminator,
+                        discriminator_optimizer,
+                    ]
+                    .into_iter()
+                    .chain(posterior.into_iter().flat_map(|(n, o)| [n, o])),
+                )
                 .collect(),
         }
     }
@@ -483,7 +590,11 @@ impl GailTrainer {
             }
         };
         let critic = Fitted::restored(
-            Mlp::new(o, self.config.critic_hidden, &device),
+            Mlp::new(
+                o + self.theta.shape.latent_codes,
+                self.config.critic_hidden,
+                &device,
+            ),
             (get(EXTRA[0])?, get(EXTRA[1])?),
             &ad,
         )
@@ -491,6 +602,18 @@ impl GailTrainer {
         let disc =
             Discriminator::restored(&self.kind, (get(EXTRA[2])?, get(EXTRA[3])?), o + a, &device)
                 .map_err(named("discriminator"))?;
+        let k = self.theta.shape.latent_codes;
+        let posterior = match self.posterior {
+            None => None,
+            Some(_) => Some(
+                Fitted::restored(
+                    Mlp::with_outputs(o + a, self.config.posterior_hidden, k, &device),
+                    (get(EXTRA[4])?, get(EXTRA[5])?),
+                    &ad,
+                )
+                .map_err(named("posterior"))?,
+            ),
+        };
         self.theta.restore(&BcState {
             theta: state.theta.clone(),
             optimizer: state.optimizer.clone(),
@@ -499,6 +622,7 @@ impl GailTrainer {
         self.snapshot = snapshot;
         self.critic = critic;
         self.discriminator = disc;
+        self.posterior = posterior;
         self.seed = state.rng_seed;
         self.steps = state.rng_word_pos as u64;
         Ok(())
@@ -556,31 +680,44 @@ mod tests {
         ]
     }
 
-    fn setup_with(kind: DiscriminatorKind, seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>) {
+    /// A trainer of a (2 → 1) policy with `latent_codes`, paying `info_weight`, fitting `kind`
+    /// at every step.
+    fn trainer(
+        kind: DiscriminatorKind,
+        seed: u64,
+        latent_codes: usize,
+        info_weight: f64,
+    ) -> GailTrainer {
         let cfg = GaussianConfig {
             obs_dim: 2,
             act_dim: 1,
             hidden: 16,
             layers: 2,
+            latent_codes,
             ..GaussianConfig::default()
         };
         let device = Device::flex();
         device.seed(5);
         let policy = GaussianPolicy::new(cfg, Normalizer::identity(3), &device);
-        let t = GailTrainer::with_discriminator(
+        GailTrainer::with_discriminator(
             &policy,
             GailConfig {
                 window: 8,
                 discriminator_every: 1,
                 // DRAIL's (its Ant config): the diffusion models need it in 150 steps.
                 discriminator_lr: 1e-3,
+                info_weight,
                 ..GailConfig::default()
             },
             kind,
             seed,
             BcConfig::default(),
             &device,
-        );
+        )
+    }
+
+    fn setup_with(kind: DiscriminatorKind, seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>) {
+        let t = trainer(kind, seed, 0, 0.0);
         // Expert windows act +0.5 everywhere; half of the generated windows do too, the other
         // half act −0.5.
         let windows = |act: &dyn Fn(usize) -> f32| -> Vec<f32> {
@@ -650,9 +787,14 @@ mod tests {
     fn mean_action_after_falls(falls: bool) -> (f64, f64) {
         let (mut t, _, generated) = setup();
         t.config.reward = GailReward::Survival;
-        let ends: Vec<bool> = (0..16).map(|b| falls && b % 2 == 0).collect();
+        let ends: Vec<WindowTag> = (0..16)
+            .map(|b| WindowTag {
+                terminal: falls && b % 2 == 0,
+                code: 0,
+            })
+            .collect();
         for _ in 0..150 {
-            t.step_with_ends(w(&generated), w(&generated), &ends);
+            t.step_tagged(w(&generated), w(&generated), &ends);
         }
         let states: Vec<f32> = generated.chunks(3).flat_map(|r| [r[0], r[1]]).collect();
         let s = Tensor::<2>::from_data(
@@ -677,6 +819,116 @@ mod tests {
             (n1 - n0).abs() < (m1 - m0).abs() / 2.0,
             "{n0} → {n1} vs {m0} → {m1}"
         );
+    }
+
+    /// InfoGAIL with K = 2 codes on generated windows where code 1 acts +0.5 three times in
+    /// four and code 0 acts −0.5 three times in four (expert windows: half each, so D pays
+    /// both actions alike): returns the trainer, the windows, their tags and the states.
+    fn setup_info(seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>, Vec<WindowTag>) {
+        let t = trainer(DiscriminatorKind::Mlp { hidden: 100 }, seed, 2, 1.0);
+        let windows = |act: &dyn Fn(usize) -> f32| -> Vec<f32> {
+            (0..16 * 8)
+                .flat_map(|i| {
+                    [
+                        (i % 7) as f32 / 7.0 - 0.5,
+                        (i % 5) as f32 / 5.0 - 0.5,
+                        act(i / 8),
+                    ]
+                })
+                .collect()
+        };
+        let code = |b: usize| (b % 2) as u32;
+        let own = |b: usize| if code(b) == 1 { 0.5 } else { -0.5 };
+        let generated = windows(&|b| if (b / 2) % 4 == 0 { -own(b) } else { own(b) });
+        let expert = windows(&|b| if b.is_multiple_of(2) { 0.5 } else { -0.5 });
+        let tags = (0..16)
+            .map(|b| WindowTag {
+                terminal: false,
+                code: code(b),
+            })
+            .collect();
+        (t, expert, generated, tags)
+    }
+
+    /// The policy's mean action under code 1 less that under code 0, on `states`: θ_old's, θ's.
+    fn code_split(t: &GailTrainer, states: &[f32]) -> (f64, f64) {
+        let n = states.len() / 2;
+        let device = Device::flex();
+        let s = Tensor::<2>::from_data(TensorData::new(states.to_vec(), [n, 2]), &device);
+        let mean = |net: &GaussianMlp, code: usize| {
+            let (m, _) = net.forward(coded_states(s.clone(), &vec![code; n], 2));
+            scalar(m.mean().reshape([1]))
+        };
+        let split = |net: &GaussianMlp| mean(net, 1) - mean(net, 0);
+        (split(t.snapshot()), split(&t.policy_net()))
+    }
+
+    #[test]
+    fn infogails_posterior_learns_the_codes_and_its_reward_parts_the_codes_actions() {
+        let (mut t, expert, generated, tags) = setup_info(7);
+        assert_eq!(t.method_name(), "infogail");
+        let first = t.step_tagged(w(&expert), w(&generated), &tags);
+        // A fresh posterior is near uniform: no information yet, the mean posterior's entropy
+        // near ln 2.
+        assert!(first.latent.mutual_information.abs() < 0.05, "{first:?}");
+        assert!(
+            (first.latent.code_entropy - 2f64.ln()).abs() < 0.05,
+            "{first:?}"
+        );
+        let mut last = first.clone();
+        for _ in 0..300 {
+            last = t.step_tagged(w(&expert), w(&generated), &tags);
+        }
+        // Q(c | s, a) learns that +0.5 mostly means code 1: the bound rises towards its
+        // ceiling here, ln 2 − H(0.75) = 0.13.
+        assert!(
+            last.latent.mutual_information > 0.07,
+            "{first:?} → {last:?}"
+        );
+        // Paid log Q(c | s, a), each code's windows that act as its majority earn more, so the
+        // policy's mean action under code 1 rises above that under code 0.
+        let states: Vec<f32> = generated.chunks(3).flat_map(|r| [r[0], r[1]]).collect();
+        let (before, after) = code_split(&t, &states);
+        assert!(after > before + 0.1, "code 1 − code 0: {before} → {after}");
+        // Without the information reward only D pays, and D pays each state's action that the
+        // expert takes there more often than the generated windows do (here the codes'
+        // minority), so the split falls instead: the information term is what parts the codes.
+        let (mut u, _, _, _) = setup_info(7);
+        u.config.info_weight = 0.0;
+        for _ in 0..301 {
+            u.step_tagged(w(&expert), w(&generated), &tags);
+        }
+        let (b0, a0) = code_split(&u, &states);
+        assert_eq!(b0, before);
+        assert!(
+            after > a0 + 0.3,
+            "λ = 0: {b0} → {a0}; λ = 1: {before} → {after}"
+        );
+    }
+
+    #[test]
+    fn a_restored_infogail_trainer_takes_the_same_next_step() {
+        let (mut t, expert, generated, tags) = setup_info(7);
+        for _ in 0..3 {
+            t.step_tagged(w(&expert), w(&generated), &tags);
+        }
+        let state = t.state();
+        assert_eq!(state.extra.len(), 6);
+        let (mut u, _, _, _) = setup_info(8);
+        u.restore(&state).unwrap();
+        let a = t.step_tagged(w(&expert), w(&generated), &tags);
+        let b = u.step_tagged(w(&expert), w(&generated), &tags);
+        assert_eq!(a, b);
+        // Without its posterior the state is refused and changes nothing.
+        let (mut v, _, _, _) = setup_info(8);
+        let before = v.state();
+        let mut missing = state;
+        missing.extra.truncate(4);
+        assert!(matches!(
+            v.restore(&missing),
+            Err(GailRestoreError::Missing("posterior"))
+        ));
+        assert_eq!(v.state(), before);
     }
 
     #[test]

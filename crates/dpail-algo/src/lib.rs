@@ -13,7 +13,7 @@ pub mod objective;
 
 pub use objective::{
     DpailConfig, ErrorSpace, GeneratedOldError, RestoreError, SATURATED_ARG, SnapshotUpdate,
-    StepStats, TermDiagnostics, Trainer, TrainerState, WindowErrors,
+    StepStats, TermDiagnostics, Trainer, TrainerState, WindowErrors, WindowTag,
 };
 
 /// `[section] name` must be a positive, finite number (a learning rate).

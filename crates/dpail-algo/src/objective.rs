@@ -290,6 +290,18 @@ pub struct Windows<'a> {
     pub count: usize,
 }
 
+/// What the learner knows of a generated window beside its rows (every window lies inside
+/// one episode piece).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct WindowTag {
+    /// Its last transition ended the episode by termination (a fall, a goal): nothing follows
+    /// it, so a method that bootstraps values stops there.
+    pub terminal: bool,
+    /// The latent code the actor's policy was conditioned on for the episode (InfoGAIL; 0 for
+    /// a policy without codes).
+    pub code: u32,
+}
+
 /// A trainer's full state as bytes and words, for checkpoints.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainerState {

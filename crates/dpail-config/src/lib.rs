@@ -52,6 +52,11 @@ pub enum Method {
     /// GAIL with PPO: the Gaussian MLP policy trained on a discriminator's reward (`[gaussian]`,
     /// `[gail]`): `dpail train`, through the actors.
     Gail,
+    /// InfoGAIL: GAIL with a policy conditioned on a categorical latent code drawn per
+    /// episode (`gaussian.latent_codes`) and a posterior whose log-likelihood of the code is
+    /// paid as a mutual-information reward (`gail.info_weight`): `dpail train`, through the
+    /// actors.
+    Infogail,
     /// DRAIL: GAIL's loop with a conditional diffusion model as the discriminator
     /// (`[gail]`, `[diffusion_discriminator]`): `dpail train`, through the actors.
     Drail,
@@ -68,6 +73,7 @@ impl Method {
             Method::Bc => "bc",
             Method::Asaf => "asaf",
             Method::Gail => "gail",
+            Method::Infogail => "infogail",
             Method::Drail => "drail",
             Method::Diffail => "diffail",
         }
@@ -79,9 +85,13 @@ impl Method {
         matches!(self, Method::Dpail | Method::Asaf) || self.is_gail_like()
     }
 
-    /// Whether it is GAIL's PPO loop on a discriminator's reward (GAIL, DRAIL, DiffAIL).
+    /// Whether it is GAIL's PPO loop on a discriminator's reward (GAIL, InfoGAIL, DRAIL,
+    /// DiffAIL).
     pub fn is_gail_like(self) -> bool {
-        matches!(self, Method::Gail | Method::Drail | Method::Diffail)
+        matches!(
+            self,
+            Method::Gail | Method::Infogail | Method::Drail | Method::Diffail
+        )
     }
 
     /// Whether its policy is the Gaussian MLP (`[gaussian]`) rather than the diffusion model.
@@ -94,7 +104,8 @@ impl Method {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
-    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc", "asaf", "gail").
+    /// The method trained ([`Method`]: "dpail", "diffusion-bc", "bc", "asaf", "gail",
+    /// "infogail", "drail", "diffail").
     pub method: Method,
     /// Expert dataset; empty: generate one from `[demos]` into the run folder.
     pub dataset: String,
@@ -291,12 +302,28 @@ pub struct RunConfig {
 }
 
 impl RunConfig {
-    /// The Gaussian policy's shape, its dimensions the environment's (from [model]).
+    /// The Gaussian policy's shape, its dimensions the environment's (from [model]); only
+    /// InfoGAIL's policy takes `latent_codes`, the other methods' take none.
     pub fn gaussian_shape(&self) -> GaussianConfig {
         GaussianConfig {
             obs_dim: self.model.obs_dim,
             act_dim: self.model.act_dim,
+            latent_codes: if self.learner.method == Method::Infogail {
+                self.gaussian.latent_codes
+            } else {
+                0
+            },
             ..self.gaussian.clone()
+        }
+    }
+
+    /// The latent codes K of the run's policy (0: none): latent DPAIL's `model.latent_codes`,
+    /// InfoGAIL's `gaussian.latent_codes`.
+    pub fn latent_codes(&self) -> usize {
+        if self.learner.method.is_gaussian() {
+            self.gaussian_shape().latent_codes
+        } else {
+            self.model.latent_codes
         }
     }
 
@@ -313,7 +340,7 @@ impl RunConfig {
     pub fn discriminator(&self) -> Option<DiscriminatorKind> {
         let d = &self.diffusion_discriminator;
         match self.learner.method {
-            Method::Gail => Some(DiscriminatorKind::Mlp {
+            Method::Gail | Method::Infogail => Some(DiscriminatorKind::Mlp {
                 hidden: self.gail.discriminator_hidden,
             }),
             Method::Drail => Some(DiscriminatorKind::Conditional(d.clone())),
@@ -395,6 +422,22 @@ impl RunConfig {
                 "[actor] subtrajectory_len {} is shorter than [asaf] window {}: no generated window would form",
                 self.actor.subtrajectory_len, self.asaf.window
             ));
+        }
+        if l.method == Method::Infogail {
+            if self.gaussian.latent_codes < 2 {
+                return bad(format!(
+                    "[gaussian] latent_codes {}: InfoGAIL needs at least 2 codes (the paper: 8)",
+                    self.gaussian.latent_codes
+                ));
+            }
+            if l.warm_start_steps > 0 {
+                // BC's pairs carry no code, so maximum likelihood cannot say which code an
+                // expert action was taken under; the paper's InfoGAIL starts from scratch.
+                return bad(
+                    "[learner] warm_start_steps must be 0 for InfoGAIL: the expert's pairs carry no latent code"
+                        .into(),
+                );
+            }
         }
         if l.method.is_gail_like() && self.actor.subtrajectory_len < self.gail.window {
             return bad(format!(
@@ -650,6 +693,27 @@ mod tests {
             let set = format!("diffusion_discriminator.{bad}");
             assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
         }
+        // InfoGAIL: codes needed, no warm start (the expert's pairs have no code), λ ≥ 0.
+        let info = |extra: &[&str]| {
+            let mut set = vec![
+                "learner.method=\"infogail\"".to_string(),
+                "actor.subtrajectory_len=256".to_string(),
+                "learner.warm_start_steps=0".to_string(),
+                "gaussian.latent_codes=8".to_string(),
+            ];
+            set.extend(extra.iter().map(|s| s.to_string()));
+            RunConfig::from_toml("", &set, "t")
+        };
+        assert_eq!(info(&[]).unwrap().gaussian_shape().latent_codes, 8);
+        for bad in [
+            "gaussian.latent_codes=0",
+            "gaussian.latent_codes=1",
+            "learner.warm_start_steps=10",
+            "gail.info_weight=-0.1",
+            "gail.posterior_hidden=0",
+        ] {
+            assert!(info(&[bad]).is_err(), "{bad}");
+        }
         let round = RunConfig::from_toml(&cfg.to_toml(), &[], "t").unwrap();
         assert_eq!(round, cfg);
     }
@@ -677,14 +741,18 @@ mod tests {
                 GailReward::Survival
             };
             assert_eq!(cfg.gail.reward, want, "{name}");
-            for method in ["asaf", "gail", "drail", "diffail"] {
+            for method in ["asaf", "gail", "infogail", "drail", "diffail"] {
                 let set = [
                     format!("learner.method=\"{method}\""),
                     "actor.subtrajectory_len=256".to_string(),
+                    "learner.warm_start_steps=0".to_string(),
                 ];
                 let cfg = RunConfig::from_toml(&text, &set, &name)
                     .unwrap_or_else(|e| panic!("{name} with {method}: {e}"));
                 assert_eq!(cfg.learner.method.is_gail_like(), method != "asaf");
+                // Only InfoGAIL's policy takes the configs' 8 codes.
+                let codes = if method == "infogail" { 8 } else { 0 };
+                assert_eq!(cfg.gaussian_shape().latent_codes, codes, "{name} {method}");
             }
             seen += 1;
         }

@@ -34,6 +34,9 @@ pub struct RunFacts {
     pub max_version_lag: u64,
     /// Slots collected in lockstep (0: first come); see [`RunFacts::quota`].
     pub lockstep_actors: u32,
+    /// The latent codes K of the actors' policy (0: none): each piece of a subtrajectory then
+    /// carries its episode's code below K.
+    pub latent_codes: usize,
 }
 
 impl RunFacts {
@@ -462,7 +465,9 @@ impl Hub {
     /// Checks a subtrajectory and, if it belongs to this iteration, keeps it.
     pub fn offer(&self, sub: Subtrajectory) -> Result<Offer, Reject> {
         let f = &self.facts;
-        let checked = sub.validate(f.obs_dim, f.act_dim, f.max_subtrajectory_len);
+        let checked = sub
+            .validate(f.obs_dim, f.act_dim, f.max_subtrajectory_len)
+            .and_then(|()| sub.validate_codes(f.latent_codes));
         let mut s = self.lock();
         let verdict = checked.and_then(|()| {
             if !s.actors.contains_key(&sub.actor_id) {
@@ -722,6 +727,7 @@ mod tests {
             updates_per_iteration: 1,
             max_version_lag: 0,
             lockstep_actors,
+            latent_codes: 0,
         }
     }
 
@@ -758,6 +764,7 @@ mod tests {
             actions: vec![0.0; t * 2],
             episode_starts: vec![],
             terminal_ends: vec![],
+            episode_codes: vec![],
         }
     }
 

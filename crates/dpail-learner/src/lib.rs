@@ -21,7 +21,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use burn::prelude::Device;
-use dpail_algo::Trainer;
+use dpail_algo::{Trainer, WindowTag};
 use dpail_config::RunConfig;
 use dpail_data::Dataset;
 use dpail_data::demos::generate_maze_demos;
@@ -223,7 +223,12 @@ pub fn setup(cfg: &RunConfig, run_dir: &Path, backend: &str) -> Result<Setup, Le
     let trainer = Trainer::new(&policy, dcfg, &device);
     let mut expert = windows::WindowBank::new(cfg.model.horizon, o, a);
     for e in &dataset.episodes {
-        expert.add_piece(&e.observations, &e.actions, false, &normalizer);
+        expert.add_piece(
+            &e.observations,
+            &e.actions,
+            WindowTag::default(),
+            &normalizer,
+        );
     }
     if expert.num_windows() == 0 {
         return Err(LearnerError::EpisodesTooShort {
@@ -345,7 +350,12 @@ fn gaussian_setup(
     }
     let mut expert = windows::WindowBank::new(window, o, a);
     for e in &dataset.episodes {
-        expert.add_piece(&e.observations, &e.actions, false, &policy.normalizer);
+        expert.add_piece(
+            &e.observations,
+            &e.actions,
+            WindowTag::default(),
+            &policy.normalizer,
+        );
     }
     if expert.num_windows() == 0 {
         return Err(LearnerError::EpisodesTooShort { horizon: window });
@@ -464,6 +474,7 @@ pub fn prepare(opts: &LearnerOptions) -> Result<(train::Training, RunFacts), Lea
         updates_per_iteration: cfg.learner.updates_per_iteration,
         max_version_lag: cfg.learner.max_version_lag,
         lockstep_actors: cfg.learner.lockstep(),
+        latent_codes: shape.latent_codes(),
     };
     let state = LearnerState {
         phase: if warm_start_steps > 0 {

@@ -17,7 +17,7 @@ use dpail_algo::asaf::AsafTrainer;
 use dpail_algo::bc::{Batch, Pairs};
 use dpail_algo::gail::GailTrainer;
 use dpail_algo::objective::Windows;
-use dpail_algo::{StepStats, Trainer, TrainerState};
+use dpail_algo::{StepStats, Trainer, TrainerState, WindowTag};
 use dpail_config::LearnerConfig;
 use dpail_io::Metadata;
 use dpail_model::checkpoint::{module_to_bytes, weights_to_bytes};
@@ -54,10 +54,15 @@ pub trait Method: Send {
     /// After the warm start: θ and θ_old from its result.
     fn end_warm_start(&mut self);
     /// One step on a batch of expert and generated windows; the statistics before it.
-    /// `terminal`, one per generated window (or empty): its last transition ended an episode
-    /// by termination, so nothing follows it (what a method that bootstraps values reads).
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, terminal: &[bool])
-    -> StepStats;
+    /// `tags`, one per generated window (or empty): whether its last transition ended an
+    /// episode by termination, so nothing follows it (what a method that bootstraps values
+    /// reads), and its episode's latent code (what a policy with codes was given).
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> StepStats;
     /// The end of an iteration: θ_old follows θ.
     fn update_snapshot(&mut self);
     /// θ_old's weights as the actors load them.
@@ -134,7 +139,7 @@ impl Method for DpailMethod {
         }
     }
 
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[bool]) -> StepStats {
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[WindowTag]) -> StepStats {
         self.trainer.dpail_step(expert, generated)
     }
 
@@ -170,8 +175,12 @@ pub trait GaussianTrainer: Send {
     /// One maximum-likelihood step on expert pairs: (loss, gradient norm).
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64);
     /// As [`Method::step`].
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, terminal: &[bool])
-    -> StepStats;
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> StepStats;
     /// θ_old ← θ.
     fn update_snapshot(&mut self);
     fn snapshot(&self) -> &GaussianMlp;
@@ -189,7 +198,7 @@ impl GaussianTrainer for AsafTrainer {
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
         AsafTrainer::bc_step(self, pairs)
     }
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[bool]) -> StepStats {
+    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[WindowTag]) -> StepStats {
         // ASAF's windows are log-likelihood sums: nothing is bootstrapped past their end.
         AsafTrainer::step(self, expert, generated)
     }
@@ -221,9 +230,9 @@ impl GaussianTrainer for GailTrainer {
         &mut self,
         expert: Windows<'_>,
         generated: Windows<'_>,
-        terminal: &[bool],
+        tags: &[WindowTag],
     ) -> StepStats {
-        GailTrainer::step_with_ends(self, expert, generated, terminal)
+        GailTrainer::step_tagged(self, expert, generated, tags)
     }
     fn update_snapshot(&mut self) {
         GailTrainer::update_snapshot(self)
@@ -335,9 +344,9 @@ impl<T: GaussianTrainer> Method for GaussianMethod<T> {
         &mut self,
         expert: Windows<'_>,
         generated: Windows<'_>,
-        terminal: &[bool],
+        tags: &[WindowTag],
     ) -> StepStats {
-        self.trainer.step(expert, generated, terminal)
+        self.trainer.step(expert, generated, tags)
     }
 
     fn update_snapshot(&mut self) {

@@ -19,6 +19,7 @@ use crate::checkpoint::{self, Checkpoint, RngState};
 use crate::hub::{Hub, WarmStart};
 use crate::method::Method;
 use crate::windows::WindowBank;
+use dpail_algo::WindowTag;
 
 pub struct Training {
     pub hub: Arc<Hub>,
@@ -205,12 +206,7 @@ impl Training {
                 }
                 self.expert
                     .sample(cfg.batch_size, &mut self.batch_rng, &mut xbuf);
-                generated.sample_with_ends(
-                    cfg.batch_size,
-                    &mut self.batch_rng,
-                    &mut gbuf,
-                    &mut gends,
-                );
+                generated.sample_tagged(cfg.batch_size, &mut self.batch_rng, &mut gbuf, &mut gends);
                 let s = self.method.step(
                     Windows {
                         data: &xbuf,
@@ -330,11 +326,14 @@ impl Training {
 /// Adds a subtrajectory's episode pieces to a window bank.
 pub fn add_subtrajectory(bank: &mut WindowBank, sub: &Subtrajectory, normalizer: &Normalizer) {
     let (o, a) = (sub.obs_dim, sub.act_dim);
-    for (s, e, terminal) in sub.pieces() {
+    for (i, (s, e, terminal)) in sub.pieces().into_iter().enumerate() {
         bank.add_piece(
             &sub.states[s * o..e * o],
             &sub.actions[s * a..e * a],
-            terminal,
+            WindowTag {
+                terminal,
+                code: sub.piece_code(i),
+            },
             normalizer,
         );
     }

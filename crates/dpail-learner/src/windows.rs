@@ -1,5 +1,6 @@
 //! Windows of H consecutive transitions inside one episode piece, normalised, ready to batch.
 
+use dpail_algo::WindowTag;
 use dpail_model::Normalizer;
 use rand::Rng;
 
@@ -21,8 +22,9 @@ pub struct WindowBank {
     width: usize,
     rows: Vec<f32>,
     starts: Vec<u32>,
-    /// Per window: its last transition ends an episode by termination.
-    terminal: Vec<bool>,
+    /// Per window: whether its last transition ends an episode by termination, and its
+    /// episode's code.
+    tags: Vec<WindowTag>,
     transitions: usize,
 }
 
@@ -34,19 +36,20 @@ impl WindowBank {
             width: obs_dim + act_dim,
             rows: Vec::new(),
             starts: Vec::new(),
-            terminal: Vec::new(),
+            tags: Vec::new(),
             transitions: 0,
         }
     }
 
     /// Adds one episode piece (raw states T × obs_dim, actions T × act_dim); pieces shorter
-    /// than H give no window but still count as transitions. `terminal`: the piece's episode
-    /// ended by termination after its last transition, so the last window is marked.
+    /// than H give no window but still count as transitions. `piece.terminal`: the piece's
+    /// episode ended by termination after its last transition, so the last window is marked;
+    /// `piece.code`: its episode's code, every window's.
     pub fn add_piece(
         &mut self,
         states: &[f32],
         actions: &[f32],
-        terminal: bool,
+        piece: WindowTag,
         normalizer: &Normalizer,
     ) {
         let (d, obs) = (self.width, self.obs_dim);
@@ -68,8 +71,10 @@ impl WindowBank {
         if t >= self.horizon {
             let last = t - self.horizon;
             self.starts.extend((0..=last).map(|k| (base + k) as u32));
-            self.terminal
-                .extend((0..=last).map(|k| terminal && k == last));
+            self.tags.extend((0..=last).map(|k| WindowTag {
+                terminal: piece.terminal && k == last,
+                code: piece.code,
+            }));
         }
     }
 
@@ -90,26 +95,25 @@ impl WindowBank {
     pub fn clear(&mut self) {
         self.rows.clear();
         self.starts.clear();
-        self.terminal.clear();
+        self.tags.clear();
         self.transitions = 0;
     }
 
     /// `n` windows drawn uniformly with replacement, B × H × D row-major, into `out`.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Vec<f32>) {
-        self.sample_with_ends(n, rng, out, &mut Vec::new());
+        self.sample_tagged(n, rng, out, &mut Vec::new());
     }
 
-    /// [`Self::sample`] (the same draws), and into `terminal` whether each window's last
-    /// transition ends an episode by termination.
-    pub fn sample_with_ends(
+    /// [`Self::sample`] (the same draws), and each window's tag into `tags`.
+    pub fn sample_tagged(
         &self,
         n: usize,
         rng: &mut impl Rng,
         out: &mut Vec<f32>,
-        terminal: &mut Vec<bool>,
+        tags: &mut Vec<WindowTag>,
     ) {
         out.clear();
-        terminal.clear();
+        tags.clear();
         if self.starts.is_empty() {
             return;
         }
@@ -119,7 +123,7 @@ impl WindowBank {
             let k = rng.random_range(0..self.starts.len());
             let s = self.starts[k] as usize * self.width;
             out.extend_from_slice(&self.rows[s..s + len]);
-            terminal.push(self.terminal[k]);
+            tags.push(self.tags[k]);
         }
     }
 }
@@ -136,12 +140,16 @@ mod tests {
         // Piece A: 6 transitions (3 windows), piece B: 3 transitions (none).
         let sa: Vec<f32> = (0..12).map(|v| v as f32 * 0.01).collect();
         let aa: Vec<f32> = (0..6).map(|v| v as f32 * 0.1).collect();
-        bank.add_piece(&sa, &aa, true, &norm);
-        bank.add_piece(&[0.5; 6], &[0.9; 3], true, &norm);
+        let tag = |code| WindowTag {
+            terminal: true,
+            code,
+        };
+        bank.add_piece(&sa, &aa, tag(3), &norm);
+        bank.add_piece(&[0.5; 6], &[0.9; 3], tag(1), &norm);
         assert_eq!((bank.num_windows(), bank.num_transitions()), (3, 9));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let (mut out, mut ends) = (Vec::new(), Vec::new());
-        bank.sample_with_ends(50, &mut rng, &mut out, &mut ends);
+        bank.sample_tagged(50, &mut rng, &mut out, &mut ends);
         assert_eq!((out.len(), ends.len()), (50 * 4 * 3, 50));
         for (w, &end) in out.chunks(12).zip(&ends) {
             // Every window is 4 consecutive rows of piece A (actions step by 0.1).
@@ -149,10 +157,12 @@ mod tests {
             for r in 1..4 {
                 assert!((w[r * 3 + 2] - w[(r - 1) * 3 + 2] - 0.1).abs() < 1e-6);
             }
-            // Only the window that ends with piece A's last transition is terminal.
-            assert_eq!(end, (w[11] - 0.5).abs() < 1e-6, "{w:?}");
+            // Only the window that ends with piece A's last transition is terminal, and every
+            // window carries piece A's code.
+            assert_eq!(end.terminal, (w[11] - 0.5).abs() < 1e-6, "{w:?}");
+            assert_eq!(end.code, 3);
         }
-        assert!(ends.iter().any(|&e| e) && ends.iter().any(|&e| !e));
+        assert!(ends.iter().any(|e| e.terminal) && ends.iter().any(|e| !e.terminal));
         // The same draws with and without the ends.
         let mut again = Vec::new();
         bank.sample(

@@ -14,7 +14,7 @@ use burn::tensor::activation::relu;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::normal_vec;
+use crate::policy::{codes_or_prior, normal_vec};
 use crate::{MAX_WIDTH, Normalizer};
 
 /// The shape of a Gaussian policy: what its file must match to be loaded.
@@ -31,6 +31,9 @@ pub struct GaussianConfig {
     /// log σ is clamped to this range (ASAF: [−20, 2]).
     pub log_std_min: f64,
     pub log_std_max: f64,
+    /// K, the categorical latent codes the policy is conditioned on (InfoGAIL: 8; 0: none):
+    /// the code's one-hot vector is appended to the normalised state.
+    pub latent_codes: usize,
 }
 
 impl Default for GaussianConfig {
@@ -42,6 +45,7 @@ impl Default for GaussianConfig {
             layers: 2,
             log_std_min: -20.0,
             log_std_max: 2.0,
+            latent_codes: 0,
         }
     }
 }
@@ -54,6 +58,8 @@ pub enum GaussianConfigError {
     Layers { hidden: usize, layers: usize },
     #[error("[gaussian] log_std_min {min} must be below log_std_max {max}, both finite")]
     LogStd { min: f64, max: f64 },
+    #[error("[gaussian] latent_codes {0}: 0 (none) or 2 to {max}", max = crate::MAX_LATENT_CODES)]
+    LatentCodes(usize),
     /// A shape no file should ask for (a damaged header must not allocate gigabytes).
     #[error(
         "[gaussian] too large: obs_dim, act_dim and hidden at most {MAX_WIDTH}, layers at most {MAX_LAYERS}, at most {MAX_WEIGHTS} weights"
@@ -67,9 +73,14 @@ pub const MAX_LAYERS: usize = 16;
 pub const MAX_WEIGHTS: usize = 1 << 26;
 
 impl GaussianConfig {
+    /// The network's input width: the state and the code's one-hot vector.
+    pub fn input_dim(&self) -> usize {
+        self.obs_dim + self.latent_codes
+    }
+
     /// The network's weight count (matrices and biases).
     pub fn weights(&self) -> usize {
-        let (o, h, a) = (self.obs_dim, self.hidden, self.act_dim);
+        let (o, h, a) = (self.input_dim(), self.hidden, self.act_dim);
         let hidden = (o + 1) * h + self.layers.saturating_sub(1) * (h + 1) * h;
         hidden.saturating_add((h + 1) * 2 * a)
     }
@@ -99,6 +110,9 @@ impl GaussianConfig {
         if !(min.is_finite() && max.is_finite() && min < max) {
             return Err(GaussianConfigError::LogStd { min, max });
         }
+        if self.latent_codes == 1 || self.latent_codes > crate::MAX_LATENT_CODES {
+            return Err(GaussianConfigError::LatentCodes(self.latent_codes));
+        }
         Ok(())
     }
 }
@@ -106,7 +120,9 @@ impl GaussianConfig {
 /// ½·ln(2π), the Gaussian density's constant per dimension.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 
-/// The network: normalised states (B, obs) → mean and clamped log σ of the normalised action.
+/// The network: normalised states (B, obs), with the code's one-hot vector appended for a
+/// policy with latent codes ([`coded_states`]), → mean and clamped log σ of the normalised
+/// action.
 #[derive(Module, Debug)]
 pub struct GaussianMlp {
     hidden: Vec<Linear>,
@@ -119,7 +135,7 @@ impl GaussianMlp {
     pub fn new(cfg: &GaussianConfig, device: &Device) -> Self {
         cfg.validate().expect("valid Gaussian policy config");
         let mut hidden = Vec::with_capacity(cfg.layers);
-        let mut width = cfg.obs_dim;
+        let mut width = cfg.input_dim();
         for _ in 0..cfg.layers {
             hidden.push(LinearConfig::new(width, cfg.hidden).init(device));
             width = cfg.hidden;
@@ -180,6 +196,18 @@ impl GaussianMlp {
     }
 }
 
+/// The network's input for normalised `states` (B, obs) and each row's code (B codes below
+/// `k`): the states with the codes' one-hot vectors appended; `states` itself when `k` = 0.
+pub fn coded_states(states: Tensor<2>, codes: &[usize], k: usize) -> Tensor<2> {
+    if k == 0 {
+        return states;
+    }
+    let [b, _] = states.dims();
+    assert_eq!(codes.len(), b, "one code per state");
+    let device = states.device();
+    Tensor::cat(vec![states, crate::unet::one_hot(codes, k, &device)], 1)
+}
+
 /// The diagonal Gaussian's log density of each action entry, (B, act).
 fn log_density(mean: Tensor<2>, log_std: Tensor<2>, actions: Tensor<2>) -> Tensor<2> {
     let z = (actions - mean) / log_std.clone().exp();
@@ -226,8 +254,9 @@ impl GaussianPolicy {
             .unwrap_or_else(Device::flex)
     }
 
-    /// Mean and log σ of the normalised action for each state (B × obs, raw).
-    fn forward_raw(&self, states: &[f32]) -> (Tensor<2>, Tensor<2>) {
+    /// Mean and log σ of the normalised action for each state (B × obs, raw) and its code (B,
+    /// for a policy with latent codes; none for one without).
+    fn forward_raw(&self, states: &[f32], codes: &[usize]) -> (Tensor<2>, Tensor<2>) {
         let o = self.config.obs_dim;
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
@@ -235,13 +264,16 @@ impl GaussianPolicy {
             TensorData::new(self.normalizer.normalize_states(states, o), [b, o]),
             &self.device(),
         );
-        self.net.forward(x)
+        self.net
+            .forward(coded_states(x, codes, self.config.latent_codes))
     }
 
     /// The mean and log σ (normalised action space) for each state, B × act each: what the
-    /// policy samples from.
+    /// policy samples from (a policy with latent codes: under code 0).
     pub fn mean_and_log_std(&self, states: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (m, s) = self.forward_raw(states);
+        let b = states.len() / self.config.obs_dim;
+        let codes = vec![0; if self.config.latent_codes > 0 { b } else { 0 }];
+        let (m, s) = self.forward_raw(states, &codes);
         (
             m.into_data().try_to_vec::<f32>().expect("f32 data"),
             s.into_data().try_to_vec::<f32>().expect("f32 data"),
@@ -250,11 +282,25 @@ impl GaussianPolicy {
 
     /// One action per state (B × act, raw): the mean plus `temperature`·σ·ε (0: the mean; 1:
     /// the policy's own density), clamped to the data's range ([−1, 1] normalised) by the
-    /// normaliser's inverse, as the diffusion policy's samples are.
+    /// normaliser's inverse, as the diffusion policy's samples are. A policy with latent codes
+    /// draws each state's code from the uniform prior first.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        self.sample_actions_coded(states, None, temperature, rng)
+    }
+
+    /// [`Self::sample_actions`] under each state's code (`codes`, one per state, each below K;
+    /// None: drawn from the prior); a policy without codes ignores them.
+    pub fn sample_actions_coded(
+        &self,
+        states: &[f32],
+        codes: Option<&[usize]>,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
         let (o, a) = (self.config.obs_dim, self.config.act_dim);
         let b = states.len() / o;
-        let (mean, log_std) = self.forward_raw(states);
+        let codes = codes_or_prior(self.config.latent_codes, b, codes, rng).unwrap_or_default();
+        let (mean, log_std) = self.forward_raw(states, &codes);
         let mean = mean.into_data().try_to_vec::<f32>().expect("f32 data");
         let std: Vec<f32> = log_std
             .exp()
@@ -279,6 +325,7 @@ impl GaussianPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     /// Q(x) by Simpson's rule over [x, x + 40] in f64: the reference the approximation meets.
     fn q_reference(x: f64) -> f64 {
@@ -310,6 +357,58 @@ mod tests {
                 (g as f64 - want).abs() < 3e-3,
                 "ln Q({x}): {g} against {want}"
             );
+        }
+    }
+
+    /// A policy with latent codes acts on the code: at temperature 0 one state's actions under
+    /// different codes differ (its first layer reads the one-hot vector), the same code gives
+    /// the same action, and its weights load only into a shape with as many codes.
+    #[test]
+    fn the_code_changes_the_action_and_the_weights_keep_the_codes() {
+        let device = Device::flex();
+        device.seed(3);
+        let cfg = GaussianConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            hidden: 8,
+            latent_codes: 3,
+            ..GaussianConfig::default()
+        };
+        assert_eq!(cfg.input_dim(), 5);
+        let mut p = GaussianPolicy::new(cfg.clone(), Normalizer::identity(3), &device);
+        // A head large enough that the code's part of the first layer shows in the mean.
+        p.net.head.weight = p.net.head.weight.clone().map(|w| w * 50.0);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let states = [0.3f32, -0.2, 0.3, -0.2, 0.3, -0.2];
+        let acts = p.sample_actions_coded(&states, Some(&[0, 1, 2]), 0.0, &mut rng);
+        assert!(
+            (acts[0] - acts[1]).abs() > 1e-3 && (acts[1] - acts[2]).abs() > 1e-3,
+            "{acts:?}"
+        );
+        let again = p.sample_actions_coded(&states, Some(&[1, 1, 1]), 0.0, &mut rng);
+        assert!(again.iter().all(|&a| a == acts[1]), "{again:?} vs {acts:?}");
+        let bytes = crate::checkpoint::module_to_bytes(&p.net);
+        let back = crate::checkpoint::gaussian_from_bytes(&cfg, &bytes, &device).unwrap();
+        let q = GaussianPolicy {
+            net: back,
+            ..p.clone()
+        };
+        assert_eq!(
+            q.sample_actions_coded(&states, Some(&[0, 1, 2]), 0.0, &mut rng),
+            acts
+        );
+        let plain = GaussianConfig {
+            latent_codes: 0,
+            ..cfg.clone()
+        };
+        assert!(crate::checkpoint::gaussian_from_bytes(&plain, &bytes, &device).is_err());
+        // One code is no choice: refused, as are more than the limit.
+        for bad in [1, crate::MAX_LATENT_CODES + 1] {
+            let c = GaussianConfig {
+                latent_codes: bad,
+                ..cfg.clone()
+            };
+            assert_eq!(c.validate(), Err(GaussianConfigError::LatentCodes(bad)));
         }
     }
 

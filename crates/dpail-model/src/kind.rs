@@ -61,6 +61,14 @@ impl PolicyShape {
         }
     }
 
+    /// The latent codes K the policy is conditioned on (0: none).
+    pub fn latent_codes(&self) -> usize {
+        match self {
+            PolicyShape::Diffusion(m) => m.latent_codes,
+            PolicyShape::Gaussian(g) => g.latent_codes,
+        }
+    }
+
     /// Whether a network can be built with this shape (one that cannot would panic inside the
     /// model).
     pub fn validate(&self) -> Result<(), String> {
@@ -168,11 +176,11 @@ impl Policy {
         }
     }
 
-    /// The latent codes K a policy is conditioned on (0: none; a Gaussian policy has none).
+    /// The latent codes K a policy is conditioned on (0: none).
     pub fn latent_codes(&self) -> usize {
         match self {
             Policy::Diffusion(p) => p.latent_codes(),
-            Policy::Gaussian(_) => 0,
+            Policy::Gaussian(p) => p.config.latent_codes,
         }
     }
 
@@ -190,9 +198,12 @@ impl Policy {
         rng: &mut impl Rng,
     ) -> Vec<VecDeque<Vec<f64>>> {
         let states = crate::policy::states_of(obs, need);
+        let codes: Option<Vec<usize>> = codes.map(|c| need.iter().map(|&i| c[i]).collect());
         let actions = match self {
             Policy::Diffusion(p) if p.latent_codes() > 0 => {
-                let codes: Option<Vec<usize>> = codes.map(|c| need.iter().map(|&i| c[i]).collect());
+                p.sample_actions_coded(&states, codes.as_deref(), temperature, rng)
+            }
+            Policy::Gaussian(p) => {
                 p.sample_actions_coded(&states, codes.as_deref(), temperature, rng)
             }
             _ => self.sample_actions(&states, temperature, rng),
@@ -204,7 +215,7 @@ impl Policy {
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
         match self {
             Policy::Diffusion(p) => p.sample_actions(states, temperature, rng),
-            Policy::Gaussian(p) => p.sample_actions(states, temperature, rng),
+            Policy::Gaussian(p) => p.sample_actions_coded(states, None, temperature, rng),
         }
     }
 }

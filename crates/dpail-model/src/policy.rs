@@ -102,6 +102,25 @@ fn substeps(s: &Schedule, sampler: Sampler) -> Vec<SubStep> {
         .collect()
 }
 
+/// One code per state for a policy with `k` latent codes: `codes` (one per state, each below
+/// `k`), or, given none, each drawn from the uniform prior with `rng`; None when `k` = 0.
+pub(crate) fn codes_or_prior(
+    k: usize,
+    b: usize,
+    codes: Option<&[usize]>,
+    rng: &mut impl Rng,
+) -> Option<Vec<usize>> {
+    match (k, codes) {
+        (0, _) => None,
+        (_, Some(c)) => {
+            assert_eq!(c.len(), b, "one code per state");
+            assert!(c.iter().all(|&z| z < k), "codes must be below {k}");
+            Some(c.to_vec())
+        }
+        (_, None) => Some((0..b).map(|_| rng.random_range(0..k)).collect()),
+    }
+}
+
 /// The observations of the environments `need` (indices into `obs`) as one B × obs_dim batch.
 pub(crate) fn states_of(obs: &[Vec<f64>], need: &[usize]) -> Vec<f32> {
     need.iter()
@@ -193,16 +212,7 @@ impl DiffusionPolicy {
         let (o, d, h) = (cfg.obs_dim, cfg.transition_dim(), cfg.horizon);
         let b = states.len() / o;
         assert_eq!(b * o, states.len(), "states must be B × obs_dim");
-        let k = cfg.latent_codes;
-        let codes: Option<Vec<usize>> = match (k, codes) {
-            (0, _) => None,
-            (_, Some(c)) => {
-                assert_eq!(c.len(), b, "one code per state");
-                assert!(c.iter().all(|&z| z < k), "codes must be below {k}");
-                Some(c.to_vec())
-            }
-            (_, None) => Some((0..b).map(|_| rng.random_range(0..k)).collect()),
-        };
+        let codes = codes_or_prior(cfg.latent_codes, b, codes, rng);
         let cond = self.normalizer.normalize_states(states, o);
         // The start noise, then each step's, in the order one batch draws them.
         let s = &self.schedule;

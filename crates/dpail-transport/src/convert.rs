@@ -16,6 +16,7 @@ impl From<&Subtrajectory> for SubtrajectoryMessage {
             actions: s.actions.clone(),
             episode_starts: s.episode_starts.clone(),
             terminal_ends: s.terminal_ends.clone(),
+            episode_codes: s.episode_codes.clone(),
         }
     }
 }
@@ -32,6 +33,7 @@ impl From<SubtrajectoryMessage> for Subtrajectory {
             actions: m.actions,
             episode_starts: m.episode_starts,
             terminal_ends: m.terminal_ends,
+            episode_codes: m.episode_codes,
         }
     }
 }

@@ -96,7 +96,9 @@ impl ShmLimits {
         Self {
             max_actors: MAX_ACTORS,
             buffer: 64,
-            subtrajectory_floats: 16 + subtrajectory_len * (transition_dim + 1),
+            // The header, T transitions, and at most T each of episode starts, terminal ends
+            // and episode codes.
+            subtrajectory_floats: 16 + subtrajectory_len * (transition_dim + 3),
             snapshot_bytes: 4 << 20,
         }
     }
@@ -400,6 +402,7 @@ mod tests {
             actions: (0..t).map(|v| v as f32 * 0.5).collect(),
             episode_starts: vec![],
             terminal_ends: vec![],
+            episode_codes: vec![],
         }
     }
 

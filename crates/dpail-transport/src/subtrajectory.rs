@@ -24,6 +24,11 @@ pub struct Subtrajectory {
     /// an episode start or T.
     #[serde(default)]
     pub terminal_ends: Vec<u32>,
+    /// The latent code of each episode piece (one per piece, in order: the first piece's, then
+    /// one per episode start), for a policy conditioned on codes drawn per episode (InfoGAIL);
+    /// empty for other policies.
+    #[serde(default)]
+    pub episode_codes: Vec<u32>,
 }
 
 /// Why a subtrajectory was refused: one stable name per reason, for counters and status.
@@ -50,6 +55,9 @@ pub enum Reject {
     Oversized,
     /// From an actor that did not register.
     UnknownActor,
+    /// Episode codes missing for a policy with latent codes, present for one without, or not
+    /// one of its codes.
+    BadCodes,
 }
 
 impl Reject {
@@ -65,6 +73,7 @@ impl Reject {
             Self::UnknownVersion => "unknown_version",
             Self::Oversized => "oversized",
             Self::UnknownActor => "unknown_actor",
+            Self::BadCodes => "bad_codes",
         }
     }
 }
@@ -75,11 +84,12 @@ impl std::fmt::Display for Reject {
     }
 }
 
-/// Marks the start of an encoded subtrajectory ("DPA2" as a little-endian u32, stored in f32
-/// bits) so a misrouted slice is refused rather than misread; the layout with terminal ends
-/// ("DPAS" had none) is a new word, so a slice of the old layout is refused too.
-const MAGIC: u32 = 0x3241_5044;
-const HEADER: usize = 11;
+/// Marks the start of an encoded subtrajectory ("DPA3" as a little-endian u32, stored in f32
+/// bits) so a misrouted slice is refused rather than misread; each layout is a new word
+/// ("DPAS" had no terminal ends, "DPA2" no episode codes), so a slice of an old layout is
+/// refused too.
+const MAGIC: u32 = 0x3341_5044;
+const HEADER: usize = 12;
 
 impl Subtrajectory {
     pub fn len(&self) -> usize {
@@ -131,7 +141,24 @@ impl Subtrajectory {
         if !ends_in_order || !ends_close_pieces {
             return Err(Reject::BadBoundaries);
         }
+        if !self.episode_codes.is_empty()
+            && self.episode_codes.len() != self.episode_starts.len() + 1
+        {
+            return Err(Reject::Malformed);
+        }
         Ok(())
+    }
+
+    /// The check of the episode codes against the run's policy, which has `codes` latent codes
+    /// (0: none): one code below `codes` per piece, or none at all for a policy without them.
+    pub fn validate_codes(&self, codes: usize) -> Result<(), Reject> {
+        let fits = if codes == 0 {
+            self.episode_codes.is_empty()
+        } else {
+            self.episode_codes.len() == self.episode_starts.len() + 1
+                && self.episode_codes.iter().all(|&c| (c as usize) < codes)
+        };
+        if fits { Ok(()) } else { Err(Reject::BadCodes) }
     }
 
     /// The episode pieces as (start, end) transition ranges.
@@ -152,6 +179,11 @@ impl Subtrajectory {
         out
     }
 
+    /// Piece `i`'s latent code (0 where the policy has none).
+    pub fn piece_code(&self, i: usize) -> u32 {
+        self.episode_codes.get(i).copied().unwrap_or(0)
+    }
+
     /// Flat f32 encoding for a shared-memory slice: a header (magic, ids and sizes as exact
     /// f32-bit-cast u32 words), then states, actions, boundaries and terminal ends.
     pub fn encode(&self) -> Vec<f32> {
@@ -161,7 +193,8 @@ impl Subtrajectory {
                 + self.states.len()
                 + self.actions.len()
                 + self.episode_starts.len()
-                + self.terminal_ends.len(),
+                + self.terminal_ends.len()
+                + self.episode_codes.len(),
         );
         out.extend([
             word(MAGIC),
@@ -175,11 +208,13 @@ impl Subtrajectory {
             word(self.episode_starts.len() as u32),
             word(self.len() as u32),
             word(self.terminal_ends.len() as u32),
+            word(self.episode_codes.len() as u32),
         ]);
         out.extend_from_slice(&self.states);
         out.extend_from_slice(&self.actions);
         out.extend(self.episode_starts.iter().map(|&s| word(s)));
         out.extend(self.terminal_ends.iter().map(|&s| word(s)));
+        out.extend(self.episode_codes.iter().map(|&c| word(c)));
         out
     }
 
@@ -189,22 +224,27 @@ impl Subtrajectory {
             return Err(Reject::Malformed);
         }
         let w = |i: usize| data[i].to_bits();
-        let (obs_dim, act_dim, nb, t, ne) = (
+        let (obs_dim, act_dim, nb, t, ne, nc) = (
             w(6) as usize,
             w(7) as usize,
             w(8) as usize,
             w(9) as usize,
             w(10) as usize,
+            w(11) as usize,
         );
-        let need = (obs_dim + act_dim)
-            .checked_mul(t)
-            .and_then(|n| n.checked_add(nb)?.checked_add(ne)?.checked_add(HEADER));
+        let need = (obs_dim + act_dim).checked_mul(t).and_then(|n| {
+            n.checked_add(nb)?
+                .checked_add(ne)?
+                .checked_add(nc)?
+                .checked_add(HEADER)
+        });
         if need != Some(data.len()) {
             return Err(Reject::Malformed);
         }
         let (s, a) = (HEADER, HEADER + t * obs_dim);
         let b = a + t * act_dim;
         let e = b + nb;
+        let c = e + ne;
         Ok(Self {
             actor_id: w(1),
             version: u64::from(w(2)) | (u64::from(w(3)) << 32),
@@ -214,7 +254,8 @@ impl Subtrajectory {
             states: data[s..a].to_vec(),
             actions: data[a..b].to_vec(),
             episode_starts: data[b..e].iter().map(|v| v.to_bits()).collect(),
-            terminal_ends: data[e..].iter().map(|v| v.to_bits()).collect(),
+            terminal_ends: data[e..c].iter().map(|v| v.to_bits()).collect(),
+            episode_codes: data[c..].iter().map(|v| v.to_bits()).collect(),
         })
     }
 }
@@ -234,6 +275,7 @@ mod tests {
             actions: vec![0.5, -0.5, 0.25, f32::MIN_POSITIVE],
             episode_starts: vec![2],
             terminal_ends: vec![2],
+            episode_codes: vec![1, 0],
         }
     }
 
@@ -270,11 +312,25 @@ mod tests {
         bad.terminal_ends = vec![2, 4];
         assert_eq!(bad.validate(2, 1, 100), Ok(()));
         assert_eq!(bad.pieces(), vec![(0, 2, true), (2, 4, true)]);
+        // Episode codes: one per piece, each one of the policy's.
+        assert_eq!(ok.piece_code(1), 0);
+        assert_eq!(ok.piece_code(0), 1);
+        assert_eq!(ok.validate_codes(2), Ok(()));
+        assert_eq!(ok.validate_codes(1), Err(Reject::BadCodes));
+        assert_eq!(ok.validate_codes(0), Err(Reject::BadCodes));
+        let mut bad = ok.clone();
+        bad.episode_codes = vec![1];
+        assert_eq!(bad.validate(2, 1, 100), Err(Reject::Malformed));
+        bad.episode_codes = vec![];
+        assert_eq!(bad.validate(2, 1, 100), Ok(()));
+        assert_eq!(bad.validate_codes(0), Ok(()));
+        assert_eq!(bad.validate_codes(8), Err(Reject::BadCodes));
         let empty = Subtrajectory {
             states: vec![],
             actions: vec![],
             episode_starts: vec![],
             terminal_ends: vec![],
+            episode_codes: vec![],
             ..ok
         };
         assert_eq!(empty.validate(2, 1, 100), Err(Reject::Empty));
