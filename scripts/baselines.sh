@@ -71,6 +71,7 @@ TEMPERATURES=${TEMPERATURES:-0 0.5 1}
 EPISODES=${EPISODES:-50}
 DATASET=${DATASET:-}   # empty: the config's learner.dataset
 LABEL=${LABEL:-}       # a name part for runs on another dataset
+LISTEN=${LISTEN:-127.0.0.1:0}  # the learner's address (port 0: a free one, so runs can share a host)
 mkdir -p "$ROOT"
 
 log() { echo "[baselines $(date -u +%H:%M:%S)] $*" >&2; }
@@ -118,7 +119,7 @@ for task in $TASKS; do
         if [[ $METHOD == gail || $METHOD == infogail || $METHOD == drail || $METHOD == diffail ]] && [[ $task != maze2d-* ]]; then
           for kv in $GAIL_LOCOMOTION_SET; do sets+=(--set "$kv"); done
         fi
-        "$DPAIL" train --config "$config" --run-dir "$run" --set "learner.method=$METHOD" "${sets[@]}" \
+        "$DPAIL" train --config "$config" --run-dir "$run" --listen "$LISTEN" --set "learner.method=$METHOD" "${sets[@]}" \
           --set "learner.checkpoint_every=$EVERY" --set learner.keep_checkpoints=1000 \
           --set "learner.seed=$seed" --set "demos.seed=$seed" "${data[@]}" "${resume[@]}" >/dev/null
         for it in $STAGES; do
