@@ -563,7 +563,7 @@ fn a_latent_conditioned_run_trains_evaluates_each_code_and_draws_them() {
     let out = refused.output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not latent-conditioned"), "{err}");
+    assert!(err.contains("not conditioned on latent codes"), "{err}");
     ok(dpail().arg("plot").arg(&run));
     let (w, h) = png_size(&run.join("latent_codes.png"));
     assert!(w > 2 * h, "three panels side by side: {w} × {h}");

@@ -716,21 +716,23 @@ mod tests {
         )
     }
 
+    /// 16 windows of 8 transitions (s ∈ [−0.5, 0.5)², one action), window b acting `act(b)`.
+    fn windows(act: &dyn Fn(usize) -> f32) -> Vec<f32> {
+        (0..16 * 8)
+            .flat_map(|i| {
+                [
+                    (i % 7) as f32 / 7.0 - 0.5,
+                    (i % 5) as f32 / 5.0 - 0.5,
+                    act(i / 8),
+                ]
+            })
+            .collect()
+    }
+
     fn setup_with(kind: DiscriminatorKind, seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>) {
         let t = trainer(kind, seed, 0, 0.0);
         // Expert windows act +0.5 everywhere; half of the generated windows do too, the other
         // half act −0.5.
-        let windows = |act: &dyn Fn(usize) -> f32| -> Vec<f32> {
-            (0..16 * 8)
-                .flat_map(|i| {
-                    [
-                        (i % 7) as f32 / 7.0 - 0.5,
-                        (i % 5) as f32 / 5.0 - 0.5,
-                        act(i / 8),
-                    ]
-                })
-                .collect()
-        };
         let mixed = |b: usize| if b.is_multiple_of(2) { 0.5 } else { -0.5 };
         (t, windows(&|_| 0.5), windows(&mixed))
     }
@@ -826,17 +828,6 @@ mod tests {
     /// both actions alike): returns the trainer, the windows, their tags and the states.
     fn setup_info(seed: u64) -> (GailTrainer, Vec<f32>, Vec<f32>, Vec<WindowTag>) {
         let t = trainer(DiscriminatorKind::Mlp { hidden: 100 }, seed, 2, 1.0);
-        let windows = |act: &dyn Fn(usize) -> f32| -> Vec<f32> {
-            (0..16 * 8)
-                .flat_map(|i| {
-                    [
-                        (i % 7) as f32 / 7.0 - 0.5,
-                        (i % 5) as f32 / 5.0 - 0.5,
-                        act(i / 8),
-                    ]
-                })
-                .collect()
-        };
         let code = |b: usize| (b % 2) as u32;
         let own = |b: usize| if code(b) == 1 { 0.5 } else { -0.5 };
         let generated = windows(&|b| if (b / 2) % 4 == 0 { -own(b) } else { own(b) });
