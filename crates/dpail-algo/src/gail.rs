@@ -54,7 +54,7 @@ use dpail_model::unet::one_hot;
 
 use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
 use crate::discriminator::{Discriminator, DiscriminatorKind, Fitted, FittedError, Mlp};
-use crate::objective::{LatentStats, WindowTag, Windows, scalar, values};
+use crate::objective::{LatentStats, WindowTag, Windows, mutual_information, scalar, values};
 use crate::{StepStats, TrainerState};
 
 /// What the discriminator's output pays the policy.
@@ -391,7 +391,12 @@ impl GailTrainer {
         } else {
             Vec::new()
         };
-        let info = self.posterior_step(&generated, &codes, &ad, fits);
+        // (The posterior exists exactly when the policy has codes; GAIL builds no rows for it.)
+        let info = if k > 0 {
+            self.posterior_step(rows(&generated, &ad), &codes, fits)
+        } else {
+            None
+        };
         let fg = self
             .discriminator
             .logits(generated.data, d, &inner, &mut rng, true);
@@ -488,39 +493,36 @@ impl GailTrainer {
         stats
     }
 
-    /// InfoGAIL's posterior on the generated rows and their `codes`: at a discriminator step
-    /// (`fits`), one Adam step of −mean log Q_ψ(c | s, a); then each row's log Q_ψ(c | s, a)
-    /// and the batch's [`LatentStats`] (the bound's estimate of the mutual information,
-    /// ln K + mean log Q, and the entropy of the mean posterior). None without codes.
+    /// InfoGAIL's posterior on the generated rows `x` (n × (obs + act), on the autodiff
+    /// device) and their `codes`: at a discriminator step (`fits`), one Adam step of
+    /// −mean log Q_ψ(c | s, a); then each row's log Q_ψ(c | s, a) and the batch's
+    /// [`LatentStats`] (the bound's estimate of the mutual information, ln K + mean log Q, and
+    /// the entropy of the mean posterior). None without codes.
     fn posterior_step(
         &mut self,
-        generated: &Windows<'_>,
+        x: Tensor<2>,
         codes: &[usize],
-        ad: &Device,
         fits: bool,
     ) -> Option<(Vec<f64>, LatentStats)> {
         let k = self.theta.shape.latent_codes;
         let q = self.posterior.as_mut()?;
-        let d = self.theta.shape.obs_dim + self.theta.shape.act_dim;
         let n = codes.len();
-        let x = Tensor::<2>::from_data(TensorData::new(generated.data.to_vec(), [n, d]), ad);
-        let target = one_hot(codes, k, ad);
+        let target = one_hot(codes, k, &x.device());
         if fits {
             let log_q = (log_softmax(q.net.forward_all(x.clone()), 1) * target.clone()).sum_dim(1);
             let loss = log_q.mean().neg().reshape([1]);
             q.descend(loss, self.config.discriminator_lr, self.config.grad_clip);
         }
-        let log_p = log_softmax(q.net.valid().forward_all(x.inner()), 1);
-        let log_q = values((log_p.clone() * target.inner()).sum_dim(1).reshape([n]));
-        let mean_p = values(log_p.exp().mean_dim(0).reshape([k]));
-        let code_entropy = -mean_p
-            .iter()
-            .filter(|&&p| p > 0.0)
-            .map(|&p| p * p.ln())
-            .sum::<f64>();
+        let logits = q.net.valid().forward_all(x.inner());
+        let log_q = values(
+            (log_softmax(logits.clone(), 1) * target.inner())
+                .sum_dim(1)
+                .reshape([n]),
+        );
+        let (_, code_entropy) = mutual_information(logits);
         let latent = LatentStats {
             mutual_information: (k as f64).ln() + log_q.iter().sum::<f64>() / n as f64,
-            code_entropy,
+            code_entropy: scalar(code_entropy),
         };
         Some((log_q, latent))
     }
@@ -589,12 +591,9 @@ impl GailTrainer {
                 FittedError::OptimizerUnreadable => GailRestoreError::OptimizerUnreadable(what),
             }
         };
+        let k = self.theta.shape.latent_codes;
         let critic = Fitted::restored(
-            Mlp::new(
-                o + self.theta.shape.latent_codes,
-                self.config.critic_hidden,
-                &device,
-            ),
+            Mlp::new(o + k, self.config.critic_hidden, &device),
             (get(EXTRA[0])?, get(EXTRA[1])?),
             &ad,
         )
@@ -602,7 +601,6 @@ impl GailTrainer {
         let disc =
             Discriminator::restored(&self.kind, (get(EXTRA[2])?, get(EXTRA[3])?), o + a, &device)
                 .map_err(named("discriminator"))?;
-        let k = self.theta.shape.latent_codes;
         let posterior = match self.posterior {
             None => None,
             Some(_) => Some(

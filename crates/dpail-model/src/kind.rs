@@ -199,23 +199,28 @@ impl Policy {
     ) -> Vec<VecDeque<Vec<f64>>> {
         let states = crate::policy::states_of(obs, need);
         let codes: Option<Vec<usize>> = codes.map(|c| need.iter().map(|&i| c[i]).collect());
-        let actions = match self {
-            Policy::Diffusion(p) if p.latent_codes() > 0 => {
-                p.sample_actions_coded(&states, codes.as_deref(), temperature, rng)
-            }
-            Policy::Gaussian(p) => {
-                p.sample_actions_coded(&states, codes.as_deref(), temperature, rng)
-            }
-            _ => self.sample_actions(&states, temperature, rng),
-        };
+        let actions = self.sample_actions_coded(&states, codes.as_deref(), temperature, rng);
         crate::policy::plans_of(&actions, self.act_dim(), self.horizon(), execute)
     }
 
-    /// B × horizon × act_dim actions (raw) for B states.
+    /// B × horizon × act_dim actions (raw) for B states; a policy with latent codes draws each
+    /// state's from the prior.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
+        self.sample_actions_coded(states, None, temperature, rng)
+    }
+
+    /// [`Self::sample_actions`] under each state's code (one per state, each below K; None:
+    /// drawn from the prior); a policy without codes ignores them and draws nothing for them.
+    pub fn sample_actions_coded(
+        &self,
+        states: &[f32],
+        codes: Option<&[usize]>,
+        temperature: f64,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
         match self {
-            Policy::Diffusion(p) => p.sample_actions(states, temperature, rng),
-            Policy::Gaussian(p) => p.sample_actions_coded(states, None, temperature, rng),
+            Policy::Diffusion(p) => p.sample_actions_coded(states, codes, temperature, rng),
+            Policy::Gaussian(p) => p.sample_actions_coded(states, codes, temperature, rng),
         }
     }
 }
