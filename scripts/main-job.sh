@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # The main job, from a fresh clone: set-up, release build, then the README's Maze2d-medium row
 # for one training seed (SEED, default 0) with configs/maze2d-medium-quick.toml:
-#   1. Diffusion-BC, 24 000 steps (`dpail bc`): the start;
+#   1. Diffusion-BC, 32 000 steps (`dpail bc`): the start;
 #   2. DPAIL from it, 40 iterations (`dpail train`: the learner plus 2 actor processes on this
 #      host, shared-memory transport, collecting in lockstep so the run reproduces);
 #   3. the paper's evaluation (5 seeds × 50 episodes) of both, on evaluation seeds 0–4 and on
 #      fresh seeds 5–9, and the pictures.
-# About 11 minutes of training on 2 cores alone (636 s measured: docs/running.md). Everything goes to runs/main-seed$SEED/{bc,dpail}.
+# About 13 minutes of training on 2 cores alone (docs/running.md). Everything goes to runs/main-seed$SEED/{bc,dpail}.
 # Running it again resumes an unfinished run; FRESH=1 starts over.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,7 +15,7 @@ cargo build --release --locked --bin dpail
 dpail=target/release/dpail
 seed=${SEED:-0}
 config=configs/maze2d-medium-quick.toml
-bc_steps=24000
+bc_steps=32000
 iterations=40
 root=runs/main-seed$seed
 [ -n "${FRESH:-}" ] && rm -rf "$root"
