@@ -6,7 +6,7 @@
 #      host, shared-memory transport, collecting in lockstep so the run reproduces);
 #   3. the paper's evaluation (5 seeds × 50 episodes) of both, on evaluation seeds 0–4 and on
 #      fresh seeds 5–9, and the pictures.
-# About 13 minutes of training on 2 cores alone (docs/running.md). Everything goes to runs/main-seed$SEED/{bc,dpail}.
+# About 17 minutes of training on 2 cores alone (997 s measured: docs/running.md). Everything goes to runs/main-seed$SEED/{bc,dpail}.
 # Running it again resumes an unfinished run; FRESH=1 starts over.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,7 +15,9 @@ cargo build --release --locked --bin dpail
 dpail=target/release/dpail
 seed=${SEED:-0}
 config=configs/maze2d-medium-quick.toml
-bc_steps=32000
+# The start's length is the config's warm start, so the recipe has one place for it.
+bc_steps=$(sed -n 's/^warm_start_steps *= *\([0-9]*\).*/\1/p' "$config")
+[ -n "$bc_steps" ] || { echo "[main] $config has no learner.warm_start_steps" >&2; exit 1; }
 iterations=40
 root=runs/main-seed$seed
 [ -n "${FRESH:-}" ] && rm -rf "$root"
