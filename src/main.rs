@@ -90,7 +90,21 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // SAFETY: the first thing `main` does, before any thread is started.
+    let pin = unsafe { dpail_model::ops::blas::pin_openblas_kernels() };
     dpail_io::process::init_logging();
+    if let Some(dpail_model::ops::blas::KernelPin {
+        core,
+        replaced: Some(was),
+    }) = pin
+    {
+        // Debug, not info: hosts that set the variable for everything would print it on every
+        // command. docs/model.md says what is chosen and why.
+        tracing::debug!(
+            "OpenBLAS: {core} kernels for this CPU, not the environment's OPENBLAS_CORETYPE={was} \
+             (set DPAIL_OPENBLAS_CORETYPE to choose)"
+        );
+    }
     dpail_env::route_mujoco_logs();
     dpail_model::backend::init_cpu_threads();
     let result = match Cli::parse().command {

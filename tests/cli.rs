@@ -528,3 +528,54 @@ fn the_ant_expert_records_antgoal_demonstrations_steered() {
     let after = dpail_data::Dataset::read(&file).unwrap();
     assert_eq!(after.episodes.len(), 4);
 }
+
+/// The first bench record's `blas_core` (the kernel family OpenBLAS runs) with these
+/// environment variables.
+#[cfg(all(feature = "openblas", target_arch = "x86_64"))]
+fn blas_core_with(vars: &[(&str, &str)]) -> serde_json::Value {
+    let mut cmd = dpail();
+    cmd.args(["bench", "env", "--seconds", "0.01", "--runs", "1"])
+        .env_remove("OPENBLAS_CORETYPE")
+        .env_remove("DPAIL_OPENBLAS_CORETYPE")
+        .envs(vars.iter().copied());
+    let out = run_ok(&mut cmd);
+    let first = out.lines().next().expect("a bench record");
+    let rec: serde_json::Value = serde_json::from_str(first).unwrap();
+    rec["blas_core"].clone()
+}
+
+#[cfg(all(feature = "openblas", target_arch = "x86_64"))]
+#[test]
+fn openblas_kernels_follow_the_cpu_not_the_hosts_coretype() {
+    use std::arch::is_x86_feature_detected as has;
+    let expected = if has!("avx512f")
+        && has!("avx512cd")
+        && has!("avx512bw")
+        && has!("avx512dq")
+        && has!("avx512vl")
+    {
+        "SkylakeX"
+    } else if has!("avx2") && has!("fma") {
+        "Haswell"
+    } else {
+        eprintln!("SKIPPED: a CPU without AVX2 leaves OpenBLAS its own choice; not counted");
+        return;
+    };
+    // The test command installs OpenBLAS, so the records name its kernels.
+    assert_eq!(blas_core_with(&[]), expected);
+    // A host-wide OPENBLAS_CORETYPE (this project's hosts set Haswell) does not change it...
+    let other = if expected == "Haswell" {
+        "Sandybridge"
+    } else {
+        "Haswell"
+    };
+    assert_eq!(blas_core_with(&[("OPENBLAS_CORETYPE", other)]), expected);
+    // ...and DPAIL_OPENBLAS_CORETYPE does.
+    assert_eq!(
+        blas_core_with(&[
+            ("OPENBLAS_CORETYPE", expected),
+            ("DPAIL_OPENBLAS_CORETYPE", other)
+        ]),
+        other
+    );
+}

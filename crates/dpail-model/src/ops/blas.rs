@@ -78,9 +78,12 @@ mod openblas {
     type SetNumThreads = unsafe extern "C" fn(c_int);
     type GetConfig = unsafe extern "C" fn() -> *const std::os::raw::c_char;
     type GetParallel = unsafe extern "C" fn() -> c_int;
+    type GetCorename = unsafe extern "C" fn() -> *const std::os::raw::c_char;
 
     struct Lib {
         sgemm: Sgemm,
+        /// The kernel family OpenBLAS chose (its `openblas_get_corename`, e.g. `SkylakeX`).
+        core: String,
         // Keeps the library mapped for as long as `sgemm` may be called (the whole process).
         _lib: libloading::Library,
     }
@@ -165,6 +168,7 @@ mod openblas {
             let threads = symbol::<SetNumThreads>(&lib, "openblas_set_num_threads");
             let config = symbol::<GetConfig>(&lib, "openblas_get_config");
             let parallel = symbol::<GetParallel>(&lib, "openblas_get_parallel");
+            let corename = symbol::<GetCorename>(&lib, "openblas_get_corename");
             let (Some(sgemm), Some(threads), Some(config), Some(parallel)) =
                 (sgemm, threads, config, parallel)
             else {
@@ -199,14 +203,31 @@ mod openblas {
             // Each product runs on the thread that calls it: the data-parallel shares already
             // fill the cores, and OpenBLAS's own pool beside them would oversubscribe them.
             threads(1);
-            tracing::debug!("OpenBLAS loaded from {} ({described})", path.display());
-            Some(Lib { sgemm, _lib: lib })
+            let core = corename
+                .map(|f| f())
+                .filter(|p| !p.is_null())
+                .map(|p| std::ffi::CStr::from_ptr(p).to_string_lossy().into_owned())
+                .unwrap_or_default();
+            tracing::debug!(
+                "OpenBLAS loaded from {} ({described}, {core} kernels)",
+                path.display()
+            );
+            Some(Lib {
+                sgemm,
+                core,
+                _lib: lib,
+            })
         }
     }
 
     /// Whether the library is loaded (loading it on first use).
     pub fn available() -> bool {
         LIB.get_or_init(load).is_some()
+    }
+
+    /// The kernel family of the loaded library (loading it on first use).
+    pub fn core() -> Option<String> {
+        LIB.get_or_init(load).as_ref().map(|l| l.core.clone())
     }
 
     fn int(v: usize) -> c_int {
@@ -263,6 +284,72 @@ mod openblas {
 /// stay fp32); it also needs a tile's 32 columns: with 16 (the quick maze model's first level)
 /// half of every tile is padding and OpenBLAS is faster (37 against 60 GFLOP/s on one core).
 const MIN_BF16_ROWS: usize = 16;
+
+/// Where [`pin_openblas_kernels`] set OpenBLAS's kernel family and what it replaced.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KernelPin {
+    /// The `OPENBLAS_CORETYPE` now set.
+    pub core: String,
+    /// A different value the environment had, now replaced.
+    pub replaced: Option<String>,
+}
+
+/// Sets `OPENBLAS_CORETYPE` for the OpenBLAS library this process loads: the value of
+/// `DPAIL_OPENBLAS_CORETYPE` if set, else the family the CPU's instructions allow,
+/// `SkylakeX` (its AVX-512 kernels) with AVX-512 F, CD, BW, DQ and VL, `Haswell` (AVX2) with
+/// AVX2 and FMA; elsewhere it leaves the library to choose. Returns what it set.
+///
+/// Why: the kernels differ in speed and in rounding, and the library's own choice depends on
+/// what it makes of the CPU's family and model and on an `OPENBLAS_CORETYPE` meant for the
+/// host's other OpenBLAS users. This project's hosts set `OPENBLAS_CORETYPE=Haswell` for
+/// everything, so on their AVX-512 CPUs the update ran AVX2 products: a Diffusion-BC step of the
+/// quick maze config measurably slower (docs/results.md, "OpenBLAS's kernels"), and a run rounded
+/// differently on a host without the variable. Choosing from the instructions alone makes a
+/// seed's run round the same on every host of one instruction set, and fast on each.
+///
+/// # Safety
+/// It sets an environment variable, which races with any other thread reading or writing the
+/// environment: call it at the start of `main`, before any thread is started (OpenBLAS reads
+/// the variable when it is loaded, at the first product).
+pub unsafe fn pin_openblas_kernels() -> Option<KernelPin> {
+    #[cfg(all(feature = "openblas", target_arch = "x86_64"))]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        let chosen = std::env::var("DPAIL_OPENBLAS_CORETYPE")
+            .ok()
+            .filter(|v| !v.is_empty());
+        let core = chosen.or_else(|| {
+            if has!("avx512f")
+                && has!("avx512cd")
+                && has!("avx512bw")
+                && has!("avx512dq")
+                && has!("avx512vl")
+            {
+                Some("SkylakeX".to_string())
+            } else if has!("avx2") && has!("fma") {
+                Some("Haswell".to_string())
+            } else {
+                None
+            }
+        })?;
+        let before = std::env::var("OPENBLAS_CORETYPE").ok();
+        // SAFETY: the caller runs this before any other thread exists.
+        unsafe { std::env::set_var("OPENBLAS_CORETYPE", &core) };
+        let replaced = before.filter(|b| !b.eq_ignore_ascii_case(&core));
+        Some(KernelPin { core, replaced })
+    }
+    #[cfg(not(all(feature = "openblas", target_arch = "x86_64")))]
+    None
+}
+
+/// The kernel family OpenBLAS runs (its `openblas_get_corename`, e.g. `SkylakeX`, `Haswell`),
+/// or `None` where flex's products do not run on OpenBLAS. For benchmarks' records.
+pub fn openblas_core() -> Option<String> {
+    #[cfg(feature = "openblas")]
+    return openblas::core();
+    #[cfg(not(feature = "openblas"))]
+    None
+}
 
 /// Whether flex's products run on OpenBLAS (where a thread owns a core): built with the
 /// `openblas` feature and the library found (loaded on the first call).
