@@ -6,7 +6,8 @@
 #      host, shared-memory transport, collecting in lockstep so the run reproduces);
 #   3. the paper's evaluation (5 seeds × 50 episodes) of both, on evaluation seeds 0–4 and on
 #      fresh seeds 5–9, and the pictures.
-# About 17 minutes of training on 2 cores alone (997 s measured: docs/running.md). Everything goes to runs/main-seed$SEED/{bc,dpail}.
+# About 13 minutes of training on 2 cores alone (694–840 s measured: docs/running.md).
+# Everything goes to runs/main-seed$SEED/{bc,dpail}.
 # Running it again resumes an unfinished run; FRESH=1 starts over.
 set -euo pipefail
 cd "$(dirname "$0")/.."
