@@ -348,6 +348,7 @@ fn bench_model(
                 "transition_dim": d, "dim": cfg.dim, "dim_mults": cfg.dim_mults,
                 "attention": cfg.attention, "params": policy.num_params(),
                 "n_diffusion_steps": cfg.steps,
+                "blas_core": dpail_model::ops::blas::openblas_core(),
             });
             let emit_rec =
                 |bench: &str, batch: usize, value: f64, unit: &str, stats: serde_json::Value| {
