@@ -299,21 +299,6 @@ impl DiffusionPolicy {
         x.into_data().try_to_vec::<f32>().expect("f32 data")
     }
 
-    /// Plans for the environments `need` (indices into `obs`, raw observations): one batch of
-    /// windows conditioned on their states, and the first `execute` actions of each, in order.
-    pub fn plan(
-        &self,
-        obs: &[Vec<f64>],
-        need: &[usize],
-        execute: usize,
-        temperature: f64,
-        rng: &mut impl Rng,
-    ) -> Vec<std::collections::VecDeque<Vec<f64>>> {
-        let (a, h) = (self.config.act_dim, self.config.horizon);
-        let acts = self.sample_actions(&states_of(obs, need), temperature, rng);
-        plans_of(&acts, a, h, execute)
-    }
-
     /// The H actions of each sampled window: B × H × act_dim, raw.
     pub fn sample_actions(&self, states: &[f32], temperature: f64, rng: &mut impl Rng) -> Vec<f32> {
         self.sample_actions_coded(states, None, temperature, rng)
