@@ -137,8 +137,6 @@ fn emit(
         "bench": bench, "env": env, "batch": 1, "horizon": null,
         "value": value, "min": min, "max": max, "unit": unit,
         "impl": "dpail-rust", "threads": 1, "mujoco_version": "3.17.0",
-        // The products' kernels differ in speed and rounding (OpenBLAS's per-CPU choice).
-        "blas_core": dpail_model::ops::blas::openblas_core(),
     });
     if let (Some(r), Some(e)) = (rec.as_object_mut(), extra.as_object()) {
         r.extend(e.clone());
@@ -192,6 +190,8 @@ fn bench_sac(seconds: f64, runs: usize, threads: &[usize], batch: usize) -> anyh
                     "batch": batch, "obs_dim": od, "act_dim": ad, "hidden": [256, 256],
                     "threads": t, "runs": runs,
                     "blas": if dpail_model::ops::blas::openblas() { "openblas" } else { "gemm" },
+                    // The products' kernels differ in speed and rounding (OpenBLAS's choice).
+                    "blas_core": dpail_model::ops::blas::openblas_core(),
                 }),
             )?;
         }

@@ -534,10 +534,20 @@ fn the_ant_expert_records_antgoal_demonstrations_steered() {
 #[cfg(all(feature = "openblas", target_arch = "x86_64"))]
 fn blas_core_with(vars: &[(&str, &str)]) -> serde_json::Value {
     let mut cmd = dpail();
-    cmd.args(["bench", "env", "--seconds", "0.01", "--runs", "1"])
-        .env_remove("OPENBLAS_CORETYPE")
-        .env_remove("DPAIL_OPENBLAS_CORETYPE")
-        .envs(vars.iter().copied());
+    // SAC's update runs its products on OpenBLAS; one short window of one thread.
+    cmd.args([
+        "bench",
+        "sac",
+        "--seconds",
+        "0.01",
+        "--runs",
+        "1",
+        "--threads",
+        "1",
+    ])
+    .env_remove("OPENBLAS_CORETYPE")
+    .env_remove("DPAIL_OPENBLAS_CORETYPE")
+    .envs(vars.iter().copied());
     let out = run_ok(&mut cmd);
     let first = out.lines().next().expect("a bench record");
     let rec: serde_json::Value = serde_json::from_str(first).unwrap();

@@ -226,8 +226,8 @@ mod openblas {
     }
 
     /// The kernel family of the loaded library (loading it on first use).
-    pub fn core() -> Option<String> {
-        LIB.get_or_init(load).as_ref().map(|l| l.core.clone())
+    pub fn core() -> Option<&'static str> {
+        LIB.get_or_init(load).as_ref().map(|l| l.core.as_str())
     }
 
     fn int(v: usize) -> c_int {
@@ -344,7 +344,7 @@ pub unsafe fn pin_openblas_kernels() -> Option<KernelPin> {
 
 /// The kernel family OpenBLAS runs (its `openblas_get_corename`, e.g. `SkylakeX`, `Haswell`),
 /// or `None` where flex's products do not run on OpenBLAS. For benchmarks' records.
-pub fn openblas_core() -> Option<String> {
+pub fn openblas_core() -> Option<&'static str> {
     #[cfg(feature = "openblas")]
     return openblas::core();
     #[cfg(not(feature = "openblas"))]
