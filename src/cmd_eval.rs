@@ -22,7 +22,8 @@ pub struct EvalArgs {
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
     /// A policy file other than RUN/policy.safetensors, or a training checkpoint
-    /// (RUN/checkpoints/iter-*.ckpt: its θ_old, with the run's normaliser).
+    /// (RUN/checkpoints/iter-*.ckpt: its θ_old, or the moving average of θ where the run kept
+    /// one with `dpail.ema`, with the run's normaliser).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Episodes per seed (paper: 50).
@@ -82,8 +83,9 @@ pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
     Dataset::read_for_env(&path, &spec).with_context(|| format!("expert data {}", path.display()))
 }
 
-/// A policy file as it is, or θ_old of a training checkpoint of this run: the snapshot that
-/// version's actors sampled with. The normaliser is the run's (fitted once, stored with every
+/// A policy file as it is, or the policy of a training checkpoint of this run: the snapshot
+/// that version's actors sampled with (θ_old), or DPAIL's moving average of θ where the run
+/// kept one (`dpail.ema`), as its policy file holds. The normaliser is the run's (fitted once, stored with every
 /// policy file it writes).
 fn policy_to_evaluate(
     path: &Path,
@@ -122,10 +124,11 @@ fn policy_to_evaluate(
                 .unwrap_or("?")
         );
     }
-    // θ_old of the checkpoint, in the run's policy of either kind.
+    // θ_old of the checkpoint (or the moving average of θ, where the run kept one: what its
+    // policy file would hold), in the run's policy of either kind.
     policy
-        .load_weights(&ck.trainer.snapshot)
-        .map_err(|e| anyhow::anyhow!("{}: θ_old: {e}", path.display()))?;
+        .load_weights(ck.trainer.evaluated_weights())
+        .map_err(|e| anyhow::anyhow!("{}: the policy's weights: {e}", path.display()))?;
     let mut meta = dpail_io::Metadata::new();
     meta.insert("version".into(), ck.version.into());
     meta.insert("iteration".into(), ck.iteration.into());

@@ -67,6 +67,9 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         "learner.checkpoint_every=1",
         "eval.every=1",
         "eval.episodes=2",
+        // The saved and the checkpoints' evaluated policy is then the moving average of θ,
+        // not θ_old: the two evaluations below agree (MMD to the digit) only if both read it.
+        "dpail.ema=0.9",
     ]);
     let mut train = train_command(&run, 1);
     for s in sets {
@@ -105,7 +108,8 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
     );
     assert_eq!(e["mmd_bandwidths"].as_array().unwrap().len(), 20);
 
-    // A training checkpoint evaluates as its θ_old: the last one is the final policy.
+    // A training checkpoint evaluates as its policy (here the moving average of θ): the last
+    // one is the final policy.
     let last = run.join("checkpoints/iter-000002.ckpt");
     let from_ck = ok(dpail()
         .args(["eval", "--episodes", "3", "--seeds", "2", "--run"])

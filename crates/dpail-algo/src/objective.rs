@@ -95,6 +95,13 @@ pub struct DpailConfig {
     pub generated_term: bool,
     pub generated_old_error: GeneratedOldError,
     pub snapshot_update: SnapshotUpdate,
+    /// Keep per update of a moving average of θ over DPAIL's updates (Diffuser's EMA, as
+    /// `learner.bc_ema` is for the Diffusion-BC start), started from θ at the first update;
+    /// the average is then the policy a run saves (`policy.safetensors`) and evaluates (a
+    /// checkpoint's evaluated weights), while the actors still sample with θ_old as the bound
+    /// asks. An Adam iterate at lr 2·10⁻⁴ carries its own step noise, which an evaluated policy
+    /// need not. 0: the saved policy is θ_old (the paper).
+    pub ema: f64,
     /// One ε for θ and θ_old (the paper's Eq. 9/10) or one each (the authors' code).
     pub shared_noise: bool,
     /// Leave the conditioned first state out of the error (it is given, not denoised); the
@@ -136,6 +143,7 @@ impl Default for DpailConfig {
             generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
+            ema: 0.0,
             shared_noise: true,
             mask_condition: true,
             action_weight: 1.0,
@@ -340,6 +348,22 @@ pub struct Trainer {
     median_gaps: Vec<f64>,
     /// The posterior's figures of the last Diffusion-BC step.
     last_latent: LatentStats,
+    /// With `ema` > 0: the moving average of θ over DPAIL's updates (None before the first).
+    average: Option<TemporalUnet>,
+}
+
+/// The name of the moving average of θ (`ema`) among a [`TrainerState`]'s extra networks.
+pub const EMA_EXTRA: &str = "ema";
+
+impl TrainerState {
+    /// The weights a run evaluates from this state: the moving average of θ where the run
+    /// kept one (`ema`), else θ_old.
+    pub fn evaluated_weights(&self) -> &[u8] {
+        self.extra
+            .iter()
+            .find(|(name, _)| name == EMA_EXTRA)
+            .map_or(&self.snapshot, |(_, bytes)| bytes)
+    }
 }
 
 /// How far the adaptive κ_G may move from κ unless configured (`generated_kappa_range`; a
@@ -379,6 +403,7 @@ impl Trainer {
             kappa_generated: config.generated_kappa.unwrap_or(config.kappa),
             median_gaps: Vec::new(),
             last_latent: LatentStats::default(),
+            average: None,
             config,
             steps_done: 0,
         }
@@ -819,6 +844,7 @@ impl Trainer {
         }
         let grad_norm = self.apply(grads);
         self.steps_done += 1;
+        self.follow_average();
         if draw.bg > 0 {
             // The arguments' quantiles are the gaps' scaled by κ_G.
             self.median_gaps
@@ -950,7 +976,14 @@ impl Trainer {
             rng_word_pos: self.rng.get_word_pos(),
             steps_done: self.steps_done,
             kappa_generated: Some(self.kappa_generated),
-            extra: Vec::new(),
+            extra: self
+                .average
+                .iter()
+                .map(|a| {
+                    let bytes = dpail_model::checkpoint::weights_to_bytes(a);
+                    (EMA_EXTRA.to_string(), bytes)
+                })
+                .collect(),
         }
     }
 
@@ -963,11 +996,20 @@ impl Trainer {
         let snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
             .map_err(RestoreError::Snapshot)?
             .valid();
+        let average = match state.extra.iter().find(|(name, _)| name == EMA_EXTRA) {
+            Some((_, bytes)) => Some(
+                net_from_bytes(&self.model, bytes, &self.device)
+                    .map_err(RestoreError::Average)?
+                    .valid(),
+            ),
+            None => None,
+        };
         let optim = crate::bc::adam_from_bytes(&state.optimizer).map_err(|e| match e {
             crate::bc::AdamBytesError::Record(e) => RestoreError::Optimizer(e),
             crate::bc::AdamBytesError::Unreadable => RestoreError::OptimizerUnreadable,
         })?;
         self.snapshot = snapshot;
+        self.average = average;
         self.theta = theta.to_device(&self.device.clone().autodiff()).train();
         self.optim = optim;
         let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
@@ -994,13 +1036,26 @@ impl Trainer {
     /// θ_old ← keep·θ_old + (1 − keep)·θ. Diffusion-BC uses the snapshot slot for its
     /// exponential moving average (Diffuser's EMA), which no DPAIL term reads during BC.
     pub fn average_into_snapshot(&mut self, keep: f64) {
-        let mut collect = Collect { values: Vec::new() };
-        self.theta.valid().visit(&mut collect);
-        let mut avg = Average {
-            values: collect.values.into_iter(),
-            keep,
-        };
-        self.snapshot = self.snapshot.clone().map(&mut avg);
+        self.snapshot = averaged(self.snapshot.clone(), &self.theta.valid(), keep);
+    }
+
+    /// The moving average of θ (`ema`) follows one update; the first update starts it at θ.
+    fn follow_average(&mut self) {
+        let keep = self.config.ema;
+        if keep <= 0.0 {
+            return;
+        }
+        let theta = self.theta.valid();
+        self.average = Some(match self.average.take() {
+            None => theta,
+            Some(average) => averaged(average, &theta, keep),
+        });
+    }
+
+    /// The policy a run saves and evaluates: the moving average of θ where `ema` keeps one
+    /// (once DPAIL has updated θ), else θ_old.
+    pub fn evaluated(&self) -> &TemporalUnet {
+        self.average.as_ref().unwrap_or(&self.snapshot)
     }
 
     /// θ ← θ_old, keeping Adam's moments: a BC warm start hands its EMA weights to DPAIL.
@@ -1161,6 +1216,17 @@ impl ModuleVisitor for Collect {
     }
 }
 
+/// keep·`old` + (1 − keep)·`theta`, parameter by parameter.
+fn averaged(old: TemporalUnet, theta: &TemporalUnet, keep: f64) -> TemporalUnet {
+    let mut collect = Collect { values: Vec::new() };
+    theta.visit(&mut collect);
+    let mut avg = Average {
+        values: collect.values.into_iter(),
+        keep,
+    };
+    old.map(&mut avg)
+}
+
 struct Average<I> {
     values: I,
     keep: f64,
@@ -1187,6 +1253,8 @@ pub enum RestoreError {
     Theta(#[source] dpail_model::WeightsError),
     #[error("trainer state, θ_old: {0}")]
     Snapshot(#[source] dpail_model::WeightsError),
+    #[error("trainer state, the moving average of θ: {0}")]
+    Average(#[source] dpail_model::WeightsError),
     #[error("trainer state, optimiser: {0}")]
     Optimizer(#[source] burn::store::RecordError),
     #[error("trainer state, optimiser: a record burn's reader could not take (it panicked)")]

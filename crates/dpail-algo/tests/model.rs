@@ -771,6 +771,68 @@ fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
 }
 
 #[test]
+fn dpail_ema_averages_theta_over_updates_and_is_what_a_run_evaluates() {
+    // `dpail.ema`: the evaluated policy is keep·average + (1 − keep)·θ after each update,
+    // started at θ; θ_old (what the actors sample) is left to `snapshot_update`; a checkpoint
+    // carries the average and names it as the weights to evaluate. Without it: θ_old.
+    let (p, ex, gen_) = sixteen_and_sixteen();
+    let device = Device::flex();
+    let config = DpailConfig {
+        ema: 0.75,
+        ..DpailConfig::default()
+    };
+    let mut t = Trainer::new(&p, config.clone(), &device);
+    let start = flat_params(&t.snapshot);
+    assert_eq!(flat_params(t.evaluated()), start, "before an update: θ_old");
+    assert!(t.state().extra.is_empty());
+    t.dpail_step(w(&ex), w(&gen_));
+    let theta1 = flat_params(&t.theta_plain());
+    assert_eq!(
+        flat_params(t.evaluated()),
+        theta1,
+        "the first update starts it at θ"
+    );
+    t.dpail_step(w(&ex), w(&gen_));
+    let theta2 = flat_params(&t.theta_plain());
+    assert_ne!(theta1, theta2);
+    let avg = flat_params(t.evaluated());
+    for ((a, t1), t2) in avg.iter().zip(&theta1).zip(&theta2) {
+        assert!((a - (0.75 * t1 + 0.25 * t2)).abs() <= 1e-6 * (1.0 + t1.abs() + t2.abs()));
+    }
+    assert_eq!(
+        flat_params(&t.snapshot),
+        start,
+        "θ_old only moves at an iteration's end"
+    );
+    // The checkpoint: the average comes back and is the state's evaluated weights.
+    let saved = t.state();
+    assert_ne!(saved.evaluated_weights(), saved.snapshot.as_slice());
+    let mut back = Trainer::new(&policy(&small(3, 2, 8), 5), config, &device);
+    back.restore(&saved).unwrap();
+    assert_eq!(flat_params(back.evaluated()), avg);
+    t.dpail_step(w(&ex), w(&gen_));
+    back.dpail_step(w(&ex), w(&gen_));
+    assert_eq!(flat_params(back.evaluated()), flat_params(t.evaluated()));
+    // A state without one restores to none: the evaluated policy is θ_old again.
+    let mut plain = saved.clone();
+    plain.extra.clear();
+    back.restore(&plain).unwrap();
+    assert_eq!(flat_params(back.evaluated()), flat_params(&back.snapshot));
+    assert_eq!(plain.evaluated_weights(), plain.snapshot.as_slice());
+    // A corrupt average is refused and changes nothing.
+    let mut bad = saved.clone();
+    bad.extra[0].1.truncate(10);
+    let before = back.state();
+    assert!(back.restore(&bad).is_err());
+    assert!(back.state().theta == before.theta && back.state().extra.is_empty());
+    // Without `ema`, updates keep no average.
+    let mut off = Trainer::new(&p, DpailConfig::default(), &device);
+    off.dpail_step(w(&ex), w(&gen_));
+    assert_eq!(flat_params(off.evaluated()), flat_params(&off.snapshot));
+    assert!(off.state().extra.is_empty());
+}
+
+#[test]
 fn an_update_split_over_threads_matches_one_graph() {
     // Two shares of uneven size (7 = 3 + 4 rows): the split must weight them by the batch.
     let cfg = small(3, 2, 8);

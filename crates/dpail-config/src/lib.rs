@@ -512,6 +512,12 @@ impl RunConfig {
                 d.generated_median_arg
             ));
         }
+        if !(0.0..1.0).contains(&d.ema) {
+            return bad(format!(
+                "[dpail] ema {} must be within [0, 1) (0: the saved policy is θ_old)",
+                d.ema
+            ));
+        }
         if !(d.generated_kappa_range.is_finite() && d.generated_kappa_range >= 1.0) {
             return bad(format!(
                 "[dpail] generated_kappa_range {} must be a factor of at least 1",
@@ -685,6 +691,10 @@ mod tests {
         assert!(RunConfig::from_toml("", &["dpail.generated_median_arg=-1".into()], "t").is_err());
         let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
         assert_eq!(adaptive.unwrap().dpail.generated_median_arg, 2.0);
+        for bad in ["1.0", "-0.1", "nan"] {
+            let set = format!("dpail.ema={bad}");
+            assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
+        }
         for bad in ["0.5", "-1", "nan"] {
             let set = format!("dpail.generated_kappa_range={bad}");
             assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");

@@ -71,7 +71,8 @@ pub trait Method: Send {
     fn state(&self) -> TrainerState;
     /// Puts [`Method::state`] back; nothing changes on an error.
     fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError>;
-    /// θ_old as a stand-alone policy file (what `dpail eval` reads).
+    /// The policy as a stand-alone file (what `dpail eval` reads): θ_old, or DPAIL's moving
+    /// average of θ where `dpail.ema` keeps one.
     fn save_policy(&mut self, path: &Path, meta: Metadata) -> Result<(), LearnerError>;
 }
 
@@ -160,7 +161,7 @@ impl Method for DpailMethod {
     }
 
     fn save_policy(&mut self, path: &Path, meta: Metadata) -> Result<(), LearnerError> {
-        self.policy.net = self.trainer.snapshot.clone();
+        self.policy.net = self.trainer.evaluated().clone();
         Ok(save_policy(path, &self.policy, meta)?)
     }
 }
