@@ -99,8 +99,9 @@ pub struct DpailConfig {
     /// `learner.bc_ema` is for the Diffusion-BC start), started from θ at the first update;
     /// the average is then the policy a run saves (`policy.safetensors`) and evaluates (a
     /// checkpoint's evaluated weights), while the actors still sample with θ_old as the bound
-    /// asks. An Adam iterate at lr 2·10⁻⁴ carries its own step noise, which an evaluated policy
-    /// need not. 0: the saved policy is θ_old (the paper).
+    /// asks: an Adam iterate carries its own step noise, which an evaluated policy need not.
+    /// On Walker2d it measured no gain, the score's drift being the objective's
+    /// (docs/results-locomotion.md). 0: the saved policy is θ_old (the paper).
     pub ema: f64,
     /// One ε for θ and θ_old (the paper's Eq. 9/10) or one each (the authors' code).
     pub shared_noise: bool,
