@@ -23,7 +23,7 @@ pub struct EvalArgs {
     overrides: Vec<String>,
     /// A policy file other than RUN/policy.safetensors, or a training checkpoint
     /// (RUN/checkpoints/iter-*.ckpt: its θ_old, or the moving average of θ where the run kept
-    /// one with `dpail.ema`, with the run's normaliser).
+    /// one with `dpail.eval_ema`, with the run's normaliser).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Episodes per seed (paper: 50).
@@ -85,7 +85,7 @@ pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
 
 /// A policy file as it is, or the policy of a training checkpoint of this run: the snapshot
 /// that version's actors sampled with (θ_old), or DPAIL's moving average of θ where the run
-/// kept one (`dpail.ema`), as its policy file holds. The normaliser is the run's (fitted once, stored with every
+/// kept one (`dpail.eval_ema`), as its policy file holds. The normaliser is the run's (fitted once, stored with every
 /// policy file it writes).
 fn policy_to_evaluate(
     path: &Path,

@@ -69,7 +69,7 @@ fn eval_json_has_the_protocol_fields_and_plots_are_pngs() {
         "eval.episodes=2",
         // The saved and the checkpoints' evaluated policy is then the moving average of θ,
         // not θ_old: the two evaluations below agree (MMD to the digit) only if both read it.
-        "dpail.ema=0.9",
+        "dpail.eval_ema=0.9",
     ]);
     let mut train = train_command(&run, 1);
     for s in sets {

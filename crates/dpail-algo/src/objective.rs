@@ -102,7 +102,7 @@ pub struct DpailConfig {
     /// asks: an Adam iterate carries its own step noise, which an evaluated policy need not.
     /// On Walker2d it measured no gain, the score's drift being the objective's
     /// (docs/results-locomotion.md). 0: the saved policy is θ_old (the paper).
-    pub ema: f64,
+    pub eval_ema: f64,
     /// One ε for θ and θ_old (the paper's Eq. 9/10) or one each (the authors' code).
     pub shared_noise: bool,
     /// Leave the conditioned first state out of the error (it is given, not denoised); the
@@ -144,7 +144,7 @@ impl Default for DpailConfig {
             generated_term: true,
             generated_old_error: GeneratedOldError::Clip { max: 0.2 },
             snapshot_update: SnapshotUpdate::Copy,
-            ema: 0.0,
+            eval_ema: 0.0,
             shared_noise: true,
             mask_condition: true,
             action_weight: 1.0,
@@ -349,16 +349,16 @@ pub struct Trainer {
     median_gaps: Vec<f64>,
     /// The posterior's figures of the last Diffusion-BC step.
     last_latent: LatentStats,
-    /// With `ema` > 0: the moving average of θ over DPAIL's updates (None before the first).
+    /// With `eval_ema` > 0: the moving average of θ over DPAIL's updates (None before the first).
     average: Option<TemporalUnet>,
 }
 
-/// The name of the moving average of θ (`ema`) among a [`TrainerState`]'s extra networks.
-pub const EMA_EXTRA: &str = "ema";
+/// The name of the moving average of θ (`eval_ema`) among a [`TrainerState`]'s extra networks.
+pub const EMA_EXTRA: &str = "eval_ema";
 
 impl TrainerState {
     /// The weights a run evaluates from this state: the moving average of θ where the run
-    /// kept one (`ema`), else θ_old.
+    /// kept one (`eval_ema`), else θ_old.
     pub fn evaluated_weights(&self) -> &[u8] {
         self.extra
             .iter()
@@ -1040,9 +1040,9 @@ impl Trainer {
         self.snapshot = averaged(self.snapshot.clone(), &self.theta.valid(), keep);
     }
 
-    /// The moving average of θ (`ema`) follows one update; the first update starts it at θ.
+    /// The moving average of θ (`eval_ema`) follows one update; the first update starts it at θ.
     fn follow_average(&mut self) {
-        let keep = self.config.ema;
+        let keep = self.config.eval_ema;
         if keep <= 0.0 {
             return;
         }
@@ -1053,7 +1053,7 @@ impl Trainer {
         });
     }
 
-    /// The policy a run saves and evaluates: the moving average of θ where `ema` keeps one
+    /// The policy a run saves and evaluates: the moving average of θ where `eval_ema` keeps one
     /// (once DPAIL has updated θ), else θ_old.
     pub fn evaluated(&self) -> &TemporalUnet {
         self.average.as_ref().unwrap_or(&self.snapshot)

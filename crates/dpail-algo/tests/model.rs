@@ -772,13 +772,13 @@ fn moving_average_blends_snapshot_and_theta_and_hands_back_to_theta() {
 
 #[test]
 fn dpail_ema_averages_theta_over_updates_and_is_what_a_run_evaluates() {
-    // `dpail.ema`: the evaluated policy is keep·average + (1 − keep)·θ after each update,
+    // `dpail.eval_ema`: the evaluated policy is keep·average + (1 − keep)·θ after each update,
     // started at θ; θ_old (what the actors sample) is left to `snapshot_update`; a checkpoint
     // carries the average and names it as the weights to evaluate. Without it: θ_old.
     let (p, ex, gen_) = sixteen_and_sixteen();
     let device = Device::flex();
     let config = DpailConfig {
-        ema: 0.75,
+        eval_ema: 0.75,
         ..DpailConfig::default()
     };
     let mut t = Trainer::new(&p, config.clone(), &device);
@@ -825,7 +825,7 @@ fn dpail_ema_averages_theta_over_updates_and_is_what_a_run_evaluates() {
     let before = back.state();
     assert!(back.restore(&bad).is_err());
     assert!(back.state().theta == before.theta && back.state().extra.is_empty());
-    // Without `ema`, updates keep no average.
+    // Without `eval_ema`, updates keep no average.
     let mut off = Trainer::new(&p, DpailConfig::default(), &device);
     off.dpail_step(w(&ex), w(&gen_));
     assert_eq!(flat_params(off.evaluated()), flat_params(&off.snapshot));

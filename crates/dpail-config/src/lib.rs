@@ -512,10 +512,10 @@ impl RunConfig {
                 d.generated_median_arg
             ));
         }
-        if !(0.0..1.0).contains(&d.ema) {
+        if !(0.0..1.0).contains(&d.eval_ema) {
             return bad(format!(
-                "[dpail] ema {} must be within [0, 1) (0: the saved policy is θ_old)",
-                d.ema
+                "[dpail] eval_ema {} must be within [0, 1) (0: the saved policy is θ_old)",
+                d.eval_ema
             ));
         }
         if !(d.generated_kappa_range.is_finite() && d.generated_kappa_range >= 1.0) {
@@ -692,7 +692,7 @@ mod tests {
         let adaptive = RunConfig::from_toml("", &["dpail.generated_median_arg=2".into()], "t");
         assert_eq!(adaptive.unwrap().dpail.generated_median_arg, 2.0);
         for bad in ["1.0", "-0.1", "nan"] {
-            let set = format!("dpail.ema={bad}");
+            let set = format!("dpail.eval_ema={bad}");
             assert!(RunConfig::from_toml("", &[set], "t").is_err(), "{bad}");
         }
         for bad in ["0.5", "-1", "nan"] {

@@ -72,7 +72,7 @@ pub trait Method: Send {
     /// Puts [`Method::state`] back; nothing changes on an error.
     fn restore(&mut self, state: &TrainerState) -> Result<(), LearnerError>;
     /// The policy as a stand-alone file (what `dpail eval` reads): θ_old, or DPAIL's moving
-    /// average of θ where `dpail.ema` keeps one.
+    /// average of θ where `dpail.eval_ema` keeps one.
     fn save_policy(&mut self, path: &Path, meta: Metadata) -> Result<(), LearnerError>;
 }
 
