@@ -85,8 +85,8 @@ pub fn expert_for(run: &Path, cfg: &RunConfig) -> anyhow::Result<Dataset> {
 
 /// A policy file as it is, or the policy of a training checkpoint of this run: the snapshot
 /// that version's actors sampled with (θ_old), or DPAIL's moving average of θ where the run
-/// kept one (`dpail.eval_ema`), as its policy file holds. The normaliser is the run's (fitted once, stored with every
-/// policy file it writes).
+/// kept one (`dpail.eval_ema`), as its policy file holds. The normaliser is the run's (fitted
+/// once, stored with every policy file it writes).
 fn policy_to_evaluate(
     path: &Path,
     run: &Path,

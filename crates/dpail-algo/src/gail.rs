@@ -569,10 +569,7 @@ impl GailTrainer {
     pub fn restore(&mut self, state: &TrainerState) -> Result<(), GailRestoreError> {
         let get = |name: &'static str| {
             state
-                .extra
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, b)| b.as_slice())
+                .extra_named(name)
                 .ok_or(GailRestoreError::Missing(name))
         };
         let device = self.theta.device().clone();

@@ -357,13 +357,18 @@ pub struct Trainer {
 pub const EMA_EXTRA: &str = "eval_ema";
 
 impl TrainerState {
+    /// The bytes of the extra network `name`, if the state carries one.
+    pub fn extra_named(&self, name: &str) -> Option<&[u8]> {
+        self.extra
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, bytes)| bytes.as_slice())
+    }
+
     /// The weights a run evaluates from this state: the moving average of θ where the run
     /// kept one (`eval_ema`), else θ_old.
     pub fn evaluated_weights(&self) -> &[u8] {
-        self.extra
-            .iter()
-            .find(|(name, _)| name == EMA_EXTRA)
-            .map_or(&self.snapshot, |(_, bytes)| bytes)
+        self.extra_named(EMA_EXTRA).unwrap_or(&self.snapshot)
     }
 }
 
@@ -997,8 +1002,8 @@ impl Trainer {
         let snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
             .map_err(RestoreError::Snapshot)?
             .valid();
-        let average = match state.extra.iter().find(|(name, _)| name == EMA_EXTRA) {
-            Some((_, bytes)) => Some(
+        let average = match state.extra_named(EMA_EXTRA) {
+            Some(bytes) => Some(
                 net_from_bytes(&self.model, bytes, &self.device)
                     .map_err(RestoreError::Average)?
                     .valid(),
