@@ -14,6 +14,7 @@
 #   scripts/latent.sh                               # maze2d-medium, K = 3, training seed 0
 #   TASKS=maze2d-large CODES=5 BC_STEPS=24000 scripts/latent.sh
 #   SEEDS="0 1" scripts/latent.sh
+#   LABEL=ep SET=dpail.latent_posterior=episode scripts/latent.sh   # codes per demonstration
 #   scripts/latent.sh table                         # the results so far (markdown)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,6 +27,7 @@ BC_STEPS=${BC_STEPS:-24000}
 ITERATIONS=${ITERATIONS:-40}
 EPISODES=${EPISODES:-50}
 SET=${SET:-}                   # space-separated SECTION.KEY=VALUE overrides for both runs
+LABEL=${LABEL:-}               # a name for SET's variant in the run folders' names
 mkdir -p "$ROOT"
 
 log() { echo "[latent $(date -u +%H:%M:%S)] $*" >&2; }
@@ -90,7 +92,8 @@ for task in $TASKS; do
   for kv in $SET; do both+=(--set "$kv"); done
   for seed in $SEEDS; do
     seeds=(--set "learner.seed=$seed" --set "demos.seed=$seed" --set "dpail.seed=$seed")
-    bc="$ROOT/$task-k$CODES-bc-s$seed"
+    name=$task-k$CODES${LABEL:+-$LABEL}
+    bc="$ROOT/$name-bc-s$seed"
     if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
       log "$task seed $seed: latent Diffusion-BC start, K = $CODES, $BC_STEPS steps"
       resume=()
@@ -99,7 +102,7 @@ for task in $TASKS; do
         "${seeds[@]}" "${both[@]}" "${resume[@]}" >/dev/null
     fi
     evaluate "$bc"
-    run="$ROOT/$task-k$CODES-dpail-s$seed"
+    run="$ROOT/$name-dpail-s$seed"
     if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
       log "$task seed $seed: latent DPAIL, $ITERATIONS iterations from $bc"
       if [ -d "$run/checkpoints" ]; then

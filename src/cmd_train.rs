@@ -310,7 +310,6 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         }
     };
     let logs = run_dir.join("logs");
-    std::fs::create_dir_all(&logs)?;
     let saved = run_dir.join("config.toml");
     let mut config = match (&args.config, args.resume) {
         (None, true) => RunConfig::load(&saved, &args.overrides)?,
@@ -351,6 +350,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     {
         bail!("{}: no checkpoints to resume from", run_dir.display());
     }
+    // Only a config that loaded and validated makes the run's folder.
+    std::fs::create_dir_all(&logs)?;
     dpail_io::atomic_write(&saved, config.to_toml().as_bytes())?;
     let exe = std::env::current_exe()?;
     let _ = std::fs::remove_file(run_dir.join("learner.json"));

@@ -467,6 +467,65 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
     );
 }
 
+/// Latent DPAIL with the episode posterior (`dpail.latent_posterior = "episode"`): the
+/// Diffusion-BC warm start and the DPAIL updates (the actors' episode codes on the generated
+/// windows) run through `dpail train`, the run records the setting and its metrics the
+/// posterior over demonstrations; no window to pool (`episode_windows = 0`) is refused
+/// before anything is made.
+#[test]
+fn a_latent_run_with_the_episode_posterior_warm_starts_and_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let sets = |windows: &'static str| {
+        TINY.into_iter().chain([
+            "model.latent_codes=3",
+            "model.latent_hidden=16",
+            "dpail.latent_posterior=episode",
+            windows,
+            "learner.warm_start_steps=3",
+            "learner.iterations=1",
+            "learner.transitions_per_iteration=300",
+            "learner.updates_per_iteration=2",
+            "actor.num_envs=2",
+            "actor.subtrajectory_len=16",
+            "eval.every=0",
+        ])
+    };
+    let mut refused = train_command(&run, 1);
+    for s in sets("dpail.episode_windows=0") {
+        refused.args(["--set", s]);
+    }
+    let out = refused.output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("episode_windows"), "{err}");
+    assert!(!run.exists(), "a refused run makes no folder");
+    let mut train = train_command(&run, 1);
+    for s in sets("dpail.episode_windows=4") {
+        train.args(["--set", s]);
+    }
+    ok(&mut train);
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        config.contains("latent_posterior = \"episode\""),
+        "{config}"
+    );
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(
+        metrics
+            .lines()
+            .rfind(|l| l.contains("\"iteration\""))
+            .unwrap(),
+    )
+    .unwrap();
+    let mi = last["mutual_information"].as_f64().unwrap();
+    assert!(
+        (0.0..=3f64.ln() + 1e-6).contains(&mi),
+        "mutual information {mi}: {last}"
+    );
+    assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+}
+
 /// A latent-conditioned run end to end (`model.latent_codes = 3`): `dpail train` with real
 /// actor processes (one code per episode), its metrics report the posterior, `dpail eval`
 /// labels every episode with its code, `--latent z` holds one code in every episode and a code

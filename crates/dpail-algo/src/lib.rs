@@ -12,8 +12,9 @@ pub mod gail;
 pub mod objective;
 
 pub use objective::{
-    DpailConfig, ErrorSpace, GeneratedOldError, RestoreError, SATURATED_ARG, SnapshotUpdate,
-    StepStats, TermDiagnostics, Trainer, TrainerState, WindowErrors, WindowTag,
+    DpailConfig, EpisodeCodes, ErrorSpace, GeneratedOldError, LatentPosterior, RestoreError,
+    SATURATED_ARG, SnapshotUpdate, StepStats, TermDiagnostics, Trainer, TrainerState, WindowErrors,
+    WindowTag,
 };
 
 /// `[section] name` must be a positive, finite number (a learning rate).

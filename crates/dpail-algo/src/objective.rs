@@ -58,6 +58,24 @@ pub enum ErrorSpace {
     Prediction,
 }
 
+/// What a latent-conditioned model's posterior q_φ(z | τ⁰) reads to give a window its code.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatentPosterior {
+    /// Each window alone, expert and generated, and the mutual-information term over the
+    /// batch's windows: the codes come to split windows by where they are, so a code held
+    /// for a whole episode follows its region and stops where the region ends.
+    #[default]
+    Window,
+    /// An expert window's whole demonstration: the posterior's logits averaged over
+    /// `episode_windows` windows spread evenly over it (the product of their posteriors,
+    /// renormalised), so every window of one demonstration shares one code distribution and
+    /// the mutual-information term is over demonstrations. A generated window takes the code
+    /// its actor drew for the episode: (τ̄⁰, z) is then a draw from p_θold(τ⁰, z) itself, the
+    /// exact posterior sample that q_φ(z | τ̄⁰) would approximate.
+    Episode,
+}
+
 /// How θ_old follows θ after each iteration.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
@@ -132,6 +150,12 @@ pub struct DpailConfig {
     /// latent-conditioned model's posterior q_φ(z | τ⁰) beside the bound (in DPAIL and in
     /// Diffusion-BC); unused with `model.latent_codes = 0`.
     pub mi_weight: f64,
+    /// What the posterior reads: each window (`window`) or the window's episode (`episode`);
+    /// unused with `model.latent_codes = 0`.
+    pub latent_posterior: LatentPosterior,
+    /// With `latent_posterior = "episode"`: how many windows of a demonstration, spread from
+    /// its first to its last, the posterior's logits are averaged over (1: the last alone).
+    pub episode_windows: usize,
 }
 
 impl Default for DpailConfig {
@@ -155,6 +179,8 @@ impl Default for DpailConfig {
             threads: 2,
             precision: Precision::Fp32,
             mi_weight: 1.0,
+            latent_posterior: LatentPosterior::Window,
+            episode_windows: 8,
         }
     }
 }
@@ -297,6 +323,17 @@ pub struct WindowErrors {
 pub struct Windows<'a> {
     pub data: &'a [f32],
     pub count: usize,
+}
+
+/// Beside a batch, what an episode-level posterior reads ([`LatentPosterior::Episode`]);
+/// the default (nothing) gives every window its code from the window alone.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct EpisodeCodes<'a> {
+    /// Per expert window, [`DpailConfig::episode_windows`] windows of its demonstration,
+    /// normalised, B × M × H × D: its code is drawn from the posterior over them.
+    pub expert_episodes: Option<&'a [f32]>,
+    /// Per generated window, the code its actor drew for the episode (each < K).
+    pub generated: Option<&'a [u32]>,
 }
 
 /// What the learner knows of a generated window beside its rows (every window lies inside
@@ -479,7 +516,13 @@ impl Trainer {
     /// Draws the diffusion steps and noise for a batch of expert then generated windows:
     /// everything random about one surrogate evaluation, drawn before any shard runs so the
     /// stream does not depend on `threads`.
-    fn draw(&self, expert: &Windows<'_>, generated: &Windows<'_>, rng: &mut ChaCha8Rng) -> Draw {
+    fn draw(
+        &self,
+        expert: &Windows<'_>,
+        generated: &Windows<'_>,
+        episodes: EpisodeCodes<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Draw {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let (be, bg) = (expert.count, generated.count);
         let b = be + bg;
@@ -498,7 +541,7 @@ impl Trainer {
         let steps: Vec<usize> = (0..b).map(|_| rng.random_range(0..n)).collect();
         let (xt, eps) = self.noised(&x0, b, &steps, rng);
         let old = (!self.config.shared_noise).then(|| self.noised(&x0, b, &steps, rng));
-        let codes = self.posterior_codes(&x0, b, rng);
+        let codes = self.batch_codes(&x0, (be, bg), episodes, rng);
         Draw {
             be,
             bg,
@@ -511,64 +554,105 @@ impl Trainer {
         }
     }
 
-    /// A latent-conditioned model's code for each of `b` clean windows (normalised), one draw
-    /// each from θ's posterior q_φ(z | τ⁰) (drawn after everything else, so an unconditioned
-    /// model's stream is unchanged); None for an unconditioned model. The bound's terms take
-    /// the codes as given: the dependence of their expectation over z on φ is not
+    /// A latent-conditioned model's code for each of the `be + bg` clean windows `x0`
+    /// (normalised, expert rows then generated), drawn after everything else so that an
+    /// unconditioned model's stream is unchanged; None for an unconditioned model. An expert
+    /// window's code is drawn from θ's posterior over its demonstration where `episodes`
+    /// holds it, else over the window; a generated window's is its actor's where `episodes`
+    /// holds them, else drawn from the posterior over the window. The bound's terms take the
+    /// codes as given: the dependence of their expectation over z on φ is not
     /// differentiated, and the mutual-information term alone trains φ.
-    fn posterior_codes(&self, x0: &[f32], b: usize, rng: &mut ChaCha8Rng) -> Option<Vec<usize>> {
-        if self.model.latent_codes == 0 || b == 0 {
+    fn batch_codes(
+        &self,
+        x0: &[f32],
+        (be, bg): (usize, usize),
+        episodes: EpisodeCodes<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<Vec<usize>> {
+        let k = self.model.latent_codes;
+        if k == 0 || be + bg == 0 {
             return None;
         }
-        let (h, d, k) = (
-            self.model.horizon,
-            self.model.transition_dim(),
-            self.model.latent_codes,
+        let w = self.model.horizon * self.model.transition_dim();
+        let mut codes = match episodes.expert_episodes {
+            Some(ctx) => drawn_codes(
+                &self.posterior_probs(ctx, be, self.config.episode_windows),
+                k,
+                rng,
+            ),
+            None if episodes.generated.is_none() => {
+                // Every window alone, in one pass (the window posterior's stream).
+                return Some(drawn_codes(&self.posterior_probs(x0, be + bg, 1), k, rng));
+            }
+            None => drawn_codes(&self.posterior_probs(&x0[..be * w], be, 1), k, rng),
+        };
+        match episodes.generated {
+            Some(given) => {
+                assert_eq!(given.len(), bg, "one code per generated window");
+                codes.extend(given.iter().map(|&c| {
+                    assert!((c as usize) < k, "code {c} of a policy with {k} codes");
+                    c as usize
+                }));
+            }
+            None => codes.extend(drawn_codes(
+                &self.posterior_probs(&x0[be * w..], bg, 1),
+                k,
+                rng,
+            )),
+        }
+        Some(codes)
+    }
+
+    /// θ's posterior q_φ(z | ·), rows × K, over `rows` groups of `pool` clean windows
+    /// (normalised, rows·pool × H × D): each group's logits averaged over its windows (the
+    /// episode posterior with `pool` = `episode_windows`); empty for an unconditioned model.
+    pub fn posterior(&self, windows: &[f32], rows: usize, pool: usize) -> Vec<f32> {
+        if self.model.latent_codes == 0 {
+            return Vec::new();
+        }
+        self.posterior_probs(windows, rows, pool)
+    }
+
+    fn posterior_probs(&self, windows: &[f32], rows: usize, pool: usize) -> Vec<f32> {
+        if rows == 0 {
+            return Vec::new();
+        }
+        let (h, d) = (self.model.horizon, self.model.transition_dim());
+        assert_eq!(windows.len(), rows * pool * h * d, "rows × pool × H × D");
+        let x = Tensor::<3>::from_data(
+            TensorData::new(windows.to_vec(), [rows * pool, h, d]),
+            &self.device,
         );
-        let x = Tensor::<3>::from_data(TensorData::new(x0.to_vec(), [b, h, d]), &self.device);
         let logits = self
             .theta
             .valid()
             .posterior_logits(x)
             .expect("a latent-conditioned net has a posterior");
-        let probs: Vec<f32> = burn::tensor::activation::softmax(logits, 1)
+        burn::tensor::activation::softmax(pooled_logits(logits, rows, pool), 1)
             .into_data()
             .try_to_vec()
-            .expect("f32 data");
-        Some(
-            probs
-                .chunks_exact(k)
-                .map(|p| {
-                    let u: f32 = rng.random();
-                    let mut acc = 0.0;
-                    p.iter()
-                        .position(|&q| {
-                            acc += q;
-                            u < acc
-                        })
-                        .unwrap_or(k - 1)
-                })
-                .collect(),
-        )
+            .expect("f32 data")
     }
 
-    /// The mutual-information term on `b` clean windows (normalised): −w·MI and its gradient
-    /// (which reaches only the posterior's parameters), with the batch's [`LatentStats`].
-    /// MI(τ⁰, z) = H(p̄) − mean_τ H(q_φ(· | τ)), p̄ the batch's mean posterior: the estimate of
-    /// appendix F's E_{q_φ(τ⁰, z)} log q_φ(τ⁰, z) / (q(τ⁰) q_φ(z)) over the batch. None for an
-    /// unconditioned model.
+    /// The mutual-information term on `rows` groups of `pool` clean windows (normalised; one
+    /// group per window with `pool` = 1, per demonstration with the episode posterior): −w·MI
+    /// and its gradient (which reaches only the posterior's parameters), with the batch's
+    /// [`LatentStats`]. MI(τ⁰, z) = H(p̄) − mean_τ H(q_φ(· | τ)), p̄ the batch's mean
+    /// posterior: the estimate of appendix F's E_{q_φ(τ⁰, z)} log q_φ(τ⁰, z) / (q(τ⁰) q_φ(z))
+    /// over the batch. None for an unconditioned model.
     fn mutual_information_grads(
         &self,
-        x0: &[f32],
-        b: usize,
+        windows: &[f32],
+        rows: usize,
+        pool: usize,
     ) -> Option<(GradientsParams, LatentStats)> {
-        if self.model.latent_codes == 0 || b == 0 {
+        if self.model.latent_codes == 0 || rows == 0 {
             return None;
         }
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let ad = self.device.clone().autodiff();
-        let x = Tensor::<3>::from_data(TensorData::new(x0.to_vec(), [b, h, d]), &ad);
-        let logits = self.theta.posterior_logits(x)?;
+        let x = Tensor::<3>::from_data(TensorData::new(windows.to_vec(), [rows * pool, h, d]), &ad);
+        let logits = pooled_logits(self.theta.posterior_logits(x)?, rows, pool);
         let (mi, code_entropy) = mutual_information(logits);
         let stats = LatentStats {
             mutual_information: scalar(mi.clone().inner()),
@@ -579,6 +663,17 @@ impl Trainer {
             GradientsParams::from_grads(loss.backward(), &self.theta),
             stats,
         ))
+    }
+
+    /// How many windows of each expert window's demonstration the learner passes beside a
+    /// batch ([`EpisodeCodes::expert_episodes`]): `episode_windows` for a latent-conditioned
+    /// model with the episode posterior, else 0 (none read).
+    pub fn episode_windows(&self) -> usize {
+        if self.model.latent_codes > 0 && self.config.latent_posterior == LatentPosterior::Episode {
+            self.config.episode_windows
+        } else {
+            0
+        }
     }
 
     /// θ's (autodiff) and θ_old's errors on windows `rows` of a drawn batch, shape (rows,).
@@ -839,12 +934,35 @@ impl Trainer {
     /// One DPAIL update on a batch of expert and generated windows (normalised). With no
     /// generated windows, or `generated_term` off, only the expert term is used.
     pub fn dpail_step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
+        self.dpail_step_coded(expert, generated, EpisodeCodes::default())
+    }
+
+    /// [`Trainer::dpail_step`] with what an episode-level posterior reads (a
+    /// latent-conditioned model's codes: [`LatentPosterior::Episode`]). With the expert
+    /// windows' demonstrations given, the mutual-information term is over those (the
+    /// generated windows, whose codes are known, do not train the posterior); without, over
+    /// every window of the batch.
+    pub fn dpail_step_coded(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        episodes: EpisodeCodes<'_>,
+    ) -> StepStats {
         let generated = self.counted(generated);
+        // Codes of generated windows the objective does not count are not read.
+        let episodes = EpisodeCodes {
+            generated: episodes.generated.filter(|_| generated.count > 0),
+            ..episodes
+        };
         let mut rng = self.rng.clone();
-        let draw = self.draw(&expert, &generated, &mut rng);
+        let draw = self.draw(&expert, &generated, episodes, &mut rng);
         self.rng = rng;
         let (mut grads, mut stats) = self.surrogate(&draw);
-        if let Some((g, latent)) = self.mutual_information_grads(&draw.x0, draw.be + draw.bg) {
+        let mi = match episodes.expert_episodes {
+            Some(ctx) => self.mutual_information_grads(ctx, draw.be, self.config.episode_windows),
+            None => self.mutual_information_grads(&draw.x0, draw.be + draw.bg, 1),
+        };
+        if let Some((g, latent)) = mi {
             self.add_grads(&mut grads, g);
             stats.latent = latent;
         }
@@ -865,7 +983,7 @@ impl Trainer {
     pub fn evaluate(&self, expert: Windows<'_>, generated: Windows<'_>, seed: u64) -> StepStats {
         let generated = self.counted(generated);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let draw = self.draw(&expert, &generated, &mut rng);
+        let draw = self.draw(&expert, &generated, EpisodeCodes::default(), &mut rng);
         let (_, share) = self.surrogate_share(&self.theta, &draw, 0..draw.be + draw.bg);
         Share::sum(&[share], self.kappa_generated)
     }
@@ -879,7 +997,7 @@ impl Trainer {
         seed: u64,
     ) -> WindowErrors {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let draw = self.draw(&expert, &generated, &mut rng);
+        let draw = self.draw(&expert, &generated, EpisodeCodes::default(), &mut rng);
         let (e_theta, e_old) = self.share_errors(&self.theta, &draw, 0..draw.be + draw.bg);
         let (theta, old) = (values(e_theta.inner()), values(e_old));
         WindowErrors {
@@ -894,6 +1012,19 @@ impl Trainer {
     /// transition's action entries weighted by `action_weight` (Diffuser's; 1: Eq. 3 as
     /// written). Returns (loss, gradient norm).
     pub fn bc_step(&mut self, expert: Windows<'_>, action_weight: f32) -> (f64, f64) {
+        self.bc_step_coded(expert, action_weight, None)
+    }
+
+    /// [`Trainer::bc_step`] with each expert window's demonstration
+    /// ([`EpisodeCodes::expert_episodes`]) for a latent-conditioned model's episode
+    /// posterior: codes drawn from it and the mutual-information term over the
+    /// demonstrations.
+    pub fn bc_step_coded(
+        &mut self,
+        expert: Windows<'_>,
+        action_weight: f32,
+        expert_episodes: Option<&[f32]>,
+    ) -> (f64, f64) {
         let (h, d) = (self.model.horizon, self.model.transition_dim());
         let w = h * d;
         let b = expert.count;
@@ -901,7 +1032,11 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let steps: Vec<usize> = (0..b).map(|_| rng.random_range(0..n)).collect();
         let (xt, eps) = self.noised(expert.data, b, &steps, &mut rng);
-        let codes = self.posterior_codes(expert.data, b, &mut rng);
+        let episodes = EpisodeCodes {
+            expert_episodes,
+            generated: None,
+        };
+        let codes = self.batch_codes(expert.data, (b, 0), episodes, &mut rng);
         self.rng = rng;
         let ad = self.device.clone().autodiff();
         let k = self.model.latent_codes;
@@ -935,7 +1070,11 @@ impl Trainer {
             let value = scalar(loss.clone().inner());
             (loss, value)
         });
-        if let Some((g, latent)) = self.mutual_information_grads(expert.data, b) {
+        let mi = match expert_episodes {
+            Some(ctx) => self.mutual_information_grads(ctx, b, self.config.episode_windows),
+            None => self.mutual_information_grads(expert.data, b, 1),
+        };
+        if let Some((g, latent)) = mi {
             self.add_grads(&mut grads, g);
             self.last_latent = latent;
         }
@@ -1072,6 +1211,37 @@ impl Trainer {
             .to_device(&self.device.clone().autodiff())
             .train();
     }
+}
+
+/// One code per row of `probs` (rows × `k`), each drawn with one uniform from `rng`.
+fn drawn_codes(probs: &[f32], k: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    probs
+        .chunks_exact(k)
+        .map(|p| {
+            let u: f32 = rng.random();
+            let mut acc = 0.0;
+            p.iter()
+                .position(|&q| {
+                    acc += q;
+                    u < acc
+                })
+                .unwrap_or(k - 1)
+        })
+        .collect()
+}
+
+/// Posterior logits of `rows` groups of `pool` windows ((rows·pool, K), group by group)
+/// averaged within each group, (rows, K): the group's posterior is the product of its
+/// windows', renormalised.
+fn pooled_logits(logits: Tensor<2>, rows: usize, pool: usize) -> Tensor<2> {
+    if pool == 1 {
+        return logits;
+    }
+    let k = logits.dims()[1];
+    logits
+        .reshape([rows, pool, k])
+        .mean_dim(1)
+        .reshape([rows, k])
 }
 
 /// MI(τ⁰, z) = H(p̄) − mean H(p) of a batch's posterior logits (B, K), and H(p̄), each (1,).

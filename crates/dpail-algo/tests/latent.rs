@@ -4,14 +4,16 @@
 
 use burn::prelude::*;
 use dpail_algo::objective::{Windows, mutual_information};
-use dpail_algo::{DpailConfig, Trainer};
+use dpail_algo::{DpailConfig, EpisodeCodes, LatentPosterior, Trainer};
 use dpail_model::{DiffusionPolicy, ModelConfig, load_policy, save_policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 mod support;
-use support::{FOUR_MODES, bc_on_four_modes, bc_trainer, policy, small};
+use support::{
+    FOUR_MODES, bc_on_four_modes, bc_trainer, mode_samples, point_windows, policy, small,
+};
 
 fn latent(obs: usize, act: usize, horizon: usize, codes: usize) -> ModelConfig {
     ModelConfig {
@@ -218,5 +220,173 @@ fn the_bound_at_theta_old_is_log_sigmoid_zero_with_codes_and_a_restore_continues
             u.dpail_step(w(&ex), w(&gen_)),
         );
         assert_eq!(a, b);
+    }
+}
+
+fn episode_trainer(p: &DiffusionPolicy, per_episode: usize, lr: f64) -> Trainer {
+    let dcfg = DpailConfig {
+        latent_posterior: LatentPosterior::Episode,
+        episode_windows: per_episode,
+        generated_old_error: dpail_algo::GeneratedOldError::Raw,
+        lr,
+        ..DpailConfig::default()
+    };
+    Trainer::new(p, dcfg, &Device::flex())
+}
+
+fn rows(t: Tensor<2>) -> Vec<Vec<f32>> {
+    let k = t.dims()[1];
+    let v: Vec<f32> = t.into_data().try_to_vec().unwrap();
+    v.chunks(k).map(<[f32]>::to_vec).collect()
+}
+
+/// The episode posterior is the product of its windows' posteriors, renormalised, and only
+/// a latent-conditioned trainer with it asks for demonstrations; a generated window is
+/// denoised with the code its actor drew, so a step on generated windows all of code 2
+/// moves code 2's embedding and no other.
+#[test]
+fn the_episode_posterior_pools_a_demonstration_and_generated_windows_keep_their_actors_codes() {
+    let cfg = latent(3, 2, 8, 3);
+    let p = policy(&cfg, 1);
+    let d = cfg.transition_dim();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut windows = |n: usize| -> Vec<f32> {
+        (0..n * 8 * d)
+            .map(|_| (rng.sample::<f64, _>(StandardNormal) * 0.5).clamp(-1.0, 1.0) as f32)
+            .collect()
+    };
+    let t = episode_trainer(&p, 4, 2e-4);
+    assert_eq!(t.episode_windows(), 4);
+    let window_mode = Trainer::new(&p, DpailConfig::default(), &Device::flex());
+    assert_eq!(window_mode.episode_windows(), 0);
+    let plain = policy(
+        &ModelConfig {
+            latent_codes: 0,
+            ..cfg.clone()
+        },
+        1,
+    );
+    assert_eq!(episode_trainer(&plain, 4, 2e-4).episode_windows(), 0);
+    assert!(
+        episode_trainer(&plain, 4, 2e-4)
+            .posterior(&[], 0, 4)
+            .is_empty()
+    );
+
+    // Two demonstrations of 4 windows: each one's posterior is softmax(mean log q(· | w)).
+    let ctx = windows(8);
+    let pooled = t.posterior(&ctx, 2, 4);
+    let alone = t.posterior(&ctx, 8, 1);
+    for (g, want) in pooled.chunks(3).enumerate() {
+        let mean_log: Vec<f64> = (0..3)
+            .map(|z| {
+                (0..4)
+                    .map(|j| (alone[(g * 4 + j) * 3 + z] as f64).ln())
+                    .sum::<f64>()
+                    / 4.0
+            })
+            .collect();
+        let norm: f64 = mean_log.iter().map(|l| l.exp()).sum();
+        for z in 0..3 {
+            let got = mean_log[z].exp() / norm;
+            assert!(
+                (got - want[z] as f64).abs() < 1e-5,
+                "demo {g} code {z}: {got} vs {want:?}"
+            );
+        }
+    }
+    // Pooling the same window four times is that window's posterior.
+    let one = windows(1);
+    let four: Vec<f32> = one.iter().cycle().take(4 * one.len()).copied().collect();
+    let (a, b) = (t.posterior(&one, 1, 1), t.posterior(&four, 1, 4));
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6),
+        "{a:?} {b:?}"
+    );
+
+    // Generated windows only, every one of code 2: only code 2's embedding row moves.
+    let mut t = episode_trainer(&p, 4, 2e-4);
+    let gen_ = windows(16);
+    let before = rows(t.theta_plain().code_embedding().unwrap());
+    let codes = [2u32; 16];
+    let s = t.dpail_step_coded(
+        Windows {
+            data: &[],
+            count: 0,
+        },
+        Windows {
+            data: &gen_,
+            count: 16,
+        },
+        EpisodeCodes {
+            expert_episodes: Some(&[]),
+            generated: Some(&codes),
+        },
+    );
+    assert!(s.l_generated.is_finite(), "{s:?}");
+    let after = rows(t.theta_plain().code_embedding().unwrap());
+    assert_eq!(before[0], after[0], "code 0 moved");
+    assert_eq!(before[1], after[1], "code 1 moved");
+    assert!(
+        dpail_model::max_abs_diff(&before[2], &after[2]) > 0.0,
+        "code 2 did not move"
+    );
+}
+
+/// Diffusion-BC on demonstrations of two kinds that share their first half (the same
+/// windows) and part in the second: the episode posterior comes to give each kind its own
+/// code, the shared windows included (the mutual information over demonstrations near
+/// ln 2), which a posterior over single windows cannot do for the shared half.
+#[test]
+fn the_episode_posterior_gives_each_kind_of_demonstration_its_code() {
+    let h = 4;
+    let cfg = latent(1, 2, h, 2);
+    let p = policy(&cfg, 3);
+    let mut t = episode_trainer(&p, 4, 2e-3);
+    let ends = [FOUR_MODES[0], FOUR_MODES[2]];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    // A demonstration of kind c: two windows near the origin, then two near mode c.
+    let demo = |rng: &mut ChaCha8Rng, c: usize| -> Vec<f32> {
+        let mut pts = mode_samples(rng, &[[0.0, 0.0]], 2, 0.05);
+        pts.extend(mode_samples(rng, &[ends[c]], 2, 0.05));
+        point_windows(&pts, h)
+    };
+    let mut mi = Vec::new();
+    for _ in 0..400 {
+        let (mut batch, mut ctx) = (Vec::new(), Vec::new());
+        for _ in 0..64 {
+            let c = rng.random_range(0..2);
+            let windows = demo(&mut rng, c);
+            let j = rng.random_range(0..4);
+            batch.extend_from_slice(&windows[j * h * 3..(j + 1) * h * 3]);
+            ctx.extend(windows);
+        }
+        t.bc_step_coded(
+            Windows {
+                data: &batch,
+                count: 64,
+            },
+            1.0,
+            Some(&ctx),
+        );
+        mi.push(t.last_latent().mutual_information);
+    }
+    let late = mi[mi.len() - 20..].iter().sum::<f64>() / 20.0;
+    assert!(
+        mi[0] < 0.3,
+        "the untrained posterior already splits: {}",
+        mi[0]
+    );
+    assert!(late > 0.9 * 2f64.ln(), "mutual information {late} of ln 2");
+    // Fresh demonstrations: one code per kind, the two kinds' codes different.
+    let code_of = |rng: &mut ChaCha8Rng, c: usize| {
+        let q = t.posterior(&demo(rng, c), 1, 4);
+        usize::from(q[1] > q[0])
+    };
+    let (a, b) = (code_of(&mut rng, 0), code_of(&mut rng, 1));
+    assert_ne!(a, b);
+    for _ in 0..20 {
+        assert_eq!(code_of(&mut rng, 0), a);
+        assert_eq!(code_of(&mut rng, 1), b);
     }
 }

@@ -445,6 +445,14 @@ impl RunConfig {
                 self.actor.subtrajectory_len, self.gail.window
             ));
         }
+        if self.dpail.latent_posterior == dpail_algo::LatentPosterior::Episode
+            && self.dpail.episode_windows == 0
+        {
+            return bad(
+                "[dpail] episode_windows must be at least 1 with latent_posterior = \"episode\""
+                    .into(),
+            );
+        }
         if l.transitions_per_iteration == 0 || l.batch_size == 0 || l.checkpoint_every == 0 {
             return bad("[learner] transitions_per_iteration, batch_size and checkpoint_every must be positive".into());
         }

@@ -40,19 +40,26 @@ pub fn steps(
     let (batch_size, ema) = (cfg.batch_size, cfg.bc_ema);
     let width = trainer.model.horizon * trainer.model.transition_dim();
     let (mut buf, mut last_log, mut sum, mut n) = (Vec::new(), Instant::now(), 0.0, 0u64);
+    let mut episodes = Vec::new();
     let last = range.end.saturating_sub(1);
     let mut end = range.start;
     for k in range {
         if stop() {
             break;
         }
-        expert.sample(batch_size, batch_rng, &mut buf);
-        let (loss, _) = trainer.bc_step(
+        let per_episode = trainer.episode_windows();
+        if per_episode > 0 {
+            expert.sample_with_pieces(batch_size, per_episode, batch_rng, &mut buf, &mut episodes);
+        } else {
+            expert.sample(batch_size, batch_rng, &mut buf);
+        }
+        let (loss, _) = trainer.bc_step_coded(
             Windows {
                 data: &buf,
                 count: buf.len() / width,
             },
             cfg.bc_action_weight as f32,
+            (per_episode > 0).then_some(&episodes[..]),
         );
         sum += loss;
         n += 1;
@@ -72,8 +79,13 @@ pub fn steps(
             if trainer.model.latent_codes > 0 {
                 let l = trainer.last_latent();
                 tracing::info!(
-                    "posterior q(z | window): mutual information {:.3} (at most ln K = {:.3}), \
+                    "posterior q(z | {}): mutual information {:.3} (at most ln K = {:.3}), \
                      code entropy {:.3}",
+                    if per_episode > 0 {
+                        "demonstration"
+                    } else {
+                        "window"
+                    },
                     l.mutual_information,
                     (trainer.model.latent_codes as f64).ln(),
                     l.code_entropy

@@ -17,7 +17,7 @@ use dpail_algo::asaf::AsafTrainer;
 use dpail_algo::bc::{Batch, Pairs};
 use dpail_algo::gail::GailTrainer;
 use dpail_algo::objective::Windows;
-use dpail_algo::{StepStats, Trainer, TrainerState, WindowTag};
+use dpail_algo::{EpisodeCodes, StepStats, Trainer, TrainerState, WindowTag};
 use dpail_config::LearnerConfig;
 use dpail_io::Metadata;
 use dpail_model::checkpoint::{module_to_bytes, weights_to_bytes};
@@ -57,12 +57,20 @@ pub trait Method: Send {
     /// `tags`, one per generated window (or empty): whether its last transition ended an
     /// episode by termination, so nothing follows it (what a method that bootstraps values
     /// reads), and its episode's latent code (what a policy with codes was given).
+    /// `expert_episodes`: per expert window, [`Method::episode_windows`] windows of its
+    /// demonstration (None where that is 0).
     fn step(
         &mut self,
         expert: Windows<'_>,
+        expert_episodes: Option<&[f32]>,
         generated: Windows<'_>,
         tags: &[WindowTag],
     ) -> StepStats;
+    /// How many windows of each expert window's demonstration a step reads (latent DPAIL's
+    /// episode posterior); 0: none.
+    fn episode_windows(&self) -> usize {
+        0
+    }
     /// The end of an iteration: θ_old follows θ.
     fn update_snapshot(&mut self);
     /// θ_old's weights as the actors load them.
@@ -140,8 +148,27 @@ impl Method for DpailMethod {
         }
     }
 
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[WindowTag]) -> StepStats {
-        self.trainer.dpail_step(expert, generated)
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        expert_episodes: Option<&[f32]>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> StepStats {
+        if self.trainer.episode_windows() == 0 {
+            return self.trainer.dpail_step(expert, generated);
+        }
+        // The episode posterior: the generated windows keep their actors' codes.
+        let codes: Vec<u32> = tags.iter().map(|t| t.code).collect();
+        let episodes = EpisodeCodes {
+            expert_episodes,
+            generated: (codes.len() == generated.count).then_some(&codes[..]),
+        };
+        self.trainer.dpail_step_coded(expert, generated, episodes)
+    }
+
+    fn episode_windows(&self) -> usize {
+        self.trainer.episode_windows()
     }
 
     fn update_snapshot(&mut self) {
@@ -344,6 +371,7 @@ impl<T: GaussianTrainer> Method for GaussianMethod<T> {
     fn step(
         &mut self,
         expert: Windows<'_>,
+        _: Option<&[f32]>,
         generated: Windows<'_>,
         tags: &[WindowTag],
     ) -> StepStats {

@@ -181,6 +181,7 @@ impl Training {
         tracing::info!(version = self.version, "snapshot published");
         let mut saved_at = self.iteration;
         let (mut xbuf, mut gbuf, mut gends) = (Vec::new(), Vec::new(), Vec::new());
+        let mut episode_buf = Vec::new();
         let mut generated = WindowBank::new(h, obs, act);
         let mut stopped = false;
         while self.iteration < cfg.iterations {
@@ -204,14 +205,26 @@ impl Training {
                 if self.hub.stopping() {
                     break;
                 }
-                self.expert
-                    .sample(cfg.batch_size, &mut self.batch_rng, &mut xbuf);
+                let per_episode = self.method.episode_windows();
+                if per_episode > 0 {
+                    self.expert.sample_with_pieces(
+                        cfg.batch_size,
+                        per_episode,
+                        &mut self.batch_rng,
+                        &mut xbuf,
+                        &mut episode_buf,
+                    );
+                } else {
+                    self.expert
+                        .sample(cfg.batch_size, &mut self.batch_rng, &mut xbuf);
+                }
                 generated.sample_tagged(cfg.batch_size, &mut self.batch_rng, &mut gbuf, &mut gends);
                 let s = self.method.step(
                     Windows {
                         data: &xbuf,
                         count: xbuf.len() / width,
                     },
+                    (per_episode > 0).then_some(&episode_buf[..]),
                     Windows {
                         data: &gbuf,
                         count: gbuf.len() / width,

@@ -25,6 +25,10 @@ pub struct WindowBank {
     /// Per window: whether its last transition ends an episode by termination, and its
     /// episode's code.
     tags: Vec<WindowTag>,
+    /// Per window, its piece's entry in `pieces`.
+    piece_of: Vec<u32>,
+    /// Per piece with windows, the index of its first window and its number of windows.
+    pieces: Vec<(u32, u32)>,
     transitions: usize,
 }
 
@@ -37,6 +41,8 @@ impl WindowBank {
             rows: Vec::new(),
             starts: Vec::new(),
             tags: Vec::new(),
+            piece_of: Vec::new(),
+            pieces: Vec::new(),
             transitions: 0,
         }
     }
@@ -70,6 +76,10 @@ impl WindowBank {
         self.transitions += t;
         if t >= self.horizon {
             let last = t - self.horizon;
+            let index = self.pieces.len() as u32;
+            self.pieces
+                .push((self.starts.len() as u32, (last + 1) as u32));
+            self.piece_of.extend(std::iter::repeat_n(index, last + 1));
             self.starts.extend((0..=last).map(|k| (base + k) as u32));
             self.tags.extend((0..=last).map(|k| WindowTag {
                 terminal: piece.terminal && k == last,
@@ -96,12 +106,47 @@ impl WindowBank {
         self.rows.clear();
         self.starts.clear();
         self.tags.clear();
+        self.piece_of.clear();
+        self.pieces.clear();
         self.transitions = 0;
     }
 
     /// `n` windows drawn uniformly with replacement, B × H × D row-major, into `out`.
     pub fn sample(&self, n: usize, rng: &mut impl Rng, out: &mut Vec<f32>) {
         self.sample_tagged(n, rng, out, &mut Vec::new());
+    }
+
+    /// [`Self::sample`] (the same draws), and for each window `per_piece` windows of its piece
+    /// (for expert data, its whole demonstration) into `pieces`, B × M × H × D: evenly spaced
+    /// from the piece's first window to its last (repeats where the piece has fewer; the
+    /// last alone for M = 1). What an episode-level posterior reads.
+    pub fn sample_with_pieces(
+        &self,
+        n: usize,
+        per_piece: usize,
+        rng: &mut impl Rng,
+        out: &mut Vec<f32>,
+        pieces: &mut Vec<f32>,
+    ) {
+        out.clear();
+        pieces.clear();
+        if self.starts.is_empty() {
+            return;
+        }
+        let len = self.horizon * self.width;
+        out.reserve(n * len);
+        pieces.reserve(n * per_piece * len);
+        for _ in 0..n {
+            let k = rng.random_range(0..self.starts.len());
+            let s = self.starts[k] as usize * self.width;
+            out.extend_from_slice(&self.rows[s..s + len]);
+            let (first, count) = self.pieces[self.piece_of[k] as usize];
+            for j in 0..per_piece {
+                let i = first as usize + spread(j, per_piece, count as usize);
+                let s = self.starts[i] as usize * self.width;
+                pieces.extend_from_slice(&self.rows[s..s + len]);
+            }
+        }
     }
 
     /// [`Self::sample`] (the same draws), and each window's tag into `tags`.
@@ -126,6 +171,15 @@ impl WindowBank {
             tags.push(self.tags[k]);
         }
     }
+}
+
+/// The `j`-th of `m` offsets spread evenly over `0..count`, from the first to the last
+/// (rounded to the nearest; `m` = 1: the last).
+fn spread(j: usize, m: usize, count: usize) -> usize {
+    if m <= 1 {
+        return count - 1;
+    }
+    (j * (count - 1) + (m - 1) / 2) / (m - 1)
 }
 
 #[cfg(test)]
@@ -171,5 +225,45 @@ mod tests {
             &mut again,
         );
         assert_eq!(again, out);
+    }
+
+    #[test]
+    fn piece_windows_span_the_sampled_windows_own_piece() {
+        let norm = Normalizer::identity(2);
+        let mut bank = WindowBank::new(2, 1, 1);
+        // Piece A: states 0..6 (5 windows); a short piece (none); piece B: states 100..103
+        // (2 windows). A window's first state tells its piece and place.
+        let a: Vec<f32> = (0..6).map(|v| v as f32).collect();
+        let b: Vec<f32> = (100..103).map(|v| v as f32).collect();
+        bank.add_piece(&a, &a, WindowTag::default(), &norm);
+        bank.add_piece(&[50.0], &[50.0], WindowTag::default(), &norm);
+        bank.add_piece(&b, &b, WindowTag::default(), &norm);
+        let (mut out, mut pieces) = (Vec::new(), Vec::new());
+        let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        bank.sample_with_pieces(40, 3, &mut rng(), &mut out, &mut pieces);
+        assert_eq!((out.len(), pieces.len()), (40 * 4, 40 * 3 * 4));
+        let (mut saw_a, mut saw_b) = (false, false);
+        for (w, p) in out.chunks(4).zip(pieces.chunks(12)) {
+            let firsts: Vec<f32> = p.chunks(4).map(|x| x[0]).collect();
+            if w[0] < 50.0 {
+                // Piece A's windows start at 0..=4: the first, the middle and the last.
+                assert_eq!(firsts, [0.0, 2.0, 4.0], "{w:?}");
+                saw_a = true;
+            } else {
+                // Piece B has 2 windows: the first, one of the two, the last.
+                assert_eq!((firsts[0], firsts[2]), (100.0, 101.0), "{w:?}");
+                saw_b = true;
+            }
+        }
+        assert!(saw_a && saw_b);
+        // The same draws as `sample`.
+        let mut again = Vec::new();
+        bank.sample(40, &mut rng(), &mut again);
+        assert_eq!(again, out);
+        // One window per piece: its last.
+        bank.sample_with_pieces(40, 1, &mut rng(), &mut out, &mut pieces);
+        for (w, p) in out.chunks(4).zip(pieces.chunks(4)) {
+            assert_eq!(p[0], if w[0] < 50.0 { 4.0 } else { 101.0 });
+        }
     }
 }

@@ -380,6 +380,12 @@ impl TemporalUnet {
         self.latent.as_ref().map_or(0, |l| l.codes)
     }
 
+    /// The code embedding, K × dim (None for an unconditioned net): what a code adds to the
+    /// step embedding.
+    pub fn code_embedding(&self) -> Option<Tensor<2>> {
+        self.latent.as_ref().map(|l| l.embedding.val())
+    }
+
     /// The posterior's logits over the codes for windows (B, H, D), normalised: (B, K); None
     /// for an unconditioned net.
     pub fn posterior_logits(&self, windows: Tensor<3>) -> Option<Tensor<2>> {
