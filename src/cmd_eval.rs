@@ -275,7 +275,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         "sampler": sampler_json(&policy, &rollout, cfg.model.steps),
         "action_error": action_error,
         "score_normaliser": if maze { serde_json::Value::Null } else { normaliser.clone().into() },
-        "latent": latent_json(codes, args.latent, &code_modes, &code_successes),
+        "latent": latent_json(codes, args.latent, &code_modes, &code_successes,
+            demonstrations_json(&policy, &expert, &cfg, &device)),
     });
     let out = args
         .out
@@ -337,12 +338,14 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
 /// A latent-conditioned policy's figures per code (null for others): the code evaluated (or
 /// null when drawn per episode) and, per code, its episodes' counts of each mode (goal), its
-/// successes and the entropy of its modes (0: the code picks one mode).
+/// successes and the entropy of its modes (0: the code picks one mode); and `demonstrations`,
+/// the codes its posterior gives the expert's ([`demonstrations_json`]).
 fn latent_json(
     codes: usize,
     fixed: Option<usize>,
     modes: &[Vec<usize>],
     successes: &[usize],
+    demonstrations: serde_json::Value,
 ) -> serde_json::Value {
     if codes == 0 {
         return serde_json::Value::Null;
@@ -360,7 +363,52 @@ fn latent_json(
             })
         })
         .collect();
-    serde_json::json!({"codes": codes, "evaluated": fixed, "per_code": per_code})
+    serde_json::json!({"codes": codes, "evaluated": fixed, "per_code": per_code,
+        "demonstrations": demonstrations})
+}
+
+/// For a latent-conditioned diffusion policy, what its episode posterior makes of the expert's
+/// demonstrations (null otherwise): per mode (goal) of the demonstrations, how many it gives
+/// each code (the most likely under q_φ(z | demonstration), pooled over the run's
+/// `dpail.episode_windows` windows): codes that are goals put each mode's demonstrations on
+/// one code.
+fn demonstrations_json(
+    policy: &Policy,
+    expert: &Dataset,
+    cfg: &RunConfig,
+    device: &burn::tensor::Device,
+) -> serde_json::Value {
+    let Policy::Diffusion(p) = policy else {
+        return serde_json::Value::Null;
+    };
+    let k = p.config.latent_codes;
+    if k == 0 {
+        return serde_json::Value::Null;
+    }
+    let per = cfg.dpail.episode_windows.max(1);
+    let demos: Vec<(&[f32], &[f32])> = expert
+        .episodes
+        .iter()
+        .map(|e| (&e.observations[..], &e.actions[..]))
+        .collect();
+    let codes = dpail_algo::objective::demonstration_codes(p, &demos, per, device);
+    let modes = expert
+        .episodes
+        .iter()
+        .map(|e| e.mode + 1)
+        .max()
+        .unwrap_or(1);
+    let mut counts = vec![vec![0usize; k]; modes];
+    for (e, z) in expert.episodes.iter().zip(&codes) {
+        if let Some(z) = z {
+            counts[e.mode][*z] += 1;
+        }
+    }
+    serde_json::json!({
+        "posterior": cfg.dpail.latent_posterior,
+        "episode_windows": per,
+        "code_counts_by_mode": counts,
+    })
 }
 
 /// How closely the policy reproduces the expert on the expert's own states, apart from any

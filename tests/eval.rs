@@ -524,6 +524,29 @@ fn a_latent_run_with_the_episode_posterior_warm_starts_and_trains() {
         "mutual information {mi}: {last}"
     );
     assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+    // The evaluation reports the codes the posterior gives the expert's demonstrations, per
+    // goal: every demonstration long enough for a window is counted once.
+    let mut eval = dpail();
+    eval.args(["eval", "--run"])
+        .arg(&run)
+        .args(["--episodes", "2", "--seeds", "1"]);
+    ok(&mut eval);
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let demos = &e["latent"]["demonstrations"];
+    assert_eq!(demos["posterior"], "episode", "{demos}");
+    assert_eq!(demos["episode_windows"], 4, "{demos}");
+    let counts = demos["code_counts_by_mode"].as_array().unwrap();
+    assert!(!counts.is_empty(), "{demos}");
+    let total: u64 = counts
+        .iter()
+        .flat_map(|row| {
+            let row = row.as_array().unwrap();
+            assert_eq!(row.len(), 3, "{demos}");
+            row.iter().map(|n| n.as_u64().unwrap())
+        })
+        .sum();
+    assert!(total > 0, "{demos}");
 }
 
 /// A latent-conditioned run end to end (`model.latent_codes = 3`): `dpail train` with real

@@ -614,24 +614,14 @@ impl Trainer {
     }
 
     fn posterior_probs(&self, windows: &[f32], rows: usize, pool: usize) -> Vec<f32> {
-        if rows == 0 {
-            return Vec::new();
-        }
-        let (h, d) = (self.model.horizon, self.model.transition_dim());
-        assert_eq!(windows.len(), rows * pool * h * d, "rows × pool × H × D");
-        let x = Tensor::<3>::from_data(
-            TensorData::new(windows.to_vec(), [rows * pool, h, d]),
+        pooled_posterior(
+            &self.theta.valid(),
+            windows,
+            rows,
+            pool,
+            &self.model,
             &self.device,
-        );
-        let logits = self
-            .theta
-            .valid()
-            .posterior_logits(x)
-            .expect("a latent-conditioned net has a posterior");
-        burn::tensor::activation::softmax(pooled_logits(logits, rows, pool), 1)
-            .into_data()
-            .try_to_vec()
-            .expect("f32 data")
+        )
     }
 
     /// The mutual-information term on `rows` groups of `pool` clean windows (normalised; one
@@ -1211,6 +1201,94 @@ impl Trainer {
             .to_device(&self.device.clone().autodiff())
             .train();
     }
+}
+
+/// A latent-conditioned `net`'s posterior, rows × K, over `rows` groups of `pool` clean windows
+/// (normalised, rows·pool × H × D, the shape of `model`): each group's logits averaged over its
+/// windows; empty for no rows.
+fn pooled_posterior(
+    net: &TemporalUnet,
+    windows: &[f32],
+    rows: usize,
+    pool: usize,
+    model: &ModelConfig,
+    device: &Device,
+) -> Vec<f32> {
+    if rows == 0 {
+        return Vec::new();
+    }
+    let (h, d) = (model.horizon, model.transition_dim());
+    assert_eq!(windows.len(), rows * pool * h * d, "rows × pool × H × D");
+    let x = Tensor::<3>::from_data(
+        TensorData::new(windows.to_vec(), [rows * pool, h, d]),
+        device,
+    );
+    let logits = net
+        .posterior_logits(x)
+        .expect("a latent-conditioned net has a posterior");
+    burn::tensor::activation::softmax(pooled_logits(logits, rows, pool), 1)
+        .into_data()
+        .try_to_vec()
+        .expect("f32 data")
+}
+
+/// The `j`-th of `m` window offsets spread evenly over a demonstration's `count` windows, from
+/// its first to its last (rounded to the nearest; `m` = 1: the last): the windows the episode
+/// posterior reads.
+pub fn spread_offset(j: usize, m: usize, count: usize) -> usize {
+    if m <= 1 {
+        return count - 1;
+    }
+    (j * (count - 1) + (m - 1) / 2) / (m - 1)
+}
+
+/// The code the episode posterior of a latent-conditioned `policy` finds most likely for each
+/// demonstration (raw observations T × obs and actions T × act), its logits pooled over
+/// `per_episode` windows spread as the learner spreads them ([`spread_offset`]); None for a
+/// demonstration shorter than H, and for every one of an unconditioned policy.
+pub fn demonstration_codes(
+    policy: &DiffusionPolicy,
+    demos: &[(&[f32], &[f32])],
+    per_episode: usize,
+    device: &Device,
+) -> Vec<Option<usize>> {
+    let cfg = &policy.config;
+    let (h, o, a) = (cfg.horizon, cfg.obs_dim, cfg.act_dim);
+    let (d, m, k) = (o + a, per_episode.max(1), cfg.latent_codes);
+    let mut codes = vec![None; demos.len()];
+    if k == 0 {
+        return codes;
+    }
+    let (mut windows, mut which) = (Vec::new(), Vec::new());
+    for (i, (obs, act)) in demos.iter().enumerate() {
+        let t = obs.len() / o;
+        if t < h {
+            continue;
+        }
+        let mut rows = Vec::with_capacity(t * d);
+        for s in 0..t {
+            rows.extend_from_slice(&obs[s * o..(s + 1) * o]);
+            rows.extend_from_slice(&act[s * a..(s + 1) * a]);
+        }
+        policy.normalizer.normalize(&mut rows, d);
+        for j in 0..m {
+            let start = spread_offset(j, m, t - h + 1);
+            windows.extend_from_slice(&rows[start * d..(start + h) * d]);
+        }
+        which.push(i);
+    }
+    // In chunks, so a large dataset's windows are not one tensor.
+    for (chunk, idx) in windows.chunks(256 * m * h * d).zip(which.chunks(256)) {
+        let probs = pooled_posterior(&policy.net, chunk, idx.len(), m, cfg, device);
+        for (p, &i) in probs.chunks_exact(k).zip(idx) {
+            codes[i] = p
+                .iter()
+                .enumerate()
+                .max_by(|x, y| x.1.total_cmp(y.1))
+                .map(|(z, _)| z);
+        }
+    }
+    codes
 }
 
 /// One code per row of `probs` (rows × `k`), each drawn with one uniform from `rng`.

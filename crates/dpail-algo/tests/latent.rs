@@ -389,4 +389,25 @@ fn the_episode_posterior_gives_each_kind_of_demonstration_its_code() {
         assert_eq!(code_of(&mut rng, 0), a);
         assert_eq!(code_of(&mut rng, 1), b);
     }
+    // What `dpail eval` reports: whole demonstrations of 16 transitions (each window of the
+    // four read, at transitions 0, 4, 8 and 12, one of the points above), and one too short.
+    let mut trained = p.clone();
+    trained.net = t.theta_plain();
+    let demo_rows = |rng: &mut ChaCha8Rng, c: usize| -> (Vec<f32>, Vec<f32>) {
+        let w = demo(rng, c);
+        let actions: Vec<f32> = w
+            .chunks(h * 3)
+            .flat_map(|win| win.chunks(3).flat_map(|r| [r[1], r[2]]).collect::<Vec<_>>())
+            .collect();
+        (vec![0.0; 16], actions)
+    };
+    let demos: Vec<(Vec<f32>, Vec<f32>)> = (0..10).map(|i| demo_rows(&mut rng, i % 2)).collect();
+    let mut views: Vec<(&[f32], &[f32])> = demos.iter().map(|(o, a)| (&o[..], &a[..])).collect();
+    views.push((&[0.0; 3], &[0.0; 6]));
+    let codes = dpail_algo::objective::demonstration_codes(&trained, &views, 4, &Device::flex());
+    let want: Vec<Option<usize>> = (0..10)
+        .map(|i| Some(if i % 2 == 0 { a } else { b }))
+        .chain([None])
+        .collect();
+    assert_eq!(codes, want);
 }

@@ -1,6 +1,7 @@
 //! Windows of H consecutive transitions inside one episode piece, normalised, ready to batch.
 
 use dpail_algo::WindowTag;
+use dpail_algo::objective::spread_offset;
 use dpail_model::Normalizer;
 use rand::Rng;
 
@@ -142,7 +143,7 @@ impl WindowBank {
             out.extend_from_slice(&self.rows[s..s + len]);
             let (first, count) = self.pieces[self.piece_of[k] as usize];
             for j in 0..per_piece {
-                let i = first as usize + spread(j, per_piece, count as usize);
+                let i = first as usize + spread_offset(j, per_piece, count as usize);
                 let s = self.starts[i] as usize * self.width;
                 pieces.extend_from_slice(&self.rows[s..s + len]);
             }
@@ -171,15 +172,6 @@ impl WindowBank {
             tags.push(self.tags[k]);
         }
     }
-}
-
-/// The `j`-th of `m` offsets spread evenly over `0..count`, from the first to the last
-/// (rounded to the nearest; `m` = 1: the last).
-fn spread(j: usize, m: usize, count: usize) -> usize {
-    if m <= 1 {
-        return count - 1;
-    }
-    (j * (count - 1) + (m - 1) / 2) / (m - 1)
 }
 
 #[cfg(test)]
