@@ -467,6 +467,37 @@ fn gaussian_bc_baseline_resumes_exactly_evaluates_and_is_no_dpail_start() {
     );
 }
 
+/// A one-iteration `dpail train` of a policy with 3 latent codes, 1 actor.
+const LATENT_RUN: [&str; 8] = [
+    "model.latent_codes=3",
+    "model.latent_hidden=16",
+    "learner.iterations=1",
+    "learner.transitions_per_iteration=300",
+    "learner.updates_per_iteration=2",
+    "actor.num_envs=2",
+    "actor.subtrajectory_len=16",
+    "eval.every=0",
+];
+
+/// The last iteration's metrics of a run with 3 codes report its posterior: a mutual
+/// information within [0, ln 3] and codes in use.
+fn assert_posterior_reported(run: &std::path::Path) {
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(
+        metrics
+            .lines()
+            .rfind(|l| l.contains("\"iteration\""))
+            .unwrap(),
+    )
+    .unwrap();
+    let mi = last["mutual_information"].as_f64().unwrap();
+    assert!(
+        (0.0..=3f64.ln() + 1e-6).contains(&mi),
+        "mutual information {mi}: {last}"
+    );
+    assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+}
+
 /// Latent DPAIL with the episode posterior (`dpail.latent_posterior = "episode"`): the
 /// Diffusion-BC warm start and the DPAIL updates (the actors' episode codes on the generated
 /// windows) run through `dpail train`, the run records the setting and its metrics the
@@ -477,18 +508,10 @@ fn a_latent_run_with_the_episode_posterior_warm_starts_and_trains() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let sets = |windows: &'static str| {
-        TINY.into_iter().chain([
-            "model.latent_codes=3",
-            "model.latent_hidden=16",
+        TINY.into_iter().chain(LATENT_RUN).chain([
             "dpail.latent_posterior=episode",
             windows,
             "learner.warm_start_steps=3",
-            "learner.iterations=1",
-            "learner.transitions_per_iteration=300",
-            "learner.updates_per_iteration=2",
-            "actor.num_envs=2",
-            "actor.subtrajectory_len=16",
-            "eval.every=0",
         ])
     };
     let mut refused = train_command(&run, 1);
@@ -510,20 +533,7 @@ fn a_latent_run_with_the_episode_posterior_warm_starts_and_trains() {
         config.contains("latent_posterior = \"episode\""),
         "{config}"
     );
-    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let last: serde_json::Value = serde_json::from_str(
-        metrics
-            .lines()
-            .rfind(|l| l.contains("\"iteration\""))
-            .unwrap(),
-    )
-    .unwrap();
-    let mi = last["mutual_information"].as_f64().unwrap();
-    assert!(
-        (0.0..=3f64.ln() + 1e-6).contains(&mi),
-        "mutual information {mi}: {last}"
-    );
-    assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+    assert_posterior_reported(&run);
     // The evaluation reports the codes the posterior gives the expert's demonstrations, per
     // goal: every demonstration long enough for a window is counted once.
     let mut eval = dpail();
@@ -557,35 +567,13 @@ fn a_latent_run_with_the_episode_posterior_warm_starts_and_trains() {
 fn a_latent_conditioned_run_trains_evaluates_each_code_and_draws_them() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let sets = TINY.into_iter().chain([
-        "model.latent_codes=3",
-        "model.latent_hidden=16",
-        "learner.iterations=1",
-        "learner.transitions_per_iteration=300",
-        "learner.updates_per_iteration=2",
-        "actor.num_envs=2",
-        "actor.subtrajectory_len=16",
-        "eval.every=0",
-    ]);
+    let sets = TINY.into_iter().chain(LATENT_RUN);
     let mut train = train_command(&run, 1);
     for s in sets {
         train.args(["--set", s]);
     }
     ok(&mut train);
-    let last: serde_json::Value = serde_json::from_str(
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .rfind(|l| l.contains("\"iteration\""))
-            .unwrap(),
-    )
-    .unwrap();
-    let mi = last["mutual_information"].as_f64().unwrap();
-    assert!(
-        (0.0..=3f64.ln() + 1e-6).contains(&mi),
-        "mutual information {mi}: {last}"
-    );
-    assert!(last["code_entropy"].as_f64().unwrap() > 0.0, "{last}");
+    assert_posterior_reported(&run);
     let eval = |extra: &[&str]| {
         let mut c = dpail();
         c.args(["eval", "--run"])

@@ -129,25 +129,15 @@ impl WindowBank {
         out: &mut Vec<f32>,
         pieces: &mut Vec<f32>,
     ) {
-        out.clear();
         pieces.clear();
-        if self.starts.is_empty() {
-            return;
-        }
-        let len = self.horizon * self.width;
-        out.reserve(n * len);
-        pieces.reserve(n * per_piece * len);
-        for _ in 0..n {
-            let k = rng.random_range(0..self.starts.len());
-            let s = self.starts[k] as usize * self.width;
-            out.extend_from_slice(&self.rows[s..s + len]);
+        self.sample_each(n, rng, out, |k| {
             let (first, count) = self.pieces[self.piece_of[k] as usize];
             for j in 0..per_piece {
-                let i = first as usize + spread_offset(j, per_piece, count as usize);
-                let s = self.starts[i] as usize * self.width;
-                pieces.extend_from_slice(&self.rows[s..s + len]);
+                pieces.extend_from_slice(
+                    self.window(first as usize + spread_offset(j, per_piece, count as usize)),
+                );
             }
-        }
+        });
     }
 
     /// [`Self::sample`] (the same draws), and each window's tag into `tags`.
@@ -158,19 +148,35 @@ impl WindowBank {
         out: &mut Vec<f32>,
         tags: &mut Vec<WindowTag>,
     ) {
-        out.clear();
         tags.clear();
+        self.sample_each(n, rng, out, |k| tags.push(self.tags[k]));
+    }
+
+    /// `n` windows drawn uniformly with replacement into `out`, calling `also` with each
+    /// one's index.
+    fn sample_each(
+        &self,
+        n: usize,
+        rng: &mut impl Rng,
+        out: &mut Vec<f32>,
+        mut also: impl FnMut(usize),
+    ) {
+        out.clear();
         if self.starts.is_empty() {
             return;
         }
-        let len = self.horizon * self.width;
-        out.reserve(n * len);
+        out.reserve(n * self.horizon * self.width);
         for _ in 0..n {
             let k = rng.random_range(0..self.starts.len());
-            let s = self.starts[k] as usize * self.width;
-            out.extend_from_slice(&self.rows[s..s + len]);
-            tags.push(self.tags[k]);
+            out.extend_from_slice(self.window(k));
+            also(k);
         }
+    }
+
+    /// Window `k`'s rows, H × D.
+    fn window(&self, k: usize) -> &[f32] {
+        let s = self.starts[k] as usize * self.width;
+        &self.rows[s..s + self.horizon * self.width]
     }
 }
 
