@@ -576,15 +576,15 @@ impl Trainer {
         let w = self.model.horizon * self.model.transition_dim();
         let mut codes = match episodes.expert_episodes {
             Some(ctx) => drawn_codes(
-                &self.posterior_probs(ctx, be, self.config.episode_windows),
+                &self.posterior(ctx, be, self.config.episode_windows),
                 k,
                 rng,
             ),
             None if episodes.generated.is_none() => {
                 // Every window alone, in one pass (the window posterior's stream).
-                return Some(drawn_codes(&self.posterior_probs(x0, be + bg, 1), k, rng));
+                return Some(drawn_codes(&self.posterior(x0, be + bg, 1), k, rng));
             }
-            None => drawn_codes(&self.posterior_probs(&x0[..be * w], be, 1), k, rng),
+            None => drawn_codes(&self.posterior(&x0[..be * w], be, 1), k, rng),
         };
         match episodes.generated {
             Some(given) => {
@@ -594,11 +594,7 @@ impl Trainer {
                     c as usize
                 }));
             }
-            None => codes.extend(drawn_codes(
-                &self.posterior_probs(&x0[be * w..], bg, 1),
-                k,
-                rng,
-            )),
+            None => codes.extend(drawn_codes(&self.posterior(&x0[be * w..], bg, 1), k, rng)),
         }
         Some(codes)
     }
@@ -610,10 +606,6 @@ impl Trainer {
         if self.model.latent_codes == 0 {
             return Vec::new();
         }
-        self.posterior_probs(windows, rows, pool)
-    }
-
-    fn posterior_probs(&self, windows: &[f32], rows: usize, pool: usize) -> Vec<f32> {
         pooled_posterior(
             &self.theta.valid(),
             windows,
@@ -653,6 +645,21 @@ impl Trainer {
             GradientsParams::from_grads(loss.backward(), &self.theta),
             stats,
         ))
+    }
+
+    /// The mutual-information term of a step on the clean windows `x0`, `be` expert rows then
+    /// `bg` generated: over the expert windows' demonstrations where `episodes` holds them,
+    /// else over every window.
+    fn batch_mutual_information(
+        &self,
+        x0: &[f32],
+        (be, bg): (usize, usize),
+        episodes: EpisodeCodes<'_>,
+    ) -> Option<(GradientsParams, LatentStats)> {
+        match episodes.expert_episodes {
+            Some(ctx) => self.mutual_information_grads(ctx, be, self.config.episode_windows),
+            None => self.mutual_information_grads(x0, be + bg, 1),
+        }
     }
 
     /// How many windows of each expert window's demonstration the learner passes beside a
@@ -948,10 +955,7 @@ impl Trainer {
         let draw = self.draw(&expert, &generated, episodes, &mut rng);
         self.rng = rng;
         let (mut grads, mut stats) = self.surrogate(&draw);
-        let mi = match episodes.expert_episodes {
-            Some(ctx) => self.mutual_information_grads(ctx, draw.be, self.config.episode_windows),
-            None => self.mutual_information_grads(&draw.x0, draw.be + draw.bg, 1),
-        };
+        let mi = self.batch_mutual_information(&draw.x0, (draw.be, draw.bg), episodes);
         if let Some((g, latent)) = mi {
             self.add_grads(&mut grads, g);
             stats.latent = latent;
@@ -1060,11 +1064,7 @@ impl Trainer {
             let value = scalar(loss.clone().inner());
             (loss, value)
         });
-        let mi = match expert_episodes {
-            Some(ctx) => self.mutual_information_grads(ctx, b, self.config.episode_windows),
-            None => self.mutual_information_grads(expert.data, b, 1),
-        };
-        if let Some((g, latent)) = mi {
+        if let Some((g, latent)) = self.batch_mutual_information(expert.data, (b, 0), episodes) {
             self.add_grads(&mut grads, g);
             self.last_latent = latent;
         }
