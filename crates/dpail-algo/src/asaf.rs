@@ -24,7 +24,7 @@ use dpail_model::checkpoint::{gaussian_from_bytes, module_to_bytes};
 use dpail_model::gaussian::GaussianMlp;
 
 use crate::bc::{BcConfig, BcRestoreError, BcState, BcTrainer, Pairs};
-use crate::objective::{Windows, quantiles, saturated, scalar, values};
+use crate::objective::{WindowTag, Windows, quantiles, saturated, scalar, values};
 use crate::{StepStats, TermDiagnostics, TrainerState};
 
 /// ASAF's hyperparameters.
@@ -115,7 +115,18 @@ impl AsafTrainer {
     /// One step of Adam down the cross-entropy on a batch of expert and generated windows
     /// (each B × w × (obs + act), normalised). Returns the batch's statistics before the step.
     pub fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        let (loss, mut stats) = self.surrogate(expert, generated);
+        self.step_tagged(expert, generated, &[])
+    }
+
+    /// [`Self::step`] with the generated windows' tags (empty: none padded): a padded window's
+    /// sums S_θ and S_old leave its padding rows out ([`WindowTag::pad`]).
+    pub fn step_tagged(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> StepStats {
+        let (loss, mut stats) = self.surrogate(expert, generated, tags);
         let (_, norm) = self
             .theta
             .descend(loss, self.config.lr, self.config.grad_clip);
@@ -125,12 +136,17 @@ impl AsafTrainer {
 
     /// The batch's statistics under θ, without a step.
     pub fn evaluate(&self, expert: Windows<'_>, generated: Windows<'_>) -> StepStats {
-        self.surrogate(expert, generated).1
+        self.surrogate(expert, generated, &[]).1
     }
 
     /// −(mean_E log D + mean_G log(1 − D)) under θ (on the autodiff device), and its
     /// statistics. An empty side adds nothing.
-    fn surrogate(&self, expert: Windows<'_>, generated: Windows<'_>) -> (Tensor<1>, StepStats) {
+    fn surrogate(
+        &self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> (Tensor<1>, StepStats) {
         let dims = (self.theta.shape.obs_dim, self.theta.shape.act_dim);
         let inner = self.theta.device();
         let device = &inner.clone().autodiff();
@@ -142,13 +158,13 @@ impl AsafTrainer {
             ..TermDiagnostics::default()
         };
         // Expert: log D = log σ(S_θ − S_old); generated: log(1 − D) = log σ(S_old − S_θ).
-        for (windows, sign) in [(expert, 1.0), (generated, -1.0)] {
+        for (windows, sign, tags) in [(expert, 1.0, &[][..]), (generated, -1.0, tags)] {
             if windows.count == 0 {
                 continue;
             }
-            let old = window_log_probs(&self.snapshot, &windows, dims, inner);
+            let old = window_log_probs(&self.snapshot, &windows, tags, dims, inner);
             let old = Tensor::<1>::from_data(old.into_data(), device);
-            let arg = (window_log_probs(theta, &windows, dims, device) - old) * sign;
+            let arg = (window_log_probs(theta, &windows, tags, dims, device) - old) * sign;
             let l = log_sigmoid(arg.clone()).mean();
             loss = loss - l.clone();
             let args = values(arg.inner());
@@ -207,10 +223,12 @@ impl AsafTrainer {
 
 /// S(τ) = Σ_t log π(a_t | s_t) for each of the B windows, as a B-vector on `device`: the
 /// likelihood of the clipped actions the actors execute and send
-/// ([`GaussianMlp::log_prob_clipped`]), so S_old is the generator's own.
+/// ([`GaussianMlp::log_prob_clipped`]), so S_old is the generator's own. With `tags` (one per
+/// window), the sum runs over each window's transitions alone ([`WindowTag::rows`]).
 fn window_log_probs(
     net: &GaussianMlp,
     windows: &Windows<'_>,
+    tags: &[WindowTag],
     (obs, act): (usize, usize),
     device: &Device,
 ) -> Tensor<1> {
@@ -225,8 +243,15 @@ fn window_log_probs(
     let x = Tensor::<2>::from_data(TensorData::new(windows.data.to_vec(), [rows, d]), device);
     let states = x.clone().slice([0..rows, 0..obs]);
     let actions = x.slice([0..rows, obs..d]);
-    net.log_prob_clipped(states, actions)
-        .reshape([b, len])
-        .sum_dim(1)
-        .reshape([b])
+    let log_probs = net.log_prob_clipped(states, actions).reshape([b, len]);
+    if !tags.iter().any(|t| t.pad > 0) {
+        return log_probs.sum_dim(1).reshape([b]);
+    }
+    assert_eq!(tags.len(), b, "one tag per window");
+    let mask: Vec<f32> = tags
+        .iter()
+        .flat_map(|t| (0..len).map(|i| if t.rows(len).contains(&i) { 1.0 } else { 0.0 }))
+        .collect();
+    let mask = Tensor::<2>::from_data(TensorData::new(mask, [b, len]), device);
+    (log_probs * mask).sum_dim(1).reshape([b])
 }

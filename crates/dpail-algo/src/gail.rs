@@ -14,7 +14,9 @@
 //!   (so the window's last transition only bootstraps), or, where the window's last transition
 //!   ended its episode by termination (a fall), with nothing after it (so that transition
 //!   counts too, and falling forfeits the survival reward's future); advantages normalised
-//!   over the batch;
+//!   over the batch. An episode that fell before it filled a window comes as one padded
+//!   window ([`WindowTag::pad`]): GAE runs along its transitions alone, and its padding rows
+//!   take no part in the discriminator, the posterior, PPO or the critic;
 //! - one Adam step of PPO's clipped surrogate for θ against θ_old (the policy that generated
 //!   the windows, π_old = the published snapshot) and one of V_φ's squared error to the
 //!   GAE returns.
@@ -39,6 +41,8 @@
 //!
 //! The hyperparameters are in [`GailConfig`] (the `[gail]` section), the policy's shape in
 //! `dpail_model::GaussianConfig` (`[gaussian]`; the paper: 64, 64).
+
+use std::borrow::Cow;
 
 use burn::prelude::*;
 use rand::SeedableRng;
@@ -353,15 +357,42 @@ impl GailTrainer {
         let d = o + a;
         let inner = self.theta.device().clone();
         let ad = inner.clone().autodiff();
-        let rows = |w: &Windows<'_>, device: &Device| {
-            let n = w.data.len() / d;
-            Tensor::<2>::from_data(TensorData::new(w.data.to_vec(), [n, d]), device)
+        let rows = |data: &[f32], device: &Device| {
+            let n = data.len() / d;
+            Tensor::<2>::from_data(TensorData::new(data.to_vec(), [n, d]), device)
         };
         let mut rng = self.rng();
         let mut stats = StepStats::default();
         if generated.count == 0 {
             return stats;
         }
+        let n = generated.data.len() / d;
+        let w = n / generated.count;
+        assert_eq!(
+            w * generated.count * d,
+            generated.data.len(),
+            "windows must be B × w × (obs + act)"
+        );
+        assert!(
+            tags.is_empty() || tags.len() == generated.count,
+            "one tag per generated window, or none"
+        );
+        // The generated rows that are transitions: all but padded windows' padding
+        // (WindowTag::pad), which the discriminator, the posterior and the statistics leave out.
+        let window_rows = |b: usize| tags.get(b).map_or(0..w, |t| t.rows(w));
+        let real: Vec<usize> = (0..generated.count)
+            .flat_map(|b| window_rows(b).map(move |i| b * w + i))
+            .collect();
+        let real_data: Cow<'_, [f32]> = if real.len() == n {
+            Cow::Borrowed(generated.data)
+        } else {
+            Cow::Owned(
+                real.iter()
+                    .flat_map(|&i| &generated.data[i * d..(i + 1) * d])
+                    .copied()
+                    .collect(),
+            )
+        };
         // The discriminator: −(mean log D(expert) + mean log(1 − D(generated))).
         let fits = self
             .steps
@@ -369,21 +400,14 @@ impl GailTrainer {
         if expert.count > 0 && fits {
             self.discriminator.fit(
                 expert.data,
-                generated.data,
+                &real_data,
                 d,
                 &inner,
                 (self.config.discriminator_lr, self.config.grad_clip),
                 &mut rng,
             );
         }
-        let gen_rows = rows(&generated, &inner);
-        let n = gen_rows.dims()[0];
-        let w = n / generated.count;
-        assert_eq!(
-            w * generated.count,
-            n,
-            "windows must be B × w × (obs + act)"
-        );
+        let gen_rows = rows(generated.data, &inner);
         // Each generated row's code (none for a policy without codes).
         let codes: Vec<usize> = if k > 0 {
             assert_eq!(tags.len(), generated.count, "one tag per generated window");
@@ -393,7 +417,8 @@ impl GailTrainer {
         };
         // (The posterior exists exactly when the policy has codes; GAIL builds no rows for it.)
         let info = if k > 0 {
-            self.posterior_step(rows(&generated, &ad), &codes, fits)
+            let real_codes: Vec<usize> = real.iter().map(|&i| codes[i]).collect();
+            self.posterior_step(rows(&real_data, &ad), &real_codes, fits)
         } else {
             None
         };
@@ -407,8 +432,10 @@ impl GailTrainer {
             stats.gap_expert = fe.iter().sum::<f64>() / fe.len() as f64;
             stats.l_expert = fe.iter().map(|&f| log_sigmoid_f64(f)).sum::<f64>() / fe.len() as f64;
         }
-        stats.gap_generated = fg.iter().sum::<f64>() / n as f64;
-        stats.l_generated = fg.iter().map(|&f| log_sigmoid_f64(-f)).sum::<f64>() / n as f64;
+        let transitions = real.len() as f64;
+        stats.gap_generated = real.iter().map(|&i| fg[i]).sum::<f64>() / transitions;
+        stats.l_generated =
+            real.iter().map(|&i| log_sigmoid_f64(-fg[i])).sum::<f64>() / transitions;
         let mut rewards: Vec<f64> = fg
             .iter()
             .map(|&f| match self.config.reward {
@@ -419,8 +446,8 @@ impl GailTrainer {
         if let Some((log_q, latent)) = info {
             // InfoGAIL: λ·(log Q(c | s, a) + H(c)), H(c) = ln K under the uniform prior.
             let ln_k = (k as f64).ln();
-            for (r, lq) in rewards.iter_mut().zip(log_q) {
-                *r += self.config.info_weight * (lq + ln_k);
+            for (&i, lq) in real.iter().zip(log_q) {
+                rewards[i] += self.config.info_weight * (lq + ln_k);
             }
             stats.latent = latent;
         }
@@ -430,7 +457,8 @@ impl GailTrainer {
         let (mut adv, mut ret) = (Vec::new(), Vec::new());
         let mut keep = Vec::with_capacity(n);
         for b in 0..generated.count {
-            let r = b * w..(b + 1) * w;
+            let own = window_rows(b);
+            let r = b * w + own.start..b * w + own.end;
             let ends = tags.get(b).is_some_and(|t| t.terminal);
             let (ab, rb) = gae(
                 &rewards[r.clone()],
@@ -777,6 +805,63 @@ mod tests {
         );
     }
 
+    /// Windows that fell early, padded (WindowTag::pad = 3 + b % 4): what fills their padding
+    /// rows changes nothing, with any discriminator, while the same rows left unmasked do.
+    #[test]
+    fn a_padded_windows_padding_takes_no_part_in_a_step() {
+        for kind in kinds() {
+            let name = format!("{kind:?}");
+            let (_, expert, generated) = setup_with(kind.clone(), 3);
+            let tags: Vec<WindowTag> = (0..16)
+                .map(|b| WindowTag {
+                    terminal: true,
+                    code: 0,
+                    pad: 3 + b as u32 % 4,
+                })
+                .collect();
+            let fill = |value: f32| {
+                let mut g = generated.clone();
+                for (b, tag) in tags.iter().enumerate() {
+                    for i in 0..tag.pad as usize {
+                        let r = (b * 8 + i) * 3;
+                        g[r..r + 3].fill(value);
+                    }
+                }
+                g
+            };
+            // Every run starts from one state (a trainer's initialisation draws from the
+            // device's seed, which tests running beside this one also set).
+            let start = trainer(kind.clone(), 3, 0, 0.0).state();
+            let run = |g: &[f32], tags: &[WindowTag]| {
+                let mut t = trainer(kind.clone(), 3, 0, 0.0);
+                t.restore(&start).unwrap();
+                t.config.reward = GailReward::Survival;
+                let stats: Vec<String> = (0..3)
+                    .map(|_| format!("{:?}", t.step_tagged(w(&expert), w(g), tags)))
+                    .collect();
+                // θ's outputs (its bytes carry fresh parameter ids).
+                let states: Vec<f32> = expert.chunks(3).flat_map(|r| [r[0], r[1]]).collect();
+                let s = Tensor::<2>::from_data(
+                    TensorData::new(states.clone(), [states.len() / 2, 2]),
+                    &Device::flex(),
+                );
+                let (mean, log_std) = t.policy_net().forward(s);
+                (
+                    stats,
+                    values(mean.flatten(0, 1)),
+                    values(log_std.flatten(0, 1)),
+                )
+            };
+            let (a, b) = (fill(0.25), fill(-9.0));
+            assert_eq!(run(&a, &tags), run(&b, &tags), "{name}");
+            assert_ne!(
+                run(&a, &[]),
+                run(&b, &[]),
+                "{name}: unmasked, the padding counts"
+            );
+        }
+    }
+
     /// The policy's mean action on `states` after 150 steps on windows of which the +0.5 half
     /// is marked as ending in a fall when `falls`, the other half acting −0.5; expert windows
     /// are the same mixture, so the discriminator pays both halves alike and only the episode
@@ -788,6 +873,7 @@ mod tests {
             .map(|b| WindowTag {
                 terminal: falls && b % 2 == 0,
                 code: 0,
+                pad: 0,
             })
             .collect();
         for _ in 0..150 {
@@ -831,6 +917,7 @@ mod tests {
             .map(|b| WindowTag {
                 terminal: false,
                 code: code(b),
+                pad: 0,
             })
             .collect();
         (t, expert, generated, tags)

@@ -346,6 +346,18 @@ pub struct WindowTag {
     /// The latent code the actor's policy was conditioned on for the episode (InfoGAIL; 0 for
     /// a policy without codes).
     pub code: u32,
+    /// Leading rows that are not transitions: a piece whose episode ended by termination
+    /// before it filled a window still gives one window (when its bank is asked to), its
+    /// transitions at the window's end after `pad` copies of its first row. A method reading
+    /// such windows leaves those rows out; 0 for every other window.
+    pub pad: u32,
+}
+
+impl WindowTag {
+    /// The window's rows that are transitions: `pad..window`.
+    pub fn rows(&self, window: usize) -> std::ops::Range<usize> {
+        (self.pad as usize).min(window)..window
+    }
 }
 
 /// A trainer's full state as bytes and words, for checkpoints.
@@ -391,7 +403,7 @@ pub struct Trainer {
 }
 
 /// The name of the moving average of θ (`eval_ema`) among a [`TrainerState`]'s extra networks.
-pub const EMA_EXTRA: &str = "eval_ema";
+pub const EVAL_EMA_EXTRA: &str = "eval_ema";
 
 impl TrainerState {
     /// The bytes of the extra network `name`, if the state carries one.
@@ -405,7 +417,7 @@ impl TrainerState {
     /// The weights a run evaluates from this state: the moving average of θ where the run
     /// kept one (`eval_ema`), else θ_old.
     pub fn evaluated_weights(&self) -> &[u8] {
-        self.extra_named(EMA_EXTRA).unwrap_or(&self.snapshot)
+        self.extra_named(EVAL_EMA_EXTRA).unwrap_or(&self.snapshot)
     }
 }
 
@@ -1116,7 +1128,7 @@ impl Trainer {
                 .iter()
                 .map(|a| {
                     let bytes = dpail_model::checkpoint::weights_to_bytes(a);
-                    (EMA_EXTRA.to_string(), bytes)
+                    (EVAL_EMA_EXTRA.to_string(), bytes)
                 })
                 .collect(),
         }
@@ -1131,7 +1143,7 @@ impl Trainer {
         let snapshot = net_from_bytes(&self.model, &state.snapshot, &self.device)
             .map_err(RestoreError::Snapshot)?
             .valid();
-        let average = match state.extra_named(EMA_EXTRA) {
+        let average = match state.extra_named(EVAL_EMA_EXTRA) {
             Some(bytes) => Some(
                 net_from_bytes(&self.model, bytes, &self.device)
                     .map_err(RestoreError::Average)?

@@ -1,12 +1,13 @@
 //! ASAF's core: its loss where θ = θ_old is 2 ln 2, a step separates expert from generated
 //! windows, repeated steps move the policy towards the expert and away from what it generated,
-//! θ_old follows θ at an iteration's end, and a restored trainer takes the same steps.
+//! θ_old follows θ at an iteration's end, a restored trainer takes the same steps, and a padded
+//! window's padding takes no part in a step.
 
 use burn::prelude::*;
-use dpail_algo::TrainerState;
 use dpail_algo::asaf::{AsafConfig, AsafTrainer};
 use dpail_algo::bc::BcConfig;
 use dpail_algo::objective::Windows;
+use dpail_algo::{TrainerState, WindowTag};
 use dpail_model::{GaussianConfig, GaussianPolicy, Normalizer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -15,7 +16,12 @@ const OBS: usize = 2;
 const ACT: usize = 1;
 const W: usize = 4;
 
+/// Held while a trainer is seeded and built: the device's seed is global, and the tests of
+/// this file run side by side.
+static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn trainer(seed: u64) -> AsafTrainer {
+    let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     device.seed(seed);
     let shape = GaussianConfig {
@@ -174,4 +180,40 @@ fn a_restored_trainer_takes_the_same_steps_and_damaged_state_changes_nothing() {
         let mut d = trainer(7);
         assert_eq!(c.step(batch(&e), batch(&g)), d.step(batch(&e), batch(&g)));
     }
+}
+
+#[test]
+fn a_padded_windows_padding_takes_no_part_in_a_step() {
+    // Generated windows that fell after 1–3 transitions, their first W − T rows padding.
+    let (e, g) = (windows(8, 0.5, 1), windows(8, -0.5, 2));
+    let tags: Vec<WindowTag> = (0..8)
+        .map(|b| WindowTag {
+            terminal: true,
+            code: 0,
+            pad: 1 + b as u32 % 3,
+        })
+        .collect();
+    let fill = |value: f32| {
+        let mut g = g.clone();
+        for (b, tag) in tags.iter().enumerate() {
+            let start = b * W * (OBS + ACT);
+            g[start..start + tag.pad as usize * (OBS + ACT)].fill(value);
+        }
+        g
+    };
+    // Every run starts from one state (a trainer's initialisation draws from the device's
+    // seed, which tests running beside this one also set).
+    let start = trainer(4).state();
+    let run = |g: &[f32], tags: &[WindowTag]| {
+        let mut t = trainer(4);
+        t.restore(&start).unwrap();
+        let stats: Vec<String> = (0..3)
+            .map(|_| format!("{:?}", t.step_tagged(batch(&e), batch(g), tags)))
+            .collect();
+        // θ's mean action (its bytes carry fresh parameter ids).
+        (stats, mean_action(&t, &e, false).to_bits())
+    };
+    let (a, b) = (fill(0.3), fill(-7.0));
+    assert_eq!(run(&a, &tags), run(&b, &tags));
+    assert_ne!(run(&a, &[]), run(&b, &[]), "unmasked, the padding counts");
 }

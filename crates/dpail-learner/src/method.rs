@@ -71,6 +71,13 @@ pub trait Method: Send {
     fn episode_windows(&self) -> usize {
         0
     }
+    /// Whether its steps take padded generated windows ([`WindowTag::pad`]), so that an
+    /// episode ending by termination before it fills a window still reaches the update
+    /// ([`WindowBank::with_short_terminal_windows`]). The diffusion policy's windows are its
+    /// H-step plans, every row a transition: false.
+    fn reads_padded_windows(&self) -> bool {
+        false
+    }
     /// The end of an iteration: θ_old follows θ.
     fn update_snapshot(&mut self);
     /// θ_old's weights as the actors load them.
@@ -226,9 +233,15 @@ impl GaussianTrainer for AsafTrainer {
     fn bc_step(&mut self, pairs: Pairs<'_>) -> (f64, f64) {
         AsafTrainer::bc_step(self, pairs)
     }
-    fn step(&mut self, expert: Windows<'_>, generated: Windows<'_>, _: &[WindowTag]) -> StepStats {
-        // ASAF's windows are log-likelihood sums: nothing is bootstrapped past their end.
-        AsafTrainer::step(self, expert, generated)
+    fn step(
+        &mut self,
+        expert: Windows<'_>,
+        generated: Windows<'_>,
+        tags: &[WindowTag],
+    ) -> StepStats {
+        // ASAF's windows are log-likelihood sums: nothing is bootstrapped past their end, but
+        // a padded window's sum leaves its padding out.
+        AsafTrainer::step_tagged(self, expert, generated, tags)
     }
     fn update_snapshot(&mut self) {
         AsafTrainer::update_snapshot(self)
@@ -320,6 +333,12 @@ impl<T: GaussianTrainer> Method for GaussianMethod<T> {
 
     fn window(&self) -> usize {
         self.trainer.window()
+    }
+
+    fn reads_padded_windows(&self) -> bool {
+        // ASAF's and GAIL's steps mask a window's padding (a fall sooner than the window is
+        // what these methods must see on the walkers).
+        true
     }
 
     fn policy_shape(&self) -> PolicyShape {

@@ -183,6 +183,9 @@ impl Training {
         let (mut xbuf, mut gbuf, mut gends) = (Vec::new(), Vec::new(), Vec::new());
         let mut episode_buf = Vec::new();
         let mut generated = WindowBank::new(h, obs, act);
+        if self.method.reads_padded_windows() {
+            generated = generated.with_short_terminal_windows();
+        }
         let mut stopped = false;
         while self.iteration < cfg.iterations {
             self.hub.begin_collection(self.iteration, cfg.iterations);
@@ -197,6 +200,14 @@ impl Training {
             for sub in &subs {
                 add_subtrajectory(&mut generated, sub, self.method.normalizer());
                 terminated_episodes += sub.terminal_ends.len();
+            }
+            if generated.num_windows() == 0 && generated.num_transitions() > 0 {
+                tracing::warn!(
+                    iteration = self.iteration,
+                    transitions = generated.num_transitions(),
+                    window = h,
+                    "no generated window: every episode piece was shorter than the method's window"
+                );
             }
             let t_update = Instant::now();
             let mut stats = Vec::with_capacity(cfg.updates_per_iteration as usize);
@@ -346,6 +357,7 @@ pub fn add_subtrajectory(bank: &mut WindowBank, sub: &Subtrajectory, normalizer:
             WindowTag {
                 terminal,
                 code: sub.piece_code(i),
+                pad: 0,
             },
             normalizer,
         );

@@ -31,6 +31,11 @@ pub struct WindowBank {
     /// Per piece with windows, the index of its first window and its number of windows.
     pieces: Vec<(u32, u32)>,
     transitions: usize,
+    /// Whether a piece that ended by termination in fewer than H transitions gives a padded
+    /// window ([`WindowTag::pad`]).
+    pad_short_terminal: bool,
+    /// The row ranges that are padding, not transitions, in order.
+    padding: Vec<(u32, u32)>,
 }
 
 impl WindowBank {
@@ -45,13 +50,26 @@ impl WindowBank {
             piece_of: Vec::new(),
             pieces: Vec::new(),
             transitions: 0,
+            pad_short_terminal: false,
+            padding: Vec::new(),
         }
     }
 
+    /// The bank that also gives a piece ending by termination in fewer than H transitions its
+    /// one window: its T transitions last, after H − T copies of its first row, tagged with
+    /// `pad = H − T`. For methods that mask those rows (GAIL's and ASAF's): without it, an
+    /// early policy whose episodes all end sooner than its window (a walker falling in 20
+    /// steps against a 64-step window) gives them no generated window at all.
+    pub fn with_short_terminal_windows(mut self) -> Self {
+        self.pad_short_terminal = true;
+        self
+    }
+
     /// Adds one episode piece (raw states T × obs_dim, actions T × act_dim); pieces shorter
-    /// than H give no window but still count as transitions. `piece.terminal`: the piece's
-    /// episode ended by termination after its last transition, so the last window is marked;
-    /// `piece.code`: its episode's code, every window's.
+    /// than H give no window (but a terminal one in a bank made
+    /// [`Self::with_short_terminal_windows`]) and still count as transitions.
+    /// `piece.terminal`: the piece's episode ended by termination after its last transition,
+    /// so the last window is marked; `piece.code`: its episode's code, every window's.
     pub fn add_piece(
         &mut self,
         states: &[f32],
@@ -66,16 +84,31 @@ impl WindowBank {
         if t == 0 {
             return;
         }
+        let pad = if t < self.horizon && piece.terminal && self.pad_short_terminal {
+            self.horizon - t
+        } else {
+            0
+        };
         let base = self.rows.len() / d;
-        self.rows.reserve(t * d);
-        for i in 0..t {
+        self.rows.reserve((pad + t) * d);
+        for i in (0..pad).map(|_| 0).chain(0..t) {
             self.rows.extend_from_slice(&states[i * obs..(i + 1) * obs]);
             self.rows
                 .extend_from_slice(&actions[i * act..(i + 1) * act]);
         }
         normalizer.normalize(&mut self.rows[base * d..], d);
         self.transitions += t;
-        if t >= self.horizon {
+        if pad > 0 {
+            self.padding.push((base as u32, (base + pad) as u32));
+            self.pieces.push((self.starts.len() as u32, 1));
+            self.piece_of.push(self.pieces.len() as u32 - 1);
+            self.starts.push(base as u32);
+            self.tags.push(WindowTag {
+                terminal: true,
+                code: piece.code,
+                pad: pad as u32,
+            });
+        } else if t >= self.horizon {
             let last = t - self.horizon;
             let index = self.pieces.len() as u32;
             self.pieces
@@ -85,6 +118,7 @@ impl WindowBank {
             self.tags.extend((0..=last).map(|k| WindowTag {
                 terminal: piece.terminal && k == last,
                 code: piece.code,
+                pad: 0,
             }));
         }
     }
@@ -100,7 +134,18 @@ impl WindowBank {
     /// Every transition as normalised (states, actions), T × obs and T × act: the pairs a
     /// per-state policy's maximum likelihood reads.
     pub fn pairs(&self) -> (Vec<f32>, Vec<f32>) {
-        split_pairs(&self.rows, self.obs_dim, self.width - self.obs_dim)
+        let act = self.width - self.obs_dim;
+        if self.padding.is_empty() {
+            return split_pairs(&self.rows, self.obs_dim, act);
+        }
+        let mut rows = Vec::with_capacity(self.transitions * self.width);
+        let mut from = 0;
+        for &(start, end) in &self.padding {
+            rows.extend_from_slice(&self.rows[from * self.width..start as usize * self.width]);
+            from = end as usize;
+        }
+        rows.extend_from_slice(&self.rows[from * self.width..]);
+        split_pairs(&rows, self.obs_dim, act)
     }
 
     pub fn clear(&mut self) {
@@ -109,6 +154,7 @@ impl WindowBank {
         self.tags.clear();
         self.piece_of.clear();
         self.pieces.clear();
+        self.padding.clear();
         self.transitions = 0;
     }
 
@@ -195,6 +241,7 @@ mod tests {
         let tag = |code| WindowTag {
             terminal: true,
             code,
+            pad: 0,
         };
         bank.add_piece(&sa, &aa, tag(3), &norm);
         bank.add_piece(&[0.5; 6], &[0.9; 3], tag(1), &norm);
@@ -223,6 +270,57 @@ mod tests {
             &mut again,
         );
         assert_eq!(again, out);
+    }
+
+    #[test]
+    fn a_short_piece_ending_in_a_fall_gives_one_padded_window_when_asked() {
+        let norm = Normalizer::identity(2);
+        let fall = WindowTag {
+            terminal: true,
+            code: 2,
+            pad: 0,
+        };
+        // A fall after 3 transitions (states 10, 11, 12), a cut piece of 2, a long piece of 5.
+        let add = |bank: &mut WindowBank| {
+            bank.add_piece(&[10.0, 11.0, 12.0], &[1.0, 2.0, 3.0], fall, &norm);
+            bank.add_piece(&[20.0, 21.0], &[4.0, 5.0], WindowTag::default(), &norm);
+            let s: Vec<f32> = (30..35).map(|v| v as f32).collect();
+            bank.add_piece(&s, &s, WindowTag::default(), &norm);
+        };
+        let mut plain = WindowBank::new(4, 1, 1);
+        add(&mut plain);
+        assert_eq!((plain.num_windows(), plain.num_transitions()), (2, 10));
+        let mut bank = WindowBank::new(4, 1, 1).with_short_terminal_windows();
+        add(&mut bank);
+        // The fall's window, and the long piece's two; the cut piece still gives none.
+        assert_eq!((bank.num_windows(), bank.num_transitions()), (3, 10));
+        let (mut out, mut tags) = (Vec::new(), Vec::new());
+        bank.sample_tagged(
+            60,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+            &mut out,
+            &mut tags,
+        );
+        let mut saw = false;
+        for (w, tag) in out.chunks(8).zip(&tags) {
+            if w[0] < 20.0 {
+                // One copy of the first row, then the piece's three transitions, at the end.
+                assert_eq!(w, [10.0, 1.0, 10.0, 1.0, 11.0, 2.0, 12.0, 3.0]);
+                assert_eq!((tag.terminal, tag.code, tag.pad), (true, 2, 1));
+                assert_eq!(tag.rows(4), 1..4);
+                saw = true;
+            } else {
+                assert_eq!((tag.pad, tag.terminal), (0, false));
+            }
+        }
+        assert!(saw);
+        // The padding is not a transition: the pairs are the 10 transitions once each.
+        let (states, actions) = bank.pairs();
+        assert_eq!(states, plain.pairs().0);
+        assert_eq!(actions.len(), 10);
+        assert_eq!(&states[..3], [10.0, 11.0, 12.0]);
+        bank.clear();
+        assert_eq!((bank.num_windows(), bank.pairs().0.len()), (0, 0));
     }
 
     #[test]
