@@ -32,10 +32,8 @@ pub struct WindowBank {
     pieces: Vec<(u32, u32)>,
     transitions: usize,
     /// Whether a piece that ended by termination in fewer than H transitions gives a padded
-    /// window ([`WindowTag::pad`]).
+    /// window ([`WindowTag::pad`]; its padding rows are the first `pad` of that window's).
     pad_short_terminal: bool,
-    /// The row ranges that are padding, not transitions, in order.
-    padding: Vec<(u32, u32)>,
 }
 
 impl WindowBank {
@@ -51,7 +49,6 @@ impl WindowBank {
             pieces: Vec::new(),
             transitions: 0,
             pad_short_terminal: false,
-            padding: Vec::new(),
         }
     }
 
@@ -98,18 +95,9 @@ impl WindowBank {
         }
         normalizer.normalize(&mut self.rows[base * d..], d);
         self.transitions += t;
-        if pad > 0 {
-            self.padding.push((base as u32, (base + pad) as u32));
-            self.pieces.push((self.starts.len() as u32, 1));
-            self.piece_of.push(self.pieces.len() as u32 - 1);
-            self.starts.push(base as u32);
-            self.tags.push(WindowTag {
-                terminal: true,
-                code: piece.code,
-                pad: pad as u32,
-            });
-        } else if t >= self.horizon {
-            let last = t - self.horizon;
+        // A padded piece fills exactly one window, its first, last and terminal one.
+        if pad + t >= self.horizon {
+            let last = pad + t - self.horizon;
             let index = self.pieces.len() as u32;
             self.pieces
                 .push((self.starts.len() as u32, (last + 1) as u32));
@@ -118,7 +106,7 @@ impl WindowBank {
             self.tags.extend((0..=last).map(|k| WindowTag {
                 terminal: piece.terminal && k == last,
                 code: piece.code,
-                pad: 0,
+                pad: if k == 0 { pad as u32 } else { 0 },
             }));
         }
     }
@@ -135,14 +123,22 @@ impl WindowBank {
     /// per-state policy's maximum likelihood reads.
     pub fn pairs(&self) -> (Vec<f32>, Vec<f32>) {
         let act = self.width - self.obs_dim;
-        if self.padding.is_empty() {
+        // The padding rows, in order: the first `pad` rows of each padded window.
+        let mut padding = self
+            .starts
+            .iter()
+            .zip(&self.tags)
+            .filter(|(_, tag)| tag.pad > 0)
+            .map(|(&start, tag)| (start as usize, start as usize + tag.pad as usize))
+            .peekable();
+        if padding.peek().is_none() {
             return split_pairs(&self.rows, self.obs_dim, act);
         }
         let mut rows = Vec::with_capacity(self.transitions * self.width);
         let mut from = 0;
-        for &(start, end) in &self.padding {
-            rows.extend_from_slice(&self.rows[from * self.width..start as usize * self.width]);
-            from = end as usize;
+        for (start, end) in padding {
+            rows.extend_from_slice(&self.rows[from * self.width..start * self.width]);
+            from = end;
         }
         rows.extend_from_slice(&self.rows[from * self.width..]);
         split_pairs(&rows, self.obs_dim, act)
@@ -154,7 +150,6 @@ impl WindowBank {
         self.tags.clear();
         self.piece_of.clear();
         self.pieces.clear();
-        self.padding.clear();
         self.transitions = 0;
     }
 
