@@ -28,6 +28,7 @@ CONFIG=configs/maze2d-medium-quick.toml
 mkdir -p "$ROOT"
 
 log() { echo "[few-step $(date -u +%H:%M:%S)] $*" >&2; }
+source scripts/lib/recipe.sh
 
 table() {
   python3 - "$ROOT" $SAMPLERS <<'EOF'
@@ -90,25 +91,12 @@ EOF
 for seed in $SEEDS; do
   seeds=(--set "learner.seed=$seed" --set "demos.seed=$seed" --set model.steps=50)
   bc="$ROOT/maze2d-medium-n50-bc-s$seed"
-  if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
-    log "seed $seed: Diffusion-BC start, N = 50, $BC_STEPS steps"
-    resume=()
-    [ -d "$bc/checkpoints" ] && resume=(--resume)
-    "$DPAIL" bc --config "$CONFIG" --run-dir "$bc" --steps "$BC_STEPS" --save-every 1000 \
-      "${seeds[@]}" "${resume[@]}" >/dev/null
-  fi
+  bc_start "$bc" "$BC_STEPS" "seed $seed: Diffusion-BC start, N = 50, $BC_STEPS steps" \
+    --config "$CONFIG" "${seeds[@]}"
   evaluate "$bc"
   run="$ROOT/maze2d-medium-n50-dpail-s$seed"
-  if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
-    log "seed $seed: DPAIL, $ITERATIONS iterations from $bc, DDPM actors"
-    if [ -d "$run/checkpoints" ]; then
-      "$DPAIL" train --resume --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet >/dev/null
-    else
-      "$DPAIL" train --config "$CONFIG" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
-        --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
-        --set "learner.iterations=$ITERATIONS" --set eval.every=0 "${seeds[@]}" >/dev/null
-    fi
-  fi
+  dpail_from "$run" "$bc" "$ITERATIONS" "seed $seed: DPAIL, $ITERATIONS iterations from $bc, DDPM actors" \
+    --config "$CONFIG" --set eval.every=0 "${seeds[@]}"
   evaluate "$run"
 done
 table

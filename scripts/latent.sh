@@ -31,6 +31,7 @@ LABEL=${LABEL:-}               # a name for SET's variant in the run folders' na
 mkdir -p "$ROOT"
 
 log() { echo "[latent $(date -u +%H:%M:%S)] $*" >&2; }
+source scripts/lib/recipe.sh
 
 # The paper's evaluation of a run folder's policy on seeds 0–4 and 5–9 (codes from the prior;
 # seeds 0–4 last, so that its episodes are the ones drawn), each code alone on seeds 5–9, then
@@ -94,26 +95,12 @@ for task in $TASKS; do
     seeds=(--set "learner.seed=$seed" --set "demos.seed=$seed" --set "dpail.seed=$seed")
     name=$task-k$CODES${LABEL:+-$LABEL}
     bc="$ROOT/$name-bc-s$seed"
-    if [ ! -f "$bc/policy.safetensors" ] || ! grep -q "\"step\":$BC_STEPS," "$bc/metrics.jsonl" 2>/dev/null; then
-      log "$task seed $seed: latent Diffusion-BC start, K = $CODES, $BC_STEPS steps"
-      resume=()
-      [ -d "$bc/checkpoints" ] && resume=(--resume)
-      "$DPAIL" bc --config "$config" --run-dir "$bc" --steps "$BC_STEPS" --save-every 1000 \
-        "${seeds[@]}" "${both[@]}" "${resume[@]}" >/dev/null
-    fi
+    bc_start "$bc" "$BC_STEPS" "$task seed $seed: latent Diffusion-BC start, K = $CODES, $BC_STEPS steps" \
+      --config "$config" "${seeds[@]}" "${both[@]}"
     evaluate "$bc"
     run="$ROOT/$name-dpail-s$seed"
-    if [ ! -f "$run/summary.json" ] || ! grep -q '"completed": true' "$run/summary.json"; then
-      log "$task seed $seed: latent DPAIL, $ITERATIONS iterations from $bc"
-      if [ -d "$run/checkpoints" ]; then
-        "$DPAIL" train --resume --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet >/dev/null
-      else
-        "$DPAIL" train --config "$config" --run-dir "$run" --actors 2 --listen 127.0.0.1:0 --quiet \
-          --set "learner.init_policy=$bc/policy.safetensors" --set learner.warm_start_steps=0 \
-          --set "learner.iterations=$ITERATIONS" --set eval.every=0 "${seeds[@]}" "${both[@]}" \
-          >/dev/null
-      fi
-    fi
+    dpail_from "$run" "$bc" "$ITERATIONS" "$task seed $seed: latent DPAIL, $ITERATIONS iterations from $bc" \
+      --config "$config" --set eval.every=0 "${seeds[@]}" "${both[@]}"
     evaluate "$run"
   done
 done
